@@ -1,0 +1,40 @@
+# Two entry points for a fresh machine: `make demo` and `make test`. Both create .venv when it is missing.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+# The CPU build of torch, installed before the package so pip never resolves a CUDA build.
+TORCH ?= torch==2.13.0
+SCORER ?= human
+STEPS ?= 300000
+BUDGET ?= 100
+SEED ?= 0
+PORT ?= 8000
+PYTEST_ARGS ?=
+
+.PHONY: demo test lint bench venv clean
+
+venv: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "$(TORCH)"
+	$(PY) -m pip install -q -e ".[web,dev]"
+	touch $@
+
+# Four-rooms PPO with the callback. SCORER=human (default) also serves the labelling page;
+# SCORER=discrete|continuous|noisy runs headless with a simulated scorer.
+demo: venv
+	$(PY) -m experiments.demo --scorer $(SCORER) --steps $(STEPS) --budget $(BUDGET) --seed $(SEED) --port $(PORT)
+
+test: venv
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+lint: venv
+	$(PY) -m ruff check rp_callback labeller webui experiments benchmarks tests
+	$(PY) -m mypy
+
+bench: venv
+	$(PY) -m benchmarks
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

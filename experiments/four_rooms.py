@@ -1,0 +1,249 @@
+"""Four-rooms PPO: sparse reward, dense shaping, or sparse + a reward learned from window scores.
+
+    python -m experiments.four_rooms --scorer discrete --seed 0           # headless, simulated scorer
+    python -m experiments.four_rooms --scorer human                       # people score in the browser
+    python -m experiments.four_rooms --reward sparse --seed 1             # baseline
+    python -m experiments.four_rooms --reward dense --truth progress      # baseline with the true shaping
+    python -m experiments.four_rooms --reward-model runs/x/rp.pt          # offline: sparse + frozen RP
+
+Writes ``runs/<name>/``: the queue ``feedback.sqlite``, the reward model ``rp.pt``, SB3's ``progress.csv`` as
+``metrics.csv``, ``eval.csv`` (success vs transitions) and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
+
+from experiments.envs import DenseShaping, FourRoomsEnv, Truth
+from labeller.scorer import SimulatedScorer
+from rp_callback import TrajectoryFeedbackCallback
+
+
+@dataclass
+class Args:
+    reward: Literal["feedback", "sparse", "dense"] = "feedback"  # what the agent is paid
+    scorer: Literal["discrete", "continuous", "noisy", "human"] = "discrete"  # who scores windows (feedback)
+    truth: Truth = "progress"  # the per-step truth the scorer sums and the dense baseline adds
+    seed: int = 0
+    steps: int = 300_000  # environment transitions (all sub-envs together)
+    budget: int = 100  # label budget
+    window_len: int = 10
+    ensemble_size: int = 5
+    form: Literal["potential", "free", "sas"] = "potential"  # per-step reward form
+    gate: Literal["budget", "threshold"] = "budget"
+    threshold: float = 0.01  # variance threshold for --gate threshold (label units^2)
+    uniform_fraction: float = 0.25
+    noise_std: float = 1.0  # score points, for --scorer noisy
+    reward_scale: float = 0.1  # feedback: r_env + reward_scale * r_hat / sigma
+    optimism: float = 0.0
+    dense_scale: float = 0.1  # dense baseline: r_env + dense_scale * truth
+    n_envs: int = 8
+    n_steps: int = 256  # PPO rollout length per sub-env
+    batch_size: int = 256
+    n_epochs: int = 10
+    ent_coef: float = 0.01
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    eval_every: int = 20_000  # transitions between evaluations (0: only at the end)
+    eval_episodes: int = 20
+    reward_model: str = ""  # path to a frozen rp.pt: offline mode
+    name: str = ""  # run directory name under --runs (default from the settings)
+    runs: str = "runs"
+    progress_bar: bool = True
+    fresh: bool = False  # delete an existing run directory first
+
+
+class EvalCallback(BaseCallback):
+    """Success rate of the stochastic policy every ``every`` transitions, kept in ``rows``."""
+
+    def __init__(self, truth: Truth, every: int, episodes: int, seed: int) -> None:
+        super().__init__()
+        self.truth, self.every, self.episodes, self.seed = truth, every, episodes, seed
+        self.rows: list[dict[str, float]] = []
+        self._next = every
+
+    def _on_step(self) -> bool:
+        if self.every and self.num_timesteps >= self._next:
+            self._next += self.every
+            row = {
+                "transitions": float(self.num_timesteps),
+                **evaluate(self.model, self.truth, self.episodes, self.seed),
+            }
+            self.rows.append(row)
+            for k, v in row.items():
+                self.logger.record(f"eval/{k}", v)
+        return True
+
+
+def evaluate(
+    model: Any, truth: Truth, episodes: int, seed: int, deterministic: bool = False
+) -> dict[str, float]:
+    """Runs ``episodes`` episodes in lockstep; success rate, final BFS distance and true return (means)."""
+    envs = [FourRoomsEnv(truth=truth) for _ in range(episodes)]
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
+    alive = np.ones(episodes, dtype=bool)
+    success = np.zeros(episodes)
+    dist = np.zeros(episodes)
+    ret = np.zeros(episodes)
+    while alive.any():
+        actions, _ = model.predict(obs, deterministic=deterministic)
+        for i in np.flatnonzero(alive):
+            o, _, term, trunc, info = envs[i].step(int(actions[i]))
+            obs[i] = o
+            ret[i] += info["dense_reward"]
+            if term or trunc:
+                alive[i] = False
+                success[i] = float(term)
+                dist[i] = info["distance"]
+    return {
+        "success": float(success.mean()),
+        "final_distance": float(dist.mean()),
+        "true_return": float(ret.mean()),
+    }
+
+
+def run_name(a: Args) -> str:
+    """A default run name from the settings that differ between studies."""
+    if a.reward_model:
+        return f"offline-{a.truth}-s{a.seed}"
+    if a.reward != "feedback":
+        return f"{a.reward}-{a.truth}-s{a.seed}"
+    return f"{a.scorer}-{a.form}-b{a.budget}-w{a.window_len}-{a.truth}-s{a.seed}"
+
+
+def main(a: Args) -> dict[str, Any]:
+    """Trains one agent and writes the run directory; returns the summary."""
+    out = Path(a.runs) / (a.name or run_name(a))
+    if a.fresh and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(a.seed)
+    torch.set_num_threads(1)  # studies run one agent per core
+    env_kwargs = {"truth": a.truth}
+    wrapper = (lambda e: DenseShaping(e, a.dense_scale)) if a.reward == "dense" else None
+    env = make_vec_env(
+        "FourRooms-v0", n_envs=a.n_envs, seed=a.seed, env_kwargs=env_kwargs, wrapper_class=wrapper
+    )
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=a.n_steps,
+        batch_size=a.batch_size,
+        n_epochs=a.n_epochs,
+        ent_coef=a.ent_coef,
+        learning_rate=a.learning_rate,
+        gamma=a.gamma,
+        seed=a.seed,
+        verbose=0,
+    )
+    model.set_logger(configure(str(out), ["csv"]))
+    evaluator = EvalCallback(a.truth, a.eval_every, a.eval_episodes, seed=10_000 + a.seed)
+    callbacks: list[BaseCallback] = [evaluator]
+    feedback: TrajectoryFeedbackCallback | None = None
+    if a.reward_model:
+        feedback = TrajectoryFeedbackCallback(
+            db=None, reward_model=a.reward_model, reward_scale=a.reward_scale, optimism=a.optimism
+        )
+    elif a.reward == "feedback":
+        # A window's true return spans [-W, W] for progress and [-W, 0] for dijkstra: mapped onto 1..10.
+        low, high = {"progress": (-a.window_len, a.window_len), "dijkstra": (-a.window_len, 0.0)}[a.truth]
+        noise = a.noise_std if a.scorer == "noisy" else 0.0
+        scorer = (
+            None
+            if a.scorer == "human"
+            else SimulatedScorer(a.scorer, low=low, high=high, noise_std=noise, seed=a.seed)
+        )
+        feedback = TrajectoryFeedbackCallback(
+            db=out / "feedback.sqlite",
+            scorer=scorer,
+            window_len=a.window_len,
+            ensemble_size=a.ensemble_size,
+            label_budget=a.budget,
+            run_name=out.name,
+            form=a.form,
+            gate=a.gate,
+            threshold=a.threshold,
+            uniform_fraction=a.uniform_fraction,
+            reward_scale=a.reward_scale,
+            optimism=a.optimism,
+            seed=a.seed,
+        )
+    if feedback is not None:
+        callbacks.append(feedback)
+    t0 = time.perf_counter()
+    model.learn(a.steps, callback=CallbackList(callbacks), progress_bar=a.progress_bar)
+    seconds = time.perf_counter() - t0
+    final = evaluate(model, a.truth, max(a.eval_episodes, 20), seed=20_000 + a.seed)
+    final_det = evaluate(model, a.truth, 1, seed=0, deterministic=True)
+    if evaluator.rows and evaluator.rows[-1]["transitions"] < model.num_timesteps or not evaluator.rows:
+        evaluator.rows.append({"transitions": float(model.num_timesteps), **final})
+    _write_csv(out / "eval.csv", evaluator.rows)
+    progress = out / "progress.csv"
+    if progress.exists():
+        progress.replace(out / "metrics.csv")
+    summary = {
+        "args": dataclasses.asdict(a),
+        "success": final["success"],
+        "final_distance": final["final_distance"],
+        "true_return": final["true_return"],
+        "deterministic_success": final_det["success"],
+        "eval_episodes": max(a.eval_episodes, 20),
+        "transitions": int(model.num_timesteps),
+        "labels_used": len(feedback.labels) if feedback is not None and feedback.train_reward_model else 0,
+        "windows_queued": int(feedback.stats["windows_queued"])
+        if feedback is not None and feedback.train_reward_model
+        else 0,
+        "seconds": seconds,
+        "curve": evaluator.rows,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if a.reward_model == "" and a.reward == "feedback" and feedback is not None:
+        model.save(out / "ppo.zip")
+    return summary
+
+
+def _write_csv(path: Path, rows: list[dict[str, float]]) -> None:
+    if not rows:
+        return
+    keys = list(rows[0])
+    lines = [",".join(keys)] + [",".join(f"{r[k]:g}" for k in keys) for r in rows]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def parse_args(argv: list[str] | None = None, cls: type = Args) -> Any:
+    """Builds an argparse parser from a dataclass of arguments (``--field-name value``)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            caster = {"int": int, "float": float}.get(str(f.type), str)
+            choices = list(getattr(f.type, "__args__", [])) or None
+            if str(f.type).startswith("Literal"):
+                choices = [c.strip(" '\"") for c in str(f.type)[8:-1].split(",")]
+            if f.type is Truth or str(f.type) == "Truth":
+                choices = ["progress", "dijkstra"]
+            p.add_argument(flag, type=caster, default=f.default, choices=choices)
+    return cls(**vars(p.parse_args(argv)))
+
+
+if __name__ == "__main__":
+    gym.logger.min_level = 40
+    s = main(parse_args())
+    print(json.dumps({k: v for k, v in s.items() if k not in ("curve", "args")}, indent=2))

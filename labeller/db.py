@@ -1,0 +1,83 @@
+"""The one place an engine is made: SQLite in WAL mode, so a trainer and a web server share one file."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import event
+from sqlalchemy.engine import Engine
+from sqlmodel import SQLModel, create_engine
+
+from labeller.models import SCHEMA_VERSION
+
+BUSY_TIMEOUT_MS = 15_000
+
+
+class QueueFileError(RuntimeError):
+    """The queue file cannot be used as it is (not SQLite, a newer schema, not writable)."""
+
+
+def make_engine(path: str | Path, create: bool = True) -> Engine:
+    """Opens (and by default creates) the queue file at ``path``; checks it before touching it.
+
+    Raises:
+        QueueFileError: the directory is not writable, the file is not a SQLite database, or it was written
+            by a newer schema version. The file is left untouched in each case.
+        FileNotFoundError: ``create=False`` and there is no file.
+    """
+    path = Path(path)
+    if not path.exists():
+        if not create:
+            raise FileNotFoundError(
+                f"no queue database at {path}; start a training run with db={str(path)!r} first"
+            )
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.touch()
+            path.unlink()
+        except OSError as e:
+            raise QueueFileError(
+                f"cannot create the queue database at {path}: {e}; pass a writable db path"
+            ) from e
+    else:
+        _check_existing(path)
+    engine = create_engine(
+        f"sqlite:///{path}", connect_args={"timeout": BUSY_TIMEOUT_MS / 1000, "check_same_thread": False}
+    )
+    event.listen(engine, "connect", _on_connect)
+    SQLModel.metadata.create_all(engine)
+    with engine.begin() as conn:
+        conn.exec_driver_sql(f"PRAGMA user_version = {SCHEMA_VERSION}")
+    return engine
+
+
+def _on_connect(dbapi_conn: Any, _record: Any) -> None:
+    cur = dbapi_conn.cursor()
+    cur.execute("PRAGMA journal_mode=WAL")
+    cur.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
+    cur.execute("PRAGMA synchronous=FULL")  # a label is on disk before anyone is told it was saved
+    cur.execute("PRAGMA foreign_keys=ON")
+    cur.close()
+
+
+def _check_existing(path: Path) -> None:
+    try:
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=BUSY_TIMEOUT_MS / 1000)
+        try:
+            version = con.execute("PRAGMA user_version").fetchone()[0]
+            con.execute("SELECT name FROM sqlite_master LIMIT 1").fetchall()
+            if con.execute("PRAGMA quick_check").fetchone()[0] != "ok":
+                raise sqlite3.DatabaseError("integrity check failed")
+        finally:
+            con.close()
+    except sqlite3.DatabaseError as e:
+        raise QueueFileError(
+            f"{path} is not a usable queue database ({e}); it is left as it is: move it away or pass another db path"
+        ) from e
+    if version > SCHEMA_VERSION:
+        raise QueueFileError(
+            f"{path} was written by a newer version of this package (schema {version}, this one reads up to "
+            f"{SCHEMA_VERSION}); it is left untouched: upgrade the package or use another db path"
+        )

@@ -1,0 +1,78 @@
+"""The queue's tables. Arrays are stored as ``.npy`` bytes (``allow_pickle=False``), never pickled."""
+
+from __future__ import annotations
+
+from sqlmodel import Field, SQLModel
+
+SCHEMA_VERSION = 1
+STATUSES = ("pending", "leased", "labelled", "skipped", "expired")
+
+
+class RunRow(SQLModel, table=True):
+    """One training run writing into the queue."""
+
+    __tablename__ = "runs"
+    id: int | None = Field(default=None, primary_key=True)
+    name: str = Field(index=True, unique=True)
+    env_id: str = ""
+    label_budget: int | None = None
+    config_json: str = "{}"
+    created_at: float = 0.0
+
+
+class WindowRow(SQLModel, table=True):
+    """A window waiting for (or holding) a score. ``truth`` is for simulated scorers and never served."""
+
+    __tablename__ = "windows"
+    id: int | None = Field(default=None, primary_key=True)
+    run_id: int = Field(foreign_key="runs.id", index=True)
+    env_id: str = ""
+    env_index: int = 0
+    start_step: int = 0
+    length: int = 0
+    priority: float = Field(default=0.0, index=True)
+    status: str = Field(default="pending", index=True)
+    lease_owner: str | None = None
+    lease_expires: float | None = None
+    created_at: float = 0.0
+    obs: bytes
+    actions: bytes
+    next_obs: bytes
+    mask: bytes
+    render_states: bytes | None = None
+    truth: bytes | None = None
+
+
+class LabelRow(SQLModel, table=True):
+    """A score given to a window: one per window."""
+
+    __tablename__ = "labels"
+    id: int | None = Field(default=None, primary_key=True)
+    window_id: int = Field(foreign_key="windows.id", unique=True, index=True)
+    run_id: int = Field(foreign_key="runs.id", index=True)
+    labeller: str
+    score: float
+    seconds: float | None = None
+    created_at: float = 0.0
+
+
+class SkipRow(SQLModel, table=True):
+    """A labeller said "can't tell" for a window."""
+
+    __tablename__ = "skips"
+    id: int | None = Field(default=None, primary_key=True)
+    window_id: int = Field(foreign_key="windows.id", index=True)
+    labeller: str
+    created_at: float = 0.0
+
+
+class MetricRow(SQLModel, table=True):
+    """A trainer figure (RP loss, agent return, ...) that the labelling page can show."""
+
+    __tablename__ = "metrics"
+    id: int | None = Field(default=None, primary_key=True)
+    run_id: int = Field(foreign_key="runs.id", index=True)
+    step: int = 0
+    key: str = Field(index=True)
+    value: float = 0.0
+    created_at: float = 0.0

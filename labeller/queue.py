@@ -1,0 +1,354 @@
+"""The SQLite queue between a trainer and its scorers (simulated, or people in the browser).
+
+Every write that others rely on is a single atomic statement or one short transaction whose first statement
+writes, so concurrent processes never see half a label and never hand one window to two labellers.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, insert, text
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import IntegrityError
+from sqlmodel import Session, select
+
+from labeller.db import make_engine
+from labeller.models import LabelRow, MetricRow, RunRow, SkipRow, WindowRow
+from rp_callback.config import SCORE_HIGH, SCORE_LOW
+from rp_callback.window import Window
+
+
+class UnknownWindowError(KeyError):
+    """No window with that id."""
+
+
+class AlreadyLabelledError(ValueError):
+    """The window already holds a score (one score per window)."""
+
+
+class InvalidScoreError(ValueError):
+    """A score outside 1..10 or not a finite number."""
+
+
+@dataclass(frozen=True)
+class ScoredWindow:
+    """A label read back from the queue: its id (for ``labels_since``), the window and the 1..10 score."""
+
+    label_id: int
+    window_id: int
+    score: float
+    window: Window
+
+
+def to_npy(x: np.ndarray) -> bytes:
+    """An array as ``.npy`` bytes."""
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(x), allow_pickle=False)
+    return buf.getvalue()
+
+
+def from_npy(b: bytes) -> np.ndarray:
+    """``.npy`` bytes back to an array; object arrays are refused (never unpickled)."""
+    return np.load(io.BytesIO(b), allow_pickle=False)
+
+
+def validate_score(score: Any) -> float:
+    """Returns the score as float, or raises InvalidScoreError saying what is accepted."""
+    if isinstance(score, bool) or not isinstance(score, (int, float, np.integer, np.floating)):
+        raise InvalidScoreError(f"score must be a number from 1 to 10, got {score!r}")
+    s = float(score)
+    if not math.isfinite(s) or not SCORE_LOW <= s <= SCORE_HIGH:
+        raise InvalidScoreError(f"score must be a number from 1 to 10, got {score!r}")
+    return s
+
+
+class FeedbackQueue:
+    """Windows waiting for scores, and the scores, in one SQLite file (created if missing).
+
+    Args:
+        path: the database file; the trainer and the web server open the same one.
+        create: create the file if it does not exist (the web server opens with ``create=False``).
+    """
+
+    def __init__(self, path: str | Path, create: bool = True) -> None:
+        self.path = Path(path)
+        self.engine: Engine = make_engine(self.path, create=create)
+
+    # --- runs ----------------------------------------------------------------------------------------------
+    def ensure_run(
+        self,
+        name: str,
+        env_id: str = "",
+        label_budget: int | None = None,
+        config: dict[str, Any] | None = None,
+    ) -> int:
+        """The id of run ``name``, created if new (a resumed run finds its own)."""
+        with Session(self.engine) as s:
+            row = s.exec(select(RunRow).where(RunRow.name == name)).first()
+            if row is None:
+                row = RunRow(
+                    name=name,
+                    env_id=env_id,
+                    label_budget=label_budget,
+                    config_json=json.dumps(config or {}, default=str),
+                    created_at=time.time(),
+                )
+                s.add(row)
+                s.commit()
+                s.refresh(row)
+            assert row.id is not None
+            return row.id
+
+    def runs(self) -> list[RunRow]:
+        """Every run, oldest first."""
+        with Session(self.engine) as s:
+            return list(s.exec(select(RunRow).order_by(RunRow.id)))  # type: ignore[arg-type]
+
+    # --- windows -------------------------------------------------------------------------------------------
+    def enqueue(
+        self, run_id: int, windows: Sequence[Window], priorities: Sequence[float], env_id: str = ""
+    ) -> list[int]:
+        """Adds windows as ``pending`` in one transaction; returns their ids in order."""
+        if len(windows) != len(priorities):
+            raise ValueError(f"{len(windows)} windows but {len(priorities)} priorities")
+        if not windows:
+            return []
+        now = time.time()
+        rows = [
+            {
+                "run_id": run_id,
+                "env_id": env_id,
+                "env_index": w.env_index,
+                "start_step": w.start_step,
+                "length": w.length,
+                "priority": float(p),
+                "status": "pending",
+                "created_at": now,
+                "obs": to_npy(w.obs),
+                "actions": to_npy(w.actions),
+                "next_obs": to_npy(w.next_obs),
+                "mask": to_npy(w.mask),
+                "render_states": None if w.render_states is None else to_npy(w.render_states),
+                "truth": None if w.truth is None else to_npy(w.truth),
+            }
+            for w, p in zip(windows, priorities, strict=True)
+        ]
+        with self.engine.begin() as conn:
+            conn.execute(insert(WindowRow), rows)
+            # The batch holds the write lock from its first row on, so its rowids are consecutive.
+            last = int(conn.execute(text("SELECT last_insert_rowid()")).scalar_one())
+        return list(range(last - len(rows) + 1, last + 1))
+
+    def window(self, window_id: int) -> Window:
+        """The window with this id, arrays restored exactly; raises UnknownWindowError."""
+        with Session(self.engine) as s:
+            row = s.get(WindowRow, window_id)
+            if row is None:
+                raise UnknownWindowError(f"no window with id {window_id}")
+            return _row_to_window(row)
+
+    def window_row(self, window_id: int) -> WindowRow | None:
+        """The raw row (status, lease, priority, arrays), or None."""
+        with Session(self.engine) as s:
+            return s.get(WindowRow, window_id)
+
+    def next_window(
+        self, labeller: str, lease_seconds: float = 120.0, run_id: int | None = None
+    ) -> int | None:
+        """Leases the most uncertain available window to ``labeller`` and returns its id; None if none.
+
+        Available: pending, or leased to someone whose lease has expired. A labeller who already holds a live
+        lease gets that window again (a page reload does not burn another window).
+        """
+        now = time.time()
+        run_clause = "" if run_id is None else "AND run_id = :run"
+        with self.engine.begin() as conn:
+            held = conn.execute(
+                text(
+                    f"UPDATE windows SET lease_expires = :exp WHERE id = (SELECT id FROM windows WHERE status = 'leased' "
+                    f"AND lease_owner = :who AND lease_expires >= :now {run_clause} ORDER BY priority DESC LIMIT 1) RETURNING id"
+                ),
+                {"exp": now + lease_seconds, "who": labeller, "now": now, "run": run_id},
+            ).scalar_one_or_none()
+            if held is not None:
+                return int(held)
+            got = conn.execute(
+                text(
+                    f"UPDATE windows SET status = 'leased', lease_owner = :who, lease_expires = :exp WHERE id = ("
+                    f"SELECT id FROM windows WHERE (status = 'pending' OR (status = 'leased' AND lease_expires < :now)) "
+                    f"{run_clause} ORDER BY priority DESC, id ASC LIMIT 1) RETURNING id"
+                ),
+                {"exp": now + lease_seconds, "who": labeller, "now": now, "run": run_id},
+            ).scalar_one_or_none()
+        return None if got is None else int(got)
+
+    def pending(self, run_id: int | None = None, limit: int | None = None) -> list[tuple[int, Window]]:
+        """Pending windows (not leased), most uncertain first, with their ids."""
+        with Session(self.engine) as s:
+            q = select(WindowRow).where(WindowRow.status == "pending")
+            if run_id is not None:
+                q = q.where(WindowRow.run_id == run_id)
+            q = q.order_by(WindowRow.priority.desc(), WindowRow.id)  # type: ignore[attr-defined]
+            if limit is not None:
+                q = q.limit(limit)
+            return [(int(r.id), _row_to_window(r)) for r in s.exec(q)]  # type: ignore[arg-type]
+
+    def update_priorities(self, ids: Sequence[int], priorities: Sequence[float]) -> None:
+        """Re-prioritises windows still pending or leased (after the reward model changed)."""
+        with self.engine.begin() as conn:
+            conn.execute(
+                text("UPDATE windows SET priority = :p WHERE id = :i AND status IN ('pending', 'leased')"),
+                [{"p": float(p), "i": int(i)} for i, p in zip(ids, priorities, strict=True)],
+            )
+
+    def expire(self, ids: Sequence[int]) -> None:
+        """Takes still-pending windows out of the pool (the model no longer needs them)."""
+        with self.engine.begin() as conn:
+            conn.execute(
+                text("UPDATE windows SET status = 'expired' WHERE id = :i AND status = 'pending'"),
+                [{"i": int(i)} for i in ids],
+            )
+
+    # --- labels --------------------------------------------------------------------------------------------
+    def label(self, window_id: int, score: Any, labeller: str, seconds: float | None = None) -> int:
+        """Stores a score durably and returns the label id.
+
+        Raises:
+            InvalidScoreError: not a finite number in 1..10.
+            UnknownWindowError: no such window.
+            AlreadyLabelledError: the window already has a score.
+        """
+        return self.label_many([(window_id, score)], labeller, seconds=seconds)[0]
+
+    def label_many(
+        self, scores: Sequence[tuple[int, Any]], labeller: str, seconds: float | None = None
+    ) -> list[int]:
+        """Stores several scores in one transaction (all or none); returns label ids."""
+        checked = [(int(i), validate_score(s)) for i, s in scores]
+        if not labeller or len(labeller) > 200:
+            raise ValueError("labeller must be a non-empty name of at most 200 characters")
+        now = time.time()
+        out = []
+        try:
+            with self.engine.begin() as conn:
+                for window_id, score in checked:
+                    run = conn.execute(
+                        text(
+                            "UPDATE windows SET status = 'labelled', lease_owner = :who WHERE id = :i AND status != 'labelled' RETURNING run_id"
+                        ),
+                        {"i": window_id, "who": labeller},
+                    ).scalar_one_or_none()
+                    if run is None:
+                        exists = conn.execute(
+                            text("SELECT 1 FROM windows WHERE id = :i"), {"i": window_id}
+                        ).first()
+                        if exists is None:
+                            raise UnknownWindowError(f"no window with id {window_id}")
+                        raise AlreadyLabelledError(f"window {window_id} is already labelled")
+                    res = conn.execute(
+                        insert(LabelRow).values(
+                            window_id=window_id,
+                            run_id=run,
+                            labeller=labeller,
+                            score=score,
+                            seconds=seconds,
+                            created_at=now,
+                        )
+                    )
+                    out.append(int(res.inserted_primary_key[0]))
+        except IntegrityError as e:
+            raise AlreadyLabelledError(f"a window in {[i for i, _ in checked]} is already labelled") from e
+        return out
+
+    def skip(self, window_id: int, labeller: str) -> None:
+        """Records "can't tell": the window is set aside (status ``skipped``) and not shown again."""
+        with self.engine.begin() as conn:
+            run = conn.execute(
+                text(
+                    "UPDATE windows SET status = 'skipped' WHERE id = :i AND status != 'labelled' RETURNING run_id"
+                ),
+                {"i": int(window_id)},
+            ).scalar_one_or_none()
+            if run is None:
+                if (
+                    conn.execute(text("SELECT 1 FROM windows WHERE id = :i"), {"i": int(window_id)}).first()
+                    is None
+                ):
+                    raise UnknownWindowError(f"no window with id {window_id}")
+                raise AlreadyLabelledError(f"window {window_id} is already labelled")
+            conn.execute(
+                insert(SkipRow).values(window_id=int(window_id), labeller=labeller, created_at=time.time())
+            )
+
+    def labels_since(self, after_label_id: int = 0, run_id: int | None = None) -> list[ScoredWindow]:
+        """Labels with id > ``after_label_id``, oldest first, each with its window."""
+        with Session(self.engine) as s:
+            q = select(LabelRow, WindowRow).where(
+                LabelRow.window_id == WindowRow.id, LabelRow.id > after_label_id
+            )  # type: ignore[arg-type,operator]
+            if run_id is not None:
+                q = q.where(LabelRow.run_id == run_id)
+            q = q.order_by(LabelRow.id)  # type: ignore[arg-type]
+            return [
+                ScoredWindow(int(lab.id), int(win.id), float(lab.score), _row_to_window(win))
+                for lab, win in s.exec(q)
+            ]  # type: ignore[arg-type]
+
+    def counts(self, run_id: int | None = None) -> dict[str, int]:
+        """Number of windows in each status, and ``labels``."""
+        with Session(self.engine) as s:
+            q = select(WindowRow.status, func.count()).group_by(WindowRow.status)
+            lq = select(func.count()).select_from(LabelRow)
+            if run_id is not None:
+                q = q.where(WindowRow.run_id == run_id)
+                lq = lq.where(LabelRow.run_id == run_id)
+            out = {k: 0 for k in ("pending", "leased", "labelled", "skipped", "expired")}
+            out.update({status: int(n) for status, n in s.exec(q)})
+            out["labels"] = int(s.exec(lq).one())
+            return out
+
+    # --- trainer figures -----------------------------------------------------------------------------------
+    def record_metrics(self, run_id: int, step: int, metrics: dict[str, float]) -> None:
+        """Stores finite trainer figures for the page (one transaction)."""
+        now = time.time()
+        rows = [
+            {"run_id": run_id, "step": step, "key": k, "value": float(v), "created_at": now}
+            for k, v in metrics.items()
+            if math.isfinite(float(v))
+        ]
+        if rows:
+            with self.engine.begin() as conn:
+                conn.execute(insert(MetricRow), rows)
+
+    def latest_metrics(self, run_id: int | None = None) -> dict[str, float]:
+        """The most recent value of each trainer figure."""
+        with Session(self.engine) as s:
+            sub = select(MetricRow.key, func.max(MetricRow.id).label("mid")).group_by(MetricRow.key)
+            if run_id is not None:
+                sub = sub.where(MetricRow.run_id == run_id)
+            subq = sub.subquery()
+            rows = s.exec(select(MetricRow).join(subq, MetricRow.id == subq.c.mid))  # type: ignore[arg-type]
+            return {r.key: r.value for r in rows}
+
+
+def _row_to_window(row: WindowRow) -> Window:
+    return Window(
+        obs=from_npy(row.obs),
+        actions=from_npy(row.actions),
+        next_obs=from_npy(row.next_obs),
+        mask=from_npy(row.mask),
+        render_states=None if row.render_states is None else from_npy(row.render_states),
+        truth=None if row.truth is None else from_npy(row.truth),
+        env_index=row.env_index,
+        start_step=row.start_step,
+        episode_end=False,
+    )

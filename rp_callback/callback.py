@@ -1,0 +1,277 @@
+"""SB3 glue: moves data between the env loop, the window buffer, the gate, the queue and the reward model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+from rp_callback.config import FeedbackConfig
+from rp_callback.relabel import relabel_replay_buffer
+from rp_callback.reward_net import RewardModel, check_spaces
+from rp_callback.trainer import LabelSet, fit_reward_model
+from rp_callback.uncertainty import UncertaintyGate
+from rp_callback.window import Window, WindowBuffer, stack_windows
+
+if TYPE_CHECKING:
+    from labeller.queue import FeedbackQueue
+    from labeller.scorer import Scorer
+
+
+class TrajectoryFeedbackCallback(BaseCallback):
+    """Learns a reward from 1..10 scores of short windows while an SB3 agent trains, and pays it to the agent.
+
+    The learner sees ``r_env + reward_scale * r_hat / sigma``, added in ``_on_step`` before the transition is
+    stored, so for PPO it is in the rollout buffer before returns and advantages are computed, and SB3's
+    time-out bootstrap is kept (added to, never overwritten). For off-policy algorithms the replay buffer's
+    rewards are recomputed after every reward-model update.
+
+    Args:
+        db: path of the SQLite queue (created if missing), or an open ``FeedbackQueue``. None only with a
+            frozen ``reward_model`` (offline mode: nothing is collected).
+        scorer: a simulated scorer that labels queued windows in-process, or None for people (the web page).
+        window_len: steps per window.
+        ensemble_size: members of the reward ensemble.
+        label_budget: most labels asked over the run (None: unlimited, threshold gate).
+        truth_key: info key of the per-step truth; required by a simulated scorer, optional otherwise.
+        reward_model: a model (or a path to one) to start from; frozen unless ``train_reward_model=True``.
+        train_reward_model: whether to collect windows and retrain (default: True unless a model is given).
+        run_name: the run's name in the queue (a resumed run with the same name continues its labels).
+        checkpoint_path: where the model is saved after each fit (default: ``rp.pt`` beside the db file).
+        config: a full ``FeedbackConfig``; keyword ``options`` override its fields (and ``RewardNetConfig``'s).
+    """
+
+    def __init__(
+        self,
+        db: str | Path | FeedbackQueue | None = "runs/feedback.sqlite",
+        scorer: Scorer | None = None,
+        window_len: int = 10,
+        ensemble_size: int = 5,
+        label_budget: int | None = 200,
+        truth_key: str | None = "dense_reward",
+        reward_model: RewardModel | str | Path | None = None,
+        train_reward_model: bool | None = None,
+        run_name: str = "run",
+        checkpoint_path: str | Path | None = None,
+        config: FeedbackConfig | None = None,
+        verbose: int = 0,
+        **options: Any,
+    ) -> None:
+        super().__init__(verbose)
+        self.config = (config or FeedbackConfig()).with_overrides(
+            window_len=window_len,
+            label_budget=label_budget,
+            truth_key=truth_key,
+            ensemble_size=ensemble_size,
+            **options,
+        )
+        if isinstance(reward_model, (str, Path)):
+            reward_model = RewardModel.load(reward_model)
+        self.reward_model: RewardModel | None = reward_model
+        self.train_reward_model = reward_model is None if train_reward_model is None else train_reward_model
+        if scorer is not None and self.config.truth_key is None:
+            raise ValueError(
+                "a simulated scorer needs truth_key: the info key where the env puts its per-step truth"
+            )
+        self.scorer = scorer
+        self.run_name = run_name
+        self.queue = self._open_queue(db)
+        if checkpoint_path is None and self.queue is not None:
+            checkpoint_path = self.queue.path.parent / "rp.pt"
+        self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
+        self.rng = np.random.default_rng(self.config.seed)
+        self.labels = LabelSet()
+        self.stats: dict[str, float] = {
+            "windows_seen": 0,
+            "windows_queued": 0,
+            "nonfinite_dropped": 0,
+            "fits": 0,
+        }
+        self._candidates: list[Window] = []
+        self._last_label_id = 0
+        self._labels_at_fit = 0
+        self._last_sync = 0
+        self._truth_checked = False
+
+    def _open_queue(self, db: str | Path | FeedbackQueue | None) -> FeedbackQueue | None:
+        if db is None:
+            if self.train_reward_model:
+                raise ValueError("db=None is only for a frozen reward_model; pass a path for the label queue")
+            return None
+        if isinstance(db, (str, Path)):
+            from labeller.queue import FeedbackQueue  # the core depends on the queue only through this path
+
+            return FeedbackQueue(db)
+        return db
+
+    # --- SB3 hooks -----------------------------------------------------------------------------------------
+    def _init_callback(self) -> None:
+        check_spaces(self.model.observation_space, self.model.action_space)
+        n_envs = self.training_env.num_envs
+        if self.reward_model is None:
+            self.reward_model = RewardModel(
+                self.model.observation_space, self.model.action_space, self.config.net, seed=self.config.seed
+            )  # type: ignore[arg-type]
+        self.off_policy = isinstance(self.model, OffPolicyAlgorithm)
+        self.sync_every = self.config.sync_every or (1000 if self.off_policy else 1)
+        if self.off_policy:
+            rb = self.model.replay_buffer  # type: ignore[attr-defined]
+            self._env_rewards = np.zeros_like(rb.rewards)
+        if not self.train_reward_model:
+            return
+        self.buffer = WindowBuffer(
+            n_envs, self.config.window_len, self.config.short_windows, self.config.min_window_len
+        )
+        self.gate = UncertaintyGate(self.config, self.rng)
+        assert self.queue is not None
+        env_id = str(
+            getattr(
+                self.training_env.unwrapped if hasattr(self.training_env, "unwrapped") else self.training_env,
+                "spec",
+                "",
+            )
+            or ""
+        )
+        self.run_id = self.queue.ensure_run(
+            self.run_name,
+            env_id=env_id,
+            label_budget=self.config.label_budget,
+            config={"window_len": self.config.window_len},
+        )
+        counts = self.queue.counts(self.run_id)
+        self.gate.asked = sum(
+            v for k, v in counts.items() if k != "labels"
+        )  # a resumed run keeps its spent budget
+
+    def _on_training_start(self) -> None:
+        self.total_timesteps = int(
+            self.locals.get("total_timesteps", getattr(self.model, "_total_timesteps", 1))
+        )
+
+    def _on_step(self) -> bool:
+        assert self.reward_model is not None
+        loc = self.locals
+        obs = self.model._last_obs  # the pre-step observation: SB3 replaces it after this hook
+        actions = loc.get("clipped_actions", loc["actions"])
+        dones, infos, rewards = loc["dones"], loc["infos"], loc["rewards"]
+        next_obs = np.array(loc["new_obs"], copy=True)
+        for i, done in enumerate(dones):
+            if done and "terminal_observation" in infos[i]:
+                next_obs[i] = infos[i]["terminal_observation"]
+        if self.off_policy:
+            rb = self.model.replay_buffer  # type: ignore[attr-defined]
+            self._env_rewards[rb.pos] = rewards  # this step's env reward, where the buffer will store it
+        if self.reward_model.trained:
+            r_hat = self.config.reward_scale * self.reward_model.agent_reward(
+                obs, actions, next_obs, normalize=self.config.normalize_reward, optimism=self.config.optimism
+            )
+            bad = ~np.isfinite(r_hat)
+            if bad.any():
+                self.stats["nonfinite_dropped"] += int(bad.sum())
+                r_hat[bad] = 0.0
+            rewards += r_hat.astype(rewards.dtype)  # in place: this array is what SB3 stores next
+        if self.train_reward_model:
+            self._collect(obs, actions, dones, infos)
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.train_reward_model and self.num_timesteps - self._last_sync >= self.sync_every:
+            self.sync()
+
+    def _on_training_end(self) -> None:
+        if self.train_reward_model:
+            self.sync()
+
+    # --- the work, handed to the parts ---------------------------------------------------------------------
+    def _collect(
+        self, obs: np.ndarray, actions: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
+    ) -> None:
+        key = self.config.truth_key
+        if not self._truth_checked:
+            self._truth_checked = True
+            if self.scorer is not None and key not in infos[0]:
+                raise KeyError(
+                    f"the env's info has no {key!r} key, which the simulated scorer needs: put the per-step truth "
+                    f"there or pass truth_key=<your key> (info keys seen: {sorted(infos[0])})"
+                )
+        windows = self.buffer.add(
+            obs, np.asarray(actions), self.locals["new_obs"], dones, infos, truth_key=key
+        )
+        for w in windows:
+            if w.is_finite():
+                self._candidates.append(w)
+            elif self.config.nonfinite == "raise":
+                raise ValueError(f"NaN or inf in a window from sub-env {w.env_index} at step {w.start_step}")
+            else:
+                self.stats["nonfinite_dropped"] += 1
+        self.stats["windows_seen"] += len(windows)
+
+    def sync(self) -> dict[str, float]:
+        """Gates and enqueues the candidate windows, lets the scorer label, reads new labels, maybe refits."""
+        assert self.queue is not None and self.reward_model is not None
+        self._last_sync = self.num_timesteps
+        figures: dict[str, float] = {}
+        if self._candidates:
+            figures.update(self._gate_candidates())
+        if self.scorer is not None and hasattr(self.scorer, "label_pending"):
+            self.scorer.label_pending(self.queue, self.run_id)
+        for scored in self.queue.labels_since(self._last_label_id, self.run_id):
+            self._last_label_id = scored.label_id
+            self.labels.add(scored.window, scored.score)
+        if len(self.labels) - self._labels_at_fit >= self.config.retrain_every or (
+            len(self.labels) and not self.reward_model.trained
+        ):
+            figures.update(self.update_reward_model())
+        figures.update({k: float(v) for k, v in self.stats.items()})
+        figures["labels_used"] = float(len(self.labels))
+        figures["labels_dropped"] = float(self.labels.dropped)
+        for k, v in figures.items():
+            self.logger.record(f"feedback/{k}", v)
+        self.queue.record_metrics(self.run_id, self.num_timesteps, figures)
+        return figures
+
+    def _gate_candidates(self) -> dict[str, float]:
+        assert self.queue is not None and self.reward_model is not None
+        cands, self._candidates = self._candidates, []
+        batch = stack_windows(cands)
+        _, var = self.reward_model.predict_windows(batch)
+        decision = self.gate.select(var, self.num_timesteps, self.total_timesteps)
+        picked = [cands[i] for i in decision.picked]
+        self.queue.enqueue(self.run_id, picked, var[decision.picked].tolist())
+        self.stats["windows_queued"] += len(picked)
+        out = {"gate_threshold": decision.threshold, "candidate_var_mean": float(var.mean())}
+        if self.reward_model.trained and all(w.truth is not None for w in cands):
+            m = batch["mask"]
+            pred, _ = self.reward_model.predict_steps(
+                batch["obs"][m], batch["actions"][m], batch["next_obs"][m]
+            )
+            truth = np.stack([w.truth for w in cands])[m]  # type: ignore[misc]
+            if pred.std() > 0 and truth.std() > 0:
+                out["rp_truth_corr"] = float(np.corrcoef(pred, truth)[0, 1])
+        return out
+
+    def update_reward_model(self) -> dict[str, float]:
+        """Refits the ensemble on every label so far, saves it, relabels the replay buffer, re-prioritises."""
+        assert self.reward_model is not None and self.queue is not None
+        batch, targets = self.labels.batch()
+        metrics = fit_reward_model(self.reward_model, batch, targets, self.rng)
+        self._labels_at_fit = len(self.labels)
+        self.stats["fits"] += 1
+        _, var = self.reward_model.predict_windows(batch)
+        out = {f"rp_{k}": v for k, v in metrics.items()}
+        out["labelled_var_mean"] = float(var.mean())
+        out["reward_sigma"] = float(self.reward_model.r_std)
+        if self.checkpoint_path is not None:
+            self.reward_model.save(self.checkpoint_path)
+        if self.off_policy:
+            out["relabel_ms"] = relabel_replay_buffer(
+                self.model, self._env_rewards, self.reward_model, self.config
+            )  # type: ignore[arg-type]
+        pending = self.queue.pending(self.run_id)
+        if pending:
+            _, pvar = self.reward_model.predict_windows(stack_windows([w for _, w in pending]))
+            self.queue.update_priorities([i for i, _ in pending], pvar.tolist())
+        return out

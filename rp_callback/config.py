@@ -1,0 +1,109 @@
+"""The library's knobs: one frozen dataclass, a line each."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+StepForm = Literal["potential", "free", "sas"]
+GateMode = Literal["budget", "threshold"]
+
+SCORE_LOW = 1.0
+SCORE_HIGH = 10.0
+
+
+def score_to_target(score: float) -> float:
+    """The fixed affine map from a 1..10 score to the regression target for a window's return, in [-1, 1]."""
+    return (score - 5.5) / 4.5
+
+
+@dataclass(frozen=True)
+class RewardNetConfig:
+    """Shape and fitting of the reward-predictor ensemble."""
+
+    form: StepForm = (
+        "potential"  # per-step reward: "potential" Phi(s')-Phi(s), "free" r(s,a), "sas" r(s,a,s')
+    )
+    ensemble_size: int = 5  # members, each fit on its own bootstrap resample
+    hidden: tuple[int, ...] = (64, 64)  # widths of each member's hidden layers (ReLU)
+    prior_scale: float = 1.0  # weight of each member's fixed random prior net (0: plain ensemble)
+    prior_gain: float = 10.0  # first-layer gain of the prior: its wiggles are ~1/gain in scaled input units
+    lr: float = 1e-3  # Adam learning rate
+    weight_decay: float = 1e-4  # Adam L2 penalty
+    batch_size: int = 64  # windows per minibatch
+    max_epochs: int = 200  # upper bound on passes over the training split per fit
+    patience: int = 10  # epochs without validation improvement before the fit stops early
+    min_updates_per_epoch: int = 10  # minibatch updates per epoch, however few the windows
+    val_fraction: float = 0.2  # held-out share of the labelled windows (none below 10 windows)
+    bootstrap: bool = True  # resample each member's training split with replacement
+    reinit: bool = False  # re-initialise the members before every fit instead of warm-starting
+
+    def __post_init__(self) -> None:
+        if self.form not in ("potential", "free", "sas"):
+            raise ValueError(f"form must be 'potential', 'free' or 'sas', got {self.form!r}")
+        if self.ensemble_size < 1:
+            raise ValueError(f"ensemble_size must be >= 1, got {self.ensemble_size}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+
+
+@dataclass(frozen=True)
+class FeedbackConfig:
+    """Everything the callback does besides the network: windows, gate, labels, shaping."""
+
+    window_len: int = 10  # steps per window; a window also ends where its episode ends
+    short_windows: Literal["mask", "drop"] = (
+        "mask"  # tail windows shorter than window_len: keep masked or drop
+    )
+    min_window_len: int = 2  # shorter tails are always dropped (a 1-step tail says little)
+    label_budget: int | None = 200  # most labels asked over the run; None: unlimited (threshold mode only)
+    gate: GateMode = (
+        "budget"  # "budget": most uncertain windows at a rate that spends the budget; "threshold"
+    )
+    threshold: float = 0.01  # "threshold" mode: ask when window-return variance (label units^2) exceeds this
+    budget_horizon: float = 0.5  # "budget" mode: spend the budget over this fraction of the run
+    initial_fraction: float = 0.1  # "budget" mode: share of the budget allowed at the first gate
+    uniform_fraction: float = 0.25  # share of each gate's picks drawn uniformly instead of by variance
+    retrain_every: int = 10  # retrain the reward model once this many new labels have arrived
+    sync_every: int | None = (
+        None  # env transitions between gate/label syncs; None: every rollout (PPO) or 1000
+    )
+    reward_scale: float = 0.1  # the agent sees r_env + reward_scale * r_hat / sigma(r_hat)
+    normalize_reward: bool = True  # divide r_hat by its per-step std on labelled data (sigma above)
+    optimism: float = 0.0  # potential form: Phi + optimism * ensemble std(Phi), a pull toward unknown states
+    truth_key: str | None = "dense_reward"  # info key of the per-step truth (simulated scorers, diagnostics)
+    nonfinite: Literal["skip", "raise"] = "skip"  # NaN/inf in a window: drop it (counted) or raise
+    lease_seconds: float = 120.0  # how long a window shown to one labeller stays theirs
+    seed: int = 0  # seeds the ensemble's initialisation, bootstraps and the gate's uniform picks
+    net: RewardNetConfig = field(default_factory=RewardNetConfig)
+
+    def __post_init__(self) -> None:
+        if self.window_len < 1:
+            raise ValueError(f"window_len must be >= 1, got {self.window_len}")
+        if self.label_budget is not None and self.label_budget < 1:
+            raise ValueError(
+                f"label_budget must be >= 1 (or None for no limit), got {self.label_budget}; "
+                "to train on the env reward alone, do not attach the callback"
+            )
+        if self.gate not in ("budget", "threshold"):
+            raise ValueError(f"gate must be 'budget' or 'threshold', got {self.gate!r}")
+        if self.gate == "budget" and self.label_budget is None:
+            raise ValueError("gate='budget' needs a label_budget; use gate='threshold' for an unlimited run")
+        if not 0.0 <= self.uniform_fraction <= 1.0:
+            raise ValueError(f"uniform_fraction must be in [0, 1], got {self.uniform_fraction}")
+        if not 0.0 < self.budget_horizon <= 1.0:
+            raise ValueError(f"budget_horizon must be in (0, 1], got {self.budget_horizon}")
+        if self.short_windows not in ("mask", "drop"):
+            raise ValueError(f"short_windows must be 'mask' or 'drop', got {self.short_windows!r}")
+        if self.retrain_every < 1:
+            raise ValueError(f"retrain_every must be >= 1, got {self.retrain_every}")
+
+    def with_overrides(self, **overrides: Any) -> FeedbackConfig:
+        """A copy with some fields changed; keys of ``RewardNetConfig`` go to ``net``."""
+        net_keys = {k for k in RewardNetConfig.__dataclass_fields__}
+        net_over = {k: overrides.pop(k) for k in list(overrides) if k in net_keys}
+        unknown = set(overrides) - set(FeedbackConfig.__dataclass_fields__)
+        if unknown:
+            raise TypeError(f"unknown option(s) {sorted(unknown)}; see FeedbackConfig and RewardNetConfig")
+        cfg = replace(self, **overrides)
+        return replace(cfg, net=replace(cfg.net, **net_over)) if net_over else cfg

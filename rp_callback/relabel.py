@@ -1,0 +1,54 @@
+"""Recomputing an off-policy replay buffer's rewards after the reward model changed."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+from rp_callback.config import FeedbackConfig
+from rp_callback.reward_net import RewardModel
+
+CHUNK = 65_536
+
+
+def relabel_replay_buffer(
+    model: OffPolicyAlgorithm, env_rewards: np.ndarray, reward_model: RewardModel, config: FeedbackConfig
+) -> float:
+    """Sets every stored reward to ``env_reward + reward_scale * r_hat(s, a, s')``; returns milliseconds taken.
+
+    Args:
+        model: the off-policy algorithm whose ``replay_buffer`` is rewritten in place.
+        env_rewards: (buffer_size, n_envs) the env's own rewards, aligned with the buffer's positions.
+        reward_model: the updated model.
+        config: ``reward_scale``, ``normalize_reward`` and ``optimism`` as used for new transitions.
+    """
+    t0 = time.perf_counter()
+    rb = model.replay_buffer
+    assert rb is not None
+    n = rb.buffer_size if rb.full else rb.pos
+    if n == 0:
+        return 0.0
+    obs = rb.observations[:n]
+    if rb.optimize_memory_usage:
+        next_obs = rb.observations[(np.arange(n) + 1) % rb.buffer_size]
+    else:
+        next_obs = rb.next_observations[:n]
+    actions = rb.actions[:n]
+    if isinstance(model.action_space, spaces.Box):
+        actions = model.policy.unscale_action(actions)  # the buffer holds actions scaled to [-1, 1]
+    flat = n * rb.n_envs
+    obs = obs.reshape(flat, -1)
+    next_obs = next_obs.reshape(flat, -1)
+    actions = actions.reshape(flat, -1)
+    r_hat = np.empty(flat, dtype=np.float32)
+    for s in range(0, flat, CHUNK):
+        e = min(s + CHUNK, flat)
+        r_hat[s:e] = reward_model.agent_reward(
+            obs[s:e], actions[s:e], next_obs[s:e], normalize=config.normalize_reward, optimism=config.optimism
+        )
+    r_hat[~np.isfinite(r_hat)] = 0.0
+    rb.rewards[:n] = env_rewards[:n] + config.reward_scale * r_hat.reshape(n, rb.n_envs)
+    return (time.perf_counter() - t0) * 1000.0

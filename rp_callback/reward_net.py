@@ -1,0 +1,329 @@
+"""The reward predictor: an ensemble of per-step nets whose sum over a window is regressed onto its score.
+
+All members run in one batched forward (weights of shape (K, in, out)), so the ensemble costs about one net.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import nn
+
+from rp_callback.config import RewardNetConfig
+
+Tensor = torch.Tensor
+
+
+def check_spaces(observation_space: spaces.Space[Any], action_space: spaces.Space[Any]) -> None:
+    """Raises a ValueError that says what to change when the MLP reward model cannot take these spaces."""
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(
+            f"the reward model needs a Box observation space, got {type(observation_space).__name__}; "
+            "flatten Dict/Tuple observations (gymnasium.wrappers.FlattenObservation) first"
+        )
+    if len(observation_space.shape) != 1:
+        raise ValueError(
+            f"the reward model is an MLP over flat observations, got shape {observation_space.shape} "
+            "(image observations?); wrap the env so it returns a 1-D feature vector "
+            "(e.g. gymnasium.wrappers.FlattenObservation, or your own features)"
+        )
+    if not isinstance(action_space, (spaces.Discrete, spaces.Box)):
+        raise ValueError(f"the reward model takes Discrete or Box actions, got {type(action_space).__name__}")
+    if isinstance(action_space, spaces.Box) and not np.all(
+        np.isfinite(action_space.low) & np.isfinite(action_space.high)
+    ):
+        raise ValueError("Box actions need finite bounds so the reward model can scale them to [-1, 1]")
+
+
+class Featurizer(nn.Module):
+    """Maps raw observations and actions to the net's inputs.
+
+    Observations with finite Box bounds are scaled to [-1, 1]; others are standardised with statistics fitted
+    on the labelled data (``fit``). Discrete actions become one-hot; Box actions are scaled to [-1, 1].
+    """
+
+    def __init__(self, observation_space: spaces.Box, action_space: spaces.Discrete | spaces.Box) -> None:
+        super().__init__()
+        check_spaces(observation_space, action_space)
+        low = observation_space.low.astype(np.float64)
+        high = observation_space.high.astype(np.float64)
+        bounded = bool(np.all(np.isfinite(low) & np.isfinite(high) & (high - low < 1e6)))
+        self.obs_dim = int(observation_space.shape[0])
+        self.register_buffer("bounded", torch.tensor(bounded))
+        center = (high + low) / 2 if bounded else np.zeros_like(low)
+        half = np.maximum((high - low) / 2, 1e-6) if bounded else np.ones_like(low)
+        self.register_buffer("obs_center", torch.as_tensor(center, dtype=torch.float32))
+        self.register_buffer("obs_half", torch.as_tensor(half, dtype=torch.float32))
+        if isinstance(action_space, spaces.Discrete):
+            self.n_actions = int(action_space.n)
+            self.act_dim = self.n_actions
+            self.register_buffer("act_center", torch.zeros(0))
+            self.register_buffer("act_half", torch.ones(0))
+        else:
+            self.n_actions = 0
+            self.act_dim = int(np.prod(action_space.shape))
+            a_low, a_high = action_space.low.astype(np.float64), action_space.high.astype(np.float64)
+            self.register_buffer(
+                "act_center", torch.as_tensor((a_high + a_low) / 2, dtype=torch.float32).flatten()
+            )
+            self.register_buffer(
+                "act_half",
+                torch.as_tensor(np.maximum((a_high - a_low) / 2, 1e-6), dtype=torch.float32).flatten(),
+            )
+
+    def fit(self, obs: np.ndarray) -> None:
+        """Fits standardisation statistics on (N, obs_dim) observations; no-op for bounded spaces."""
+        if bool(self.bounded) or len(obs) < 2:
+            return
+        self.obs_center.copy_(torch.as_tensor(obs.mean(axis=0), dtype=torch.float32))
+        self.obs_half.copy_(torch.as_tensor(np.maximum(obs.std(axis=0), 1e-3), dtype=torch.float32))
+
+    def obs(self, obs: Tensor) -> Tensor:
+        """(..., obs_dim) raw -> (..., obs_dim) scaled."""
+        return (obs - self.obs_center) / self.obs_half
+
+    def act(self, actions: Tensor, lead: tuple[int, ...]) -> Tensor:
+        """Actions for a batch of leading shape ``lead`` (ints, or floats of act_dim) -> (*lead, act_dim)."""
+        if self.n_actions:
+            a = actions.long().reshape(lead).clamp(0, self.n_actions - 1)
+            return nn.functional.one_hot(a, self.n_actions).float()
+        return (actions.float().reshape(*lead, self.act_dim) - self.act_center) / self.act_half
+
+
+class EnsembleMLP(nn.Module):
+    """K independent MLPs with scalar output, evaluated in one batched matmul per layer.
+
+    ``forward`` takes (K, N, in) or (N, in) (shared by all members) and returns (K, N).
+    """
+
+    def __init__(self, k: int, in_dim: int, hidden: tuple[int, ...], generator: torch.Generator) -> None:
+        super().__init__()
+        dims = [in_dim, *hidden, 1]
+        self.k = k
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(dims[:-1], dims[1:], strict=True):
+            bound = 1.0 / math.sqrt(a)
+            self.weights.append(nn.Parameter((torch.rand(k, a, b, generator=generator) * 2 - 1) * bound))
+            self.biases.append(nn.Parameter((torch.rand(k, 1, b, generator=generator) * 2 - 1) * bound))
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() == 2:
+            x = x.unsqueeze(0).expand(self.k, -1, -1)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.baddbmm(b, x, w)
+            if i < last:
+                x = torch.relu(x)
+        return x.squeeze(-1)
+
+
+class RewardModel(nn.Module):
+    """Ensemble reward predictor in one of three per-step forms (see ``RewardNetConfig.form``).
+
+    A window's predicted return, per member k, is ``sum_t m_t r_k(s_t, a_t, s'_t) + b_k``, with mask m and a
+    learned per-member offset b_k that absorbs the label scale's constant and is never paid to the agent. In
+    the potential form ``r_k = Phi_k(s') - Phi_k(s)``, so a window's sum telescopes and a step that changes
+    nothing (a bump into a wall, standing still) earns exactly 0.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        action_space: spaces.Discrete | spaces.Box,
+        config: RewardNetConfig | None = None,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.config = config or RewardNetConfig()
+        self.observation_space = observation_space
+        self.action_space = action_space
+        self.feat = Featurizer(observation_space, action_space)
+        do, da = self.feat.obs_dim, self.feat.act_dim
+        in_dim = {"potential": do, "free": do + da, "sas": 2 * do + da}[self.config.form]
+        gen = torch.Generator().manual_seed(seed)
+        self.net = EnsembleMLP(self.config.ensemble_size, in_dim, self.config.hidden, gen)
+        # Randomised prior functions: a fixed, untrained random net per member keeps the members apart where
+        # no label has pinned them down, so ensemble variance stays high on unlabelled states.
+        self.prior = EnsembleMLP(self.config.ensemble_size, in_dim, self.config.hidden, gen)
+        self.prior.requires_grad_(False)
+        with torch.no_grad():
+            self.prior.weights[0].mul_(
+                self.config.prior_gain
+            )  # a shorter length scale than the trained net's
+        self.offset = nn.Parameter(torch.zeros(self.config.ensemble_size))
+        # Statistics of the ensemble-mean per-step reward on labelled steps, for the agent's normalised reward.
+        self.register_buffer("r_mean", torch.zeros(()))
+        self.register_buffer("r_std", torch.ones(()))
+        # Per-member centre of Phi on labelled states (potential form), so ensemble spread of Phi is meaningful.
+        self.register_buffer("phi_center", torch.zeros(self.config.ensemble_size))
+        self.register_buffer("n_labels", torch.zeros((), dtype=torch.long))
+
+    def f(self, x: Tensor) -> Tensor:
+        """The members' scalar function (Phi, or r): trained net plus scaled fixed prior; (K?, N, in) -> (K, N)."""
+        out = self.net(x)
+        if self.config.prior_scale:
+            out = out + self.config.prior_scale * self.prior(x)
+        return out
+
+    @property
+    def trained(self) -> bool:
+        """True once the model has been fit on at least one label."""
+        return int(self.n_labels) > 0
+
+    # --- per-step and per-window forwards on raw tensors -------------------------------------------------
+    def step_rewards(self, obs: Tensor, actions: Tensor, next_obs: Tensor) -> Tensor:
+        """Per-member per-step reward: obs (K?, N, obs_dim) raw -> (K, N)."""
+        fo = self.feat.obs(obs)
+        if self.config.form == "potential":
+            fn = self.feat.obs(next_obs)
+            return self.f(fn) - self.f(fo)
+        fa = self.feat.act(actions, tuple(obs.shape[:-1]))
+        if fa.dim() < fo.dim():
+            fa = fa.expand(*fo.shape[:-1], -1)
+        if self.config.form == "free":
+            return self.f(torch.cat([fo, fa], dim=-1))
+        return self.f(torch.cat([fo, fa, self.feat.obs(next_obs)], dim=-1))
+
+    def window_returns(self, obs: Tensor, actions: Tensor, next_obs: Tensor, mask: Tensor) -> Tensor:
+        """Per-member window return in label units.
+
+        Args:
+            obs, next_obs: (B, W, obs_dim) or (K, B, W, obs_dim) raw.
+            actions: (B, W, ...) or (K, B, W, ...).
+            mask: (B, W) or (K, B, W) bool.
+        Returns:
+            (K, B).
+        """
+        lead = obs.shape[:-2]
+        w = obs.shape[-2]
+        flat = (*lead[:-1], lead[-1] * w)
+        r = self.step_rewards(obs.reshape(*flat, -1), actions.reshape(*flat, -1), next_obs.reshape(*flat, -1))
+        r = r.reshape(self.config.ensemble_size, lead[-1], w)
+        return (r * mask.float()).sum(-1) + self.offset[:, None]
+
+    # --- numpy conveniences --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_windows(self, batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Ensemble mean and variance of each window's return, (B,) each, in label units (variance: units^2)."""
+        t = _to_tensors(batch)
+        ret = self.window_returns(t["obs"], t["actions"], t["next_obs"], t["mask"])
+        return ret.mean(0).numpy(), ret.var(0, unbiased=False).numpy()
+
+    @torch.no_grad()
+    def predict_steps(
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Ensemble mean and variance of the per-step reward, (N,) each, in label units."""
+        r = self.step_rewards(*_as_tensors(obs, actions, next_obs))
+        return r.mean(0).numpy(), r.var(0, unbiased=False).numpy()
+
+    @torch.no_grad()
+    def agent_reward(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        next_obs: np.ndarray,
+        normalize: bool = True,
+        optimism: float = 0.0,
+    ) -> np.ndarray:
+        """The per-step reward the agent is paid (before ``reward_scale``), (N,) float32.
+
+        Potential form: divided by the per-step std on labelled data, never shifted (a shift would pay the
+        agent for every step it stays out of the goal). Free forms: centred and divided by the std. Zero until
+        the model has seen a label.
+        """
+        if not self.trained:
+            return np.zeros(len(obs), dtype=np.float32)
+        o, a, n = _as_tensors(obs, actions, next_obs)
+        if self.config.form == "potential":
+            r = self._phi(self.feat.obs(n), optimism) - self._phi(self.feat.obs(o), optimism)
+            scale = self.r_std if normalize else torch.ones(())
+            return (r / scale).numpy().astype(np.float32)
+        r = self.step_rewards(o, a, n).mean(0)
+        if normalize:
+            r = (r - self.r_mean) / self.r_std
+        return r.numpy().astype(np.float32)
+
+    def _phi(self, feats: Tensor, optimism: float) -> Tensor:
+        phi = self.f(feats) - self.phi_center[:, None]
+        out = phi.mean(0)
+        if optimism:
+            out = out + optimism * phi.std(0, unbiased=False)
+        return out
+
+    # --- persistence ---------------------------------------------------------------------------------------
+    def save(self, path: str | Path) -> None:
+        """Writes weights, config and spaces atomically (temp file + rename), loadable with ``load``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "config": asdict(self.config),
+            "observation_space": _space_to_dict(self.observation_space),
+            "action_space": _space_to_dict(self.action_space),
+            "state_dict": self.state_dict(),
+            "label_scale": "target = (score - 5.5) / 4.5",
+        }
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(payload, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    @classmethod
+    def load(cls, path: str | Path) -> RewardModel:
+        """Loads a model written by ``save``; raises FileNotFoundError with the path when it is missing."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"no reward model at {path}: pass the rp.pt a run wrote (runs/<name>/rp.pt)"
+            )
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        cfg = payload["config"]
+        cfg["hidden"] = tuple(cfg["hidden"])
+        model = cls(
+            _space_from_dict(payload["observation_space"]),
+            _space_from_dict(payload["action_space"]),
+            RewardNetConfig(**cfg),
+        )
+        model.load_state_dict(payload["state_dict"])
+        return model
+
+
+def _as_tensors(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
+    return (
+        torch.as_tensor(np.asarray(obs, dtype=np.float32)),
+        torch.as_tensor(np.asarray(actions)),
+        torch.as_tensor(np.asarray(next_obs, dtype=np.float32)),
+    )
+
+
+def _to_tensors(batch: dict[str, np.ndarray]) -> dict[str, Tensor]:
+    o, a, n = _as_tensors(batch["obs"], batch["actions"], batch["next_obs"])
+    return {"obs": o, "actions": a, "next_obs": n, "mask": torch.as_tensor(batch["mask"])}
+
+
+def _space_to_dict(space: spaces.Space[Any]) -> dict[str, Any]:
+    if isinstance(space, spaces.Discrete):
+        return {"type": "discrete", "n": int(space.n)}
+    assert isinstance(space, spaces.Box)
+    return {"type": "box", "low": space.low.tolist(), "high": space.high.tolist(), "dtype": str(space.dtype)}
+
+
+def _space_from_dict(d: dict[str, Any]) -> Any:
+    if d["type"] == "discrete":
+        return spaces.Discrete(d["n"])
+    return spaces.Box(np.array(d["low"]), np.array(d["high"]), dtype=np.dtype(d["dtype"]))

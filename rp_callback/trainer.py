@@ -1,0 +1,147 @@
+"""Fitting the reward ensemble on scored windows: bootstrapped members, held-out split, early stop."""
+
+from __future__ import annotations
+
+import copy
+import time
+
+import numpy as np
+import torch
+
+from rp_callback.config import score_to_target
+from rp_callback.reward_net import RewardModel, _to_tensors
+from rp_callback.window import Window, stack_windows
+
+
+def fit_reward_model(
+    model: RewardModel,
+    batch: dict[str, np.ndarray],
+    targets: np.ndarray,
+    rng: np.random.Generator,
+) -> dict[str, float]:
+    """Fits every member on its own bootstrap of the training split; returns metrics.
+
+    Args:
+        model: the ensemble, updated in place (warm start unless ``config.reinit``).
+        batch: stacked windows, obs (N, W, obs_dim), actions (N, W, ...), next_obs, mask (N, W).
+        targets: (N,) window-return targets in label units (``score_to_target``).
+        rng: source of the split, the bootstraps and the minibatch order.
+
+    Returns:
+        ``train_loss`` and ``val_loss`` (MSE in label units^2; val is NaN without a held-out split), ``epochs``,
+        ``n_train``, ``n_val``, ``seconds``.
+    """
+    t0 = time.perf_counter()
+    cfg = model.config
+    n = len(targets)
+    if n == 0:
+        raise ValueError("fit_reward_model needs at least one scored window")
+    if cfg.reinit:
+        fresh = RewardModel(model.observation_space, model.action_space, cfg, seed=int(rng.integers(2**31)))
+        model.load_state_dict(fresh.state_dict())
+    order = rng.permutation(n)
+    n_val = int(round(n * cfg.val_fraction)) if n >= 10 else 0
+    val_idx, train_idx = order[:n_val], order[n_val:]
+    mask_np = batch["mask"].astype(bool)
+    model.feat.fit(batch["obs"][train_idx][mask_np[train_idx]])
+
+    t = _to_tensors(batch)
+    y = torch.as_tensor(targets, dtype=torch.float32)
+    k = cfg.ensemble_size
+    n_tr = len(train_idx)
+    members = np.stack(
+        [
+            rng.choice(train_idx, n_tr, replace=True)
+            if cfg.bootstrap and k > 1
+            else rng.permutation(train_idx)
+            for _ in range(k)
+        ]
+    )
+    opt = torch.optim.Adam(
+        [p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
+    )
+    best_loss, best_state, bad, epochs, train_loss = float("inf"), None, 0, 0, float("nan")
+    bs = min(cfg.batch_size, n_tr)
+    # An epoch is at least ``min_updates_per_epoch`` minibatches, so a fit on a few dozen windows still takes
+    # enough gradient steps before early stopping can end it.
+    n_batches = max(-(-n_tr // bs), cfg.min_updates_per_epoch)
+    for epoch in range(cfg.max_epochs):
+        epochs = epoch + 1
+        losses = []
+        for _ in range(n_batches):
+            idx = torch.as_tensor(
+                np.take_along_axis(members, rng.integers(n_tr, size=(k, bs)), axis=1)
+            )  # (K, bs)
+            pred = model.window_returns(t["obs"][idx], t["actions"][idx], t["next_obs"][idx], t["mask"][idx])
+            loss = ((pred - y[idx]) ** 2).mean(1).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(loss.item() / k)
+        train_loss = float(np.mean(losses))
+        monitor = _mse(model, t, y, val_idx) if n_val else train_loss
+        if monitor < best_loss - 1e-6:
+            best_loss, best_state, bad = monitor, copy.deepcopy(model.state_dict()), 0
+        else:
+            bad += 1
+            if bad >= cfg.patience:
+                break
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    _update_statistics(model, t, mask_np, n)
+    return {
+        "train_loss": _mse(model, t, y, train_idx),
+        "val_loss": _mse(model, t, y, val_idx) if n_val else float("nan"),
+        "epochs": float(epochs),
+        "n_train": float(n_tr),
+        "n_val": float(n_val),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+@torch.no_grad()
+def _mse(model: RewardModel, t: dict[str, torch.Tensor], y: torch.Tensor, idx: np.ndarray) -> float:
+    """MSE of the ensemble-mean window return on ``idx``."""
+    if len(idx) == 0:
+        return float("nan")
+    i = torch.as_tensor(idx)
+    pred = model.window_returns(t["obs"][i], t["actions"][i], t["next_obs"][i], t["mask"][i]).mean(0)
+    return float(((pred - y[i]) ** 2).mean())
+
+
+@torch.no_grad()
+def _update_statistics(model: RewardModel, t: dict[str, torch.Tensor], mask: np.ndarray, n: int) -> None:
+    """Per-step reward mean/std and per-member Phi centre on the labelled steps, for the agent's reward."""
+    m = torch.as_tensor(mask)
+    obs, act, nxt = t["obs"][m], t["actions"][m], t["next_obs"][m]
+    r = model.step_rewards(obs, act, nxt).mean(0)
+    model.r_mean.copy_(r.mean())
+    model.r_std.copy_(r.std(unbiased=False).clamp_min(1e-4) if len(r) > 1 else torch.ones(()))
+    if model.config.form == "potential":
+        model.phi_center.copy_(model.f(model.feat.obs(obs)).mean(1))
+    model.n_labels.fill_(n)
+
+
+class LabelSet:
+    """The scored windows the ensemble is fit on, with targets in label units."""
+
+    def __init__(self) -> None:
+        self.windows: list[Window] = []
+        self.targets: list[float] = []
+        self.dropped = 0  # windows refused for NaN/inf
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def add(self, window: Window, score: float) -> bool:
+        """Adds a scored window; refuses (and counts) one holding NaN/inf. Returns whether it was added."""
+        if not window.is_finite() or not np.isfinite(score):
+            self.dropped += 1
+            return False
+        self.windows.append(window)
+        self.targets.append(score_to_target(score))
+        return True
+
+    def batch(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Stacked windows and (N,) targets."""
+        return stack_windows(self.windows), np.asarray(self.targets, dtype=np.float32)

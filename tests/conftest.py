@@ -1,0 +1,108 @@
+"""Toy environments and helpers shared by the tests."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+import experiments  # noqa: F401  (registers FourRooms-v0)
+
+torch.set_num_threads(1)
+
+
+class PointEnv(gym.Env[np.ndarray, np.ndarray]):
+    """A 1-D point pushed by a continuous action; sparse reward 0, truth -|x|; truncated after ``horizon``.
+
+    ``nan_every`` > 0 makes every so many steps' truth NaN (a broken truth signal).
+    """
+
+    def __init__(self, horizon: int = 20, nan_every: int = 0) -> None:
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.horizon = horizon
+        self.nan_every = nan_every
+        self._t = 0
+        self._x = 0.0
+        self._n = 0
+
+    def _obs(self) -> np.ndarray:
+        return np.array([self._x, self._t / self.horizon], dtype=np.float32)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._t = 0
+        self._x = float(self.np_random.uniform(-1, 1))
+        return self._obs(), {"dense_reward": 0.0, "render_state": np.array([self._x])}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        self._x = float(np.clip(self._x + 0.2 * float(np.asarray(action).reshape(-1)[0]), -2, 2))
+        self._t += 1
+        self._n += 1
+        truth = np.nan if self.nan_every and self._n % self.nan_every == 0 else -abs(self._x)
+        info = {"dense_reward": truth, "render_state": np.array([self._x])}
+        return self._obs(), 0.0, False, self._t >= self.horizon, info
+
+
+class NoTruthEnv(PointEnv):
+    """PointEnv without the truth key in its info."""
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        obs, r, term, trunc, info = super().step(action)
+        info.pop("dense_reward")
+        return obs, r, term, trunc, info
+
+
+class ImageEnv(gym.Env[np.ndarray, np.int64]):
+    """Image observations, which the MLP reward model must refuse."""
+
+    observation_space = spaces.Box(0, 255, shape=(8, 8, 3), dtype=np.uint8)
+    action_space = spaces.Discrete(2)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        return np.zeros((8, 8, 3), dtype=np.uint8), {}
+
+    def step(self, action: np.int64) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        return np.zeros((8, 8, 3), dtype=np.uint8), 0.0, False, False, {"dense_reward": 0.0}
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(0)
+
+
+def random_four_rooms_windows(n: int, window_len: int = 10, seed: int = 0, truth: str = "progress") -> list:
+    """``n`` windows cut from random-walk episodes of four rooms (starting at random free cells)."""
+    from experiments.envs import FourRoomsEnv
+    from rp_callback.window import WindowBuffer
+
+    env = FourRoomsEnv(truth=truth)  # type: ignore[arg-type]
+    gen = np.random.default_rng(seed)
+    free = np.argwhere(~env.walls)
+    buf = WindowBuffer(1, window_len)
+    out: list = []
+    while len(out) < n:
+        env.reset(seed=int(gen.integers(1 << 30)))
+        env._pos = tuple(int(v) for v in free[gen.integers(len(free))])  # spread windows over the map
+        obs = env._obs()
+        for _ in range(window_len):
+            a = int(gen.integers(4))
+            nxt, _, term, trunc, info = env.step(a)
+            done = term or trunc
+            info = dict(info, terminal_observation=nxt) if done else info
+            out += buf.add(
+                obs[None], np.array([a]), nxt[None], np.array([done]), [info], truth_key="dense_reward"
+            )
+            obs = nxt
+            if done:
+                break
+    return out[:n]

@@ -1,0 +1,264 @@
+import numpy as np
+import pytest
+import torch
+from conftest import ImageEnv, NoTruthEnv, PointEnv, random_four_rooms_windows
+from stable_baselines3 import DQN, PPO, SAC
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.env_util import make_vec_env
+
+from experiments.envs import FourRoomsEnv
+from labeller.scorer import SimulatedScorer
+from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
+from rp_callback.trainer import LabelSet, fit_reward_model
+
+
+def _frozen_four_rooms_model() -> RewardModel:
+    env = FourRoomsEnv()
+    model = RewardModel(env.observation_space, env.action_space, RewardNetConfig(ensemble_size=3))
+    labels = LabelSet()
+    scorer = SimulatedScorer("discrete", -10, 10)
+    for w in random_four_rooms_windows(60):
+        labels.add(w, scorer.score(w))
+    fit_reward_model(model, *labels.batch(), np.random.default_rng(0))
+    return model
+
+
+class Recorder(BaseCallback):
+    """Copies what the env returned at each step, before the feedback callback touches the reward."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.steps: list[dict] = []
+        self.buffer_rewards = None
+        self.values = None
+
+    def _on_step(self) -> bool:
+        loc = self.locals
+        self.steps.append(
+            {
+                "obs": self.model._last_obs.copy(),
+                "actions": np.array(loc["actions"]),
+                "rewards": loc["rewards"].copy(),
+                "new_obs": loc["new_obs"].copy(),
+                "dones": loc["dones"].copy(),
+                "infos": [dict(i) for i in loc["infos"]],
+            }
+        )
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.buffer_rewards is None:  # first rollout, before the policy is trained on it
+            self.buffer_rewards = self.model.rollout_buffer.rewards.copy()
+            for step in self.steps:
+                step["terminal_values"] = {}
+                for i, info in enumerate(step["infos"]):
+                    if "terminal_observation" in info:
+                        with torch.no_grad():
+                            obs = self.model.policy.obs_to_tensor(info["terminal_observation"])[0]
+                            step["terminal_values"][i] = float(self.model.policy.predict_values(obs))
+
+
+def test_ppo_rollout_buffer_holds_env_reward_plus_scaled_prediction_and_keeps_timeout_bootstrap():
+    rm = _frozen_four_rooms_model()
+    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0, env_kwargs={"max_steps": 6})  # many time-outs
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=32, n_epochs=1, gamma=0.9, seed=0)
+    rec = Recorder()
+    fb = TrajectoryFeedbackCallback(db=None, reward_model=rm, reward_scale=0.5)
+    model.learn(64, callback=CallbackList([rec, fb]))
+    n_timeouts = 0
+    for t, step in enumerate(rec.steps[:32]):
+        nxt = step["new_obs"].copy()
+        for i, d in enumerate(step["dones"]):
+            if d:
+                nxt[i] = step["infos"][i]["terminal_observation"]
+        # the potential-form reward computed by hand from the members' Phi
+        with torch.no_grad():
+            phi = lambda x: (rm.f(rm.feat.obs(torch.as_tensor(x))) - rm.phi_center[:, None]).mean(0)  # noqa: E731
+            r_hat = ((phi(nxt) - phi(step["obs"])) / rm.r_std).numpy()
+        expected = step["rewards"] + 0.5 * r_hat
+        for i, d in enumerate(step["dones"]):
+            if d and step["infos"][i].get("TimeLimit.truncated"):
+                n_timeouts += 1
+                expected[i] += 0.9 * step["terminal_values"][i]
+        np.testing.assert_allclose(
+            rec.buffer_rewards[t],
+            expected,
+            rtol=1e-4,
+            atol=1e-5,
+            err_msg=f"step {t} {step['dones']} {step['rewards']}",
+        )
+    assert n_timeouts >= 8
+    assert np.abs(rec.buffer_rewards).sum() > 0
+
+
+def _sac(env, **kw):
+    return SAC(
+        "MlpPolicy",
+        env,
+        learning_starts=50,
+        batch_size=32,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs={"net_arch": [16, 16]},
+        seed=0,
+        **kw,
+    )
+
+
+def test_off_policy_replay_buffer_is_relabelled_after_each_update(tmp_path):
+    env = make_vec_env(PointEnv, n_envs=2, seed=0)
+    model = _sac(env)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("continuous", -10, 0),
+        window_len=5,
+        ensemble_size=3,
+        label_budget=40,
+        retrain_every=5,
+        sync_every=100,
+        initial_fraction=0.3,
+        reward_scale=0.3,
+        max_epochs=20,
+    )
+    model.learn(600, callback=fb)
+    assert fb.stats["fits"] >= 2
+    rb = model.replay_buffer
+    n = rb.pos
+    obs, nxt = rb.observations[:n].reshape(-1, 2), rb.next_observations[:n].reshape(-1, 2)
+    acts = model.policy.unscale_action(rb.actions[:n]).reshape(-1, 1)
+    expected = fb._env_rewards[:n] + 0.3 * fb.reward_model.agent_reward(obs, acts, nxt).reshape(n, 2)
+    # the first transitions were stored before any label, yet carry the latest model's reward
+    np.testing.assert_allclose(rb.rewards[:n], expected, rtol=1e-4, atol=1e-5)
+    assert np.abs(rb.rewards[:50]).sum() > 0 and (fb._env_rewards[:n] == 0).all()
+
+
+def test_dqn_discrete_off_policy_works(tmp_path):
+    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
+    model = DQN(
+        "MlpPolicy", env, learning_starts=100, buffer_size=5000, policy_kwargs={"net_arch": [16]}, seed=0
+    )
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("discrete", -10, 10),
+        label_budget=30,
+        sync_every=400,
+        initial_fraction=0.5,
+        max_epochs=10,
+    )
+    model.learn(1600, callback=fb)
+    assert fb.stats["fits"] >= 1 and 0 < len(fb.labels) <= 30
+
+
+def _ppo_run(db, seed=0, steps=4096, **kw):
+    env = make_vec_env("FourRooms-v0", n_envs=4, seed=seed)
+    model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=2, seed=seed)
+    fb = TrajectoryFeedbackCallback(
+        db=db,
+        scorer=SimulatedScorer("noisy", -10, 10, noise_std=1.0, seed=seed),
+        label_budget=40,
+        seed=seed,
+        max_epochs=20,
+        **kw,
+    )
+    model.learn(steps, callback=fb)
+    return model, fb
+
+
+def test_same_seed_same_labels_and_reward_model(tmp_path):
+    runs = [_ppo_run(tmp_path / f"{i}.sqlite") for i in range(2)]
+    labels = [
+        [(s.score, s.window.start_step, s.window.env_index) for s in fb.queue.labels_since(0)]
+        for _, fb in runs
+    ]
+    assert labels[0] == labels[1] and len(labels[0]) > 10
+    sd = [fb.reward_model.state_dict() for _, fb in runs]
+    for k in sd[0]:
+        torch.testing.assert_close(sd[0][k], sd[1][k])
+    other = _ppo_run(tmp_path / "other.sqlite", seed=1)[1]
+    assert [s.score for s in other.queue.labels_since(0)] != [s for s, *_ in labels[0]]
+
+
+def test_budget_is_never_exceeded_and_figures_are_logged(tmp_path):
+    model, fb = _ppo_run(tmp_path / "q.sqlite", steps=8192, budget_horizon=0.3)
+    counts = fb.queue.counts(fb.run_id)
+    assert counts["labels"] == len(fb.labels) == 40
+    assert sum(v for k, v in counts.items() if k != "labels") == 40
+    logged = model.logger.name_to_value
+    for key in (
+        "labels_used",
+        "windows_queued",
+        "gate_threshold",
+        "rp_train_loss",
+        "rp_val_loss",
+        "rp_truth_corr",
+    ):
+        assert f"feedback/{key}" in logged or key in fb.queue.latest_metrics(fb.run_id), key
+    assert (tmp_path / "rp.pt").exists() and RewardModel.load(tmp_path / "rp.pt").trained
+
+
+def test_human_mode_trains_on_env_reward_until_labels_arrive(tmp_path):
+    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite", scorer=None, label_budget=20, initial_fraction=1.0
+    )
+    model.learn(256, callback=fb)
+    assert not fb.reward_model.trained and fb.queue.counts(fb.run_id)["pending"] == 20
+    # a person scores windows (here through the queue, as the web page does); the next sync picks them up
+    for _ in range(12):
+        wid = fb.queue.next_window("alice")
+        fb.queue.label(wid, 6, "alice")
+    model.learn(128, callback=fb, reset_num_timesteps=False)
+    assert fb.reward_model.trained and len(fb.labels) == 12
+
+
+def test_label_set_refuses_nan_windows():
+    w = random_four_rooms_windows(2)
+    bad = type(w[0])(
+        **{**w[0].__dict__, "obs": np.where(w[0].mask[:, None], np.nan, w[0].obs).astype(np.float32)}
+    )
+    labels = LabelSet()
+    assert not labels.add(bad, 5) and not labels.add(w[1], float("nan")) and labels.add(w[1], 5)
+    assert len(labels) == 1 and labels.dropped == 2
+
+
+def test_nan_truth_never_reaches_the_training_set(tmp_path):
+    env = make_vec_env(lambda: PointEnv(nan_every=7), n_envs=2, seed=0)
+    model = _sac(env)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("continuous", -10, 0),
+        window_len=5,
+        label_budget=30,
+        sync_every=100,
+        initial_fraction=1.0,
+        max_epochs=5,
+    )
+    model.learn(300, callback=fb)
+    assert fb.stats["nonfinite_dropped"] > 0
+    assert len(fb.labels) > 0 and all(w.is_finite() for w in fb.labels.windows)
+
+
+def test_bad_input_errors_say_what_to_change(tmp_path):
+    with pytest.raises(ValueError, match="window_len"):
+        TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", window_len=0)
+    with pytest.raises(ValueError, match="label_budget"):
+        TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", label_budget=0)
+    from labeller.db import QueueFileError
+
+    with pytest.raises(QueueFileError, match="writable"):
+        TrajectoryFeedbackCallback(db="/proc/nope/q.sqlite")
+    with pytest.raises(ValueError, match="truth_key"):
+        TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", scorer=SimulatedScorer(), truth_key=None)
+    with pytest.raises(ValueError, match="frozen"):
+        TrajectoryFeedbackCallback(db=None)
+    with pytest.raises(TypeError, match="unknown option"):
+        TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", windw_len=3)
+    with pytest.raises(ValueError, match="FlattenObservation"):
+        PPO("MlpPolicy", make_vec_env(ImageEnv, n_envs=1), n_steps=8, batch_size=8).learn(
+            8, callback=TrajectoryFeedbackCallback(db=tmp_path / "i.sqlite")
+        )
+    with pytest.raises(KeyError, match="truth_key"):
+        _sac(make_vec_env(NoTruthEnv, n_envs=1)).learn(
+            20, callback=TrajectoryFeedbackCallback(db=tmp_path / "n.sqlite", scorer=SimulatedScorer())
+        )

@@ -1,0 +1,146 @@
+import sqlite3
+import time
+
+import numpy as np
+import pytest
+from conftest import random_four_rooms_windows
+
+from labeller.db import QueueFileError
+from labeller.queue import (
+    AlreadyLabelledError,
+    FeedbackQueue,
+    InvalidScoreError,
+    UnknownWindowError,
+    from_npy,
+    to_npy,
+)
+from rp_callback.window import Window
+
+
+@pytest.fixture
+def queue(tmp_path):
+    return FeedbackQueue(tmp_path / "q.sqlite")
+
+
+def _fill(queue, n=5):
+    run = queue.ensure_run("r", env_id="FourRooms-v0", label_budget=10)
+    windows = random_four_rooms_windows(n)
+    ids = queue.enqueue(run, windows, priorities=list(range(n)))
+    return run, windows, ids
+
+
+def test_array_round_trip_is_exact(queue):
+    rng = np.random.default_rng(0)
+    w = Window(
+        obs=rng.normal(size=(10, 11)).astype(np.float32),
+        actions=rng.uniform(-1, 1, (10, 3)).astype(np.float32),
+        next_obs=rng.normal(size=(10, 11)).astype(np.float32),
+        mask=np.arange(10) < 7,
+        render_states=rng.normal(size=(10, 12)),
+        truth=rng.normal(size=10),
+        env_index=3,
+        start_step=1234,
+    )
+    run = queue.ensure_run("exact")
+    (wid,) = queue.enqueue(run, [w], [0.5])
+    back = queue.window(wid)
+    for k in ("obs", "actions", "next_obs", "mask", "render_states", "truth"):
+        a, b = getattr(w, k), getattr(back, k)
+        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+    assert (back.env_index, back.start_step) == (3, 1234)
+
+
+def test_npy_never_unpickles():
+    with pytest.raises(ValueError):
+        from_npy(to_npy(np.array([{"a": 1}], dtype=object)))
+
+
+def test_enqueue_returns_ids_in_order_and_counts(queue):
+    run, windows, ids = _fill(queue, 5)
+    assert ids == sorted(ids) and len(set(ids)) == 5
+    assert queue.window(ids[2]).start_step == windows[2].start_step
+    assert queue.counts(run)["pending"] == 5 and queue.counts(run)["labels"] == 0
+    assert queue.ensure_run("r") == run  # a resumed run finds its own
+
+
+def test_lease_highest_priority_first_and_expiry(queue):
+    run, _, ids = _fill(queue, 3)
+    a = queue.next_window("alice", lease_seconds=60)
+    b = queue.next_window("bob", lease_seconds=0.05)
+    assert a == ids[2] and b == ids[1]
+    assert queue.next_window("alice", lease_seconds=60) == a  # alice's own lease comes back to her
+    time.sleep(0.1)
+    assert queue.next_window("carol", lease_seconds=60) == b  # bob's lease expired
+    assert queue.next_window("dave", lease_seconds=60) == ids[0]
+    assert queue.next_window("erin", lease_seconds=60) is None
+
+
+def test_labels_validated_durable_and_once(queue):
+    run, windows, ids = _fill(queue, 3)
+    lid = queue.label(ids[0], 7, "alice", seconds=2.5)
+    with pytest.raises(AlreadyLabelledError):
+        queue.label(ids[0], 3, "bob")
+    with pytest.raises(UnknownWindowError):
+        queue.label(10_000, 5, "bob")
+    for bad in (0, 11, float("nan"), "7", None, True):
+        with pytest.raises(InvalidScoreError):
+            queue.label(ids[1], bad, "bob")
+    queue.label(ids[1], 5.5, "bob")
+    queue.skip(ids[2], "carol")
+    got = queue.labels_since(0, run)
+    assert [(g.window_id, g.score) for g in got] == [(ids[0], 7.0), (ids[1], 5.5)]
+    assert got[0].label_id == lid and np.array_equal(got[0].window.obs, windows[0].obs)
+    assert queue.labels_since(lid, run)[0].window_id == ids[1]
+    assert queue.counts(run) == {
+        "pending": 0,
+        "leased": 0,
+        "labelled": 2,
+        "skipped": 1,
+        "expired": 0,
+        "labels": 2,
+    }
+    # another connection (another process) sees the label at once
+    con = sqlite3.connect(queue.path)
+    assert con.execute(
+        "SELECT score, labeller, seconds FROM labels WHERE window_id = ?", (ids[0],)
+    ).fetchone() == (7.0, "alice", 2.5)
+    assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_label_many_is_all_or_nothing(queue):
+    run, _, ids = _fill(queue, 3)
+    with pytest.raises(UnknownWindowError):
+        queue.label_many([(ids[0], 5), (99_999, 5)], "sim")
+    assert queue.counts(run)["labels"] == 0
+    assert queue.window_row(ids[0]).status == "pending"
+
+
+def test_priorities_metrics_and_expiry(queue):
+    run, _, ids = _fill(queue, 3)
+    queue.update_priorities(ids, [5.0, 1.0, 0.0])
+    assert queue.next_window("a") == ids[0]
+    queue.expire([ids[1]])
+    assert queue.window_row(ids[1]).status == "expired"
+    queue.record_metrics(run, 100, {"rp_val_loss": 0.5, "nan": float("nan")})
+    queue.record_metrics(run, 200, {"rp_val_loss": 0.25})
+    assert queue.latest_metrics(run) == {"rp_val_loss": 0.25}
+
+
+def test_unwritable_newer_and_corrupt_files_are_refused_untouched(tmp_path):
+    with pytest.raises(QueueFileError, match="writable"):
+        FeedbackQueue("/proc/no/such/dir/q.sqlite")
+    newer = tmp_path / "newer.sqlite"
+    con = sqlite3.connect(newer)
+    con.execute("PRAGMA user_version = 99")
+    con.close()
+    before = newer.read_bytes()
+    with pytest.raises(QueueFileError, match="newer version"):
+        FeedbackQueue(newer)
+    assert newer.read_bytes() == before
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"this is not a database" * 100)
+    with pytest.raises(QueueFileError, match="not a usable queue"):
+        FeedbackQueue(junk)
+    assert junk.read_bytes() == b"this is not a database" * 100
+    with pytest.raises(FileNotFoundError, match="no queue database"):
+        FeedbackQueue(tmp_path / "absent.sqlite", create=False)

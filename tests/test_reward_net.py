@@ -1,0 +1,129 @@
+import numpy as np
+import pytest
+import torch
+from conftest import ImageEnv, random_four_rooms_windows
+from gymnasium import spaces
+
+from experiments.envs import FourRoomsEnv
+from labeller.scorer import SimulatedScorer
+from rp_callback.config import RewardNetConfig, score_to_target
+from rp_callback.reward_net import RewardModel, check_spaces
+from rp_callback.trainer import LabelSet, fit_reward_model
+from rp_callback.window import stack_windows
+
+ENV = FourRoomsEnv()
+
+
+def _labelled(n, seed=0):
+    scorer = SimulatedScorer("discrete", -10, 10)
+    labels = LabelSet()
+    for w in random_four_rooms_windows(n, seed=seed):
+        labels.add(w, scorer.score(w))
+    return labels
+
+
+def _model(form="potential", k=5, seed=0, **kw):
+    return RewardModel(
+        ENV.observation_space, ENV.action_space, RewardNetConfig(form=form, ensemble_size=k, **kw), seed=seed
+    )
+
+
+@pytest.mark.parametrize("form", ["potential", "free", "sas"])
+def test_window_return_is_the_masked_sum_of_step_rewards(form):
+    model = _model(form)
+    windows = random_four_rooms_windows(6)
+    batch = stack_windows(windows)
+    ret = model.window_returns(*(torch.as_tensor(batch[k]) for k in ("obs", "actions", "next_obs", "mask")))
+    assert ret.shape == (5, 6)
+    for j, w in enumerate(windows):
+        m = w.mask
+        r = model.step_rewards(
+            torch.as_tensor(w.obs[m]), torch.as_tensor(w.actions[m]), torch.as_tensor(w.next_obs[m])
+        )
+        torch.testing.assert_close(ret[:, j], r.sum(1) + model.offset)
+
+
+def test_potential_form_pays_nothing_for_a_wall_bump_and_telescopes():
+    model = _model("potential")
+    fit_reward_model(model, *_labelled(30).batch(), np.random.default_rng(0))
+    s = np.array([[28, 1, 11, 27]], dtype=np.float32) / 30
+    assert model.agent_reward(s, np.array([1]), s)[0] == 0.0  # bumped the border: s' == s
+    path = np.array([[28 - i, 1, 11, 27] for i in range(6)], dtype=np.float32) / 30
+    steps = model.agent_reward(path[:-1], np.zeros(5, dtype=np.int64), path[1:])
+    whole = model.agent_reward(path[:1], np.zeros(1, dtype=np.int64), path[-1:])
+    assert steps.sum() == pytest.approx(whole[0], abs=1e-4)
+
+
+def test_discrete_actions_are_one_hot():
+    model = _model("free")
+    feats = model.feat.act(torch.tensor([0, 3, 1]), (3,))
+    assert feats.tolist() == [[1, 0, 0, 0], [0, 0, 0, 1], [0, 1, 0, 0]]
+
+
+def test_fit_learns_the_truth_and_variance_falls_with_labels():
+    # Windows 300..400 are labelled only in the last stage; their ensemble variance falls as labels accumulate.
+    everything = _labelled(400, seed=1)
+    probe = stack_windows(everything.windows[300:])
+    var = []
+    for n in (10, 100, 400):
+        labels = LabelSet()
+        for w, t in zip(everything.windows[:n], everything.targets[:n], strict=True):
+            labels.add(w, t * 4.5 + 5.5)
+        model = _model("potential", seed=3)
+        metrics = fit_reward_model(model, *labels.batch(), np.random.default_rng(0))
+        var.append(float(model.predict_windows(probe)[1].mean()))
+    assert var[0] > var[1] > var[2] and var[2] < var[0] / 1.5, var
+    # on held-out windows, the fitted ensemble tracks the true window return
+    test = random_four_rooms_windows(200, seed=99)
+    mean, _ = model.predict_windows(stack_windows(test))
+    truth = [score_to_target(SimulatedScorer("continuous", -10, 10).score(w)) for w in test]
+    assert np.corrcoef(mean, truth)[0, 1] > 0.8
+    assert metrics["val_loss"] < 0.1 and metrics["n_val"] == 80
+
+
+def test_same_seed_same_model():
+    labels = _labelled(40)
+    states = []
+    for _ in range(2):
+        model = _model(seed=7)
+        fit_reward_model(model, *labels.batch(), np.random.default_rng(5))
+        states.append(model.state_dict())
+    for k in states[0]:
+        torch.testing.assert_close(states[0][k], states[1][k])
+
+
+def test_save_load_round_trip(tmp_path):
+    model = _model("sas", k=3)
+    fit_reward_model(model, *_labelled(20).batch(), np.random.default_rng(0))
+    model.save(tmp_path / "rp.pt")
+    back = RewardModel.load(tmp_path / "rp.pt")
+    assert back.config == model.config and back.trained
+    batch = stack_windows(random_four_rooms_windows(5, seed=4))
+    np.testing.assert_allclose(back.predict_windows(batch)[0], model.predict_windows(batch)[0], rtol=1e-6)
+    assert not list(tmp_path.glob("*.tmp"))
+    with pytest.raises(FileNotFoundError, match="no reward model"):
+        RewardModel.load(tmp_path / "missing.pt")
+
+
+def test_untrained_model_pays_nothing():
+    model = _model()
+    s = np.zeros((3, 4), dtype=np.float32)
+    assert (model.agent_reward(s, np.zeros(3, dtype=np.int64), s + 0.1) == 0).all()
+
+
+def test_spaces_are_checked_with_a_fix():
+    with pytest.raises(ValueError, match="FlattenObservation"):
+        check_spaces(ImageEnv.observation_space, ImageEnv.action_space)
+    with pytest.raises(ValueError, match="Discrete or Box"):
+        check_spaces(spaces.Box(0, 1, (3,)), spaces.MultiBinary(3))
+    with pytest.raises(ValueError, match="form"):
+        RewardNetConfig(form="linear")  # type: ignore[arg-type]
+
+
+def test_unbounded_observations_are_standardised():
+    space = spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
+    model = RewardModel(space, spaces.Box(-1, 1, (1,)), RewardNetConfig(form="free", ensemble_size=2))
+    obs = np.random.default_rng(0).normal(5.0, 3.0, size=(500, 2))
+    model.feat.fit(obs)
+    z = model.feat.obs(torch.as_tensor(obs, dtype=torch.float32))
+    assert abs(float(z.mean())) < 0.1 and abs(float(z.std()) - 1) < 0.1

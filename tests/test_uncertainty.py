@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+
+from rp_callback.config import FeedbackConfig
+from rp_callback.uncertainty import UncertaintyGate
+
+
+def test_budget_gate_spends_at_most_the_budget_on_schedule():
+    cfg = FeedbackConfig(label_budget=100, budget_horizon=0.5, initial_fraction=0.1)
+    gate = UncertaintyGate(cfg, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    total, asked = 100_000, []
+    for step in range(0, total + 1, 2048):
+        gate.select(rng.random(200), step, total)
+        asked.append(gate.asked)
+        assert gate.asked <= gate.allowed(step, total) <= 100
+    assert asked[0] == 10 and asked[-1] == 100
+    assert np.all(np.diff(asked) >= 0)
+    assert gate.allowed(50_000, total) == 100  # all of it by the horizon
+
+
+def test_picks_the_most_uncertain_plus_a_uniform_share():
+    cfg = FeedbackConfig(label_budget=1000, initial_fraction=1.0, uniform_fraction=0.25)
+    gate = UncertaintyGate(cfg, np.random.default_rng(0))
+    var = np.arange(100, dtype=float)
+    d = gate.select(var, 0, 1000)
+    assert len(d.picked) == 100  # room for all: everything is asked
+    gate = UncertaintyGate(
+        FeedbackConfig(label_budget=8, initial_fraction=1.0, uniform_fraction=0.25), np.random.default_rng(0)
+    )
+    d = gate.select(var, 0, 1000)
+    assert d.picked[:6].tolist() == [99, 98, 97, 96, 95, 94]
+    assert len(set(d.picked.tolist())) == 8 and all(p < 94 for p in d.picked[6:])
+    assert d.threshold == 94.0
+
+
+def test_threshold_gate_asks_above_the_line_only_within_budget():
+    cfg = FeedbackConfig(gate="threshold", threshold=0.5, label_budget=None, uniform_fraction=0.0)
+    gate = UncertaintyGate(cfg, np.random.default_rng(0))
+    d = gate.select(np.array([0.1, 0.9, 0.6, 0.4]), 0, 10)
+    assert sorted(d.picked.tolist()) == [1, 2]
+    capped = UncertaintyGate(
+        FeedbackConfig(gate="threshold", threshold=0.0, label_budget=3, uniform_fraction=0.0),
+        np.random.default_rng(0),
+    )
+    for _ in range(3):
+        capped.select(np.ones(2), 0, 10)
+    assert capped.asked == 3
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"label_budget": 0}, "label_budget"),
+        ({"window_len": 0}, "window_len"),
+        ({"gate": "budget", "label_budget": None}, "budget"),
+        ({"uniform_fraction": 1.5}, "uniform_fraction"),
+    ],
+)
+def test_bad_config_says_what_to_change(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        FeedbackConfig(**kwargs)

@@ -48,6 +48,7 @@ class Args:
     gate: Literal["budget", "threshold"] = "budget"
     threshold: float = 0.01  # variance threshold for --gate threshold (label units^2)
     uniform_fraction: float = 0.25
+    budget_horizon: float = 0.8  # spend the label budget over this fraction of the run
     noise_std: float = 1.0  # score points, for --scorer noisy
     reward_scale: float = 0.1  # feedback: r_env + reward_scale * r_hat / sigma
     optimism: float = 0.0
@@ -179,6 +180,7 @@ def main(a: Args) -> dict[str, Any]:
             gate=a.gate,
             threshold=a.threshold,
             uniform_fraction=a.uniform_fraction,
+            budget_horizon=a.budget_horizon,
             reward_scale=a.reward_scale,
             optimism=a.optimism,
             seed=a.seed,

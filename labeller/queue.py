@@ -19,7 +19,7 @@ import numpy as np
 from sqlalchemy import func, insert, text
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
-from sqlmodel import Session, select
+from sqlmodel import Session, col, select
 
 from labeller.db import make_engine
 from labeller.models import LabelRow, MetricRow, RunRow, SkipRow, WindowRow
@@ -197,7 +197,7 @@ class FeedbackQueue:
             q = select(WindowRow).where(WindowRow.status == "pending")
             if run_id is not None:
                 q = q.where(WindowRow.run_id == run_id)
-            q = q.order_by(WindowRow.priority.desc(), WindowRow.id)  # type: ignore[attr-defined]
+            q = q.order_by(col(WindowRow.priority).desc(), col(WindowRow.id))
             if limit is not None:
                 q = q.limit(limit)
             return [(int(r.id), _row_to_window(r)) for r in s.exec(q)]  # type: ignore[arg-type]
@@ -264,7 +264,7 @@ class FeedbackQueue:
                             created_at=now,
                         )
                     )
-                    out.append(int(res.inserted_primary_key[0]))
+                    out.append(int(res.inserted_primary_key[0]))  # type: ignore[index]
         except IntegrityError as e:
             raise AlreadyLabelledError(f"a window in {[i for i, _ in checked]} is already labelled") from e
         return out
@@ -293,15 +293,15 @@ class FeedbackQueue:
         """Labels with id > ``after_label_id``, oldest first, each with its window."""
         with Session(self.engine) as s:
             q = select(LabelRow, WindowRow).where(
-                LabelRow.window_id == WindowRow.id, LabelRow.id > after_label_id
-            )  # type: ignore[arg-type,operator]
+                LabelRow.window_id == WindowRow.id, col(LabelRow.id) > after_label_id
+            )
             if run_id is not None:
                 q = q.where(LabelRow.run_id == run_id)
-            q = q.order_by(LabelRow.id)  # type: ignore[arg-type]
+            q = q.order_by(col(LabelRow.id))
             return [
-                ScoredWindow(int(lab.id), int(win.id), float(lab.score), _row_to_window(win))
+                ScoredWindow(int(lab.id or 0), int(win.id or 0), float(lab.score), _row_to_window(win))
                 for lab, win in s.exec(q)
-            ]  # type: ignore[arg-type]
+            ]
 
     def counts(self, run_id: int | None = None) -> dict[str, int]:
         """Number of windows in each status, and ``labels``."""

@@ -113,8 +113,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
         n_envs = self.training_env.num_envs
         if self.reward_model is None:
             self.reward_model = RewardModel(
-                self.model.observation_space, self.model.action_space, self.config.net, seed=self.config.seed
-            )  # type: ignore[arg-type]
+                self.model.observation_space,  # type: ignore[arg-type]
+                self.model.action_space,  # type: ignore[arg-type]
+                self.config.net,
+                seed=self.config.seed,
+            )
         self.off_policy = isinstance(self.model, OffPolicyAlgorithm)
         self.sync_every = self.config.sync_every or (1000 if self.off_policy else 1)
         if self.off_policy:
@@ -154,7 +157,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
     def _on_step(self) -> bool:
         assert self.reward_model is not None
         loc = self.locals
-        obs = self.model._last_obs  # the pre-step observation: SB3 replaces it after this hook
+        obs: np.ndarray = self.model._last_obs  # type: ignore[assignment]  # pre-step obs: SB3 replaces it after this hook
         actions = loc.get("clipped_actions", loc["actions"])
         dones, infos, rewards = loc["dones"], loc["infos"], loc["rewards"]
         next_obs = np.array(loc["new_obs"], copy=True)
@@ -268,8 +271,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self.reward_model.save(self.checkpoint_path)
         if self.off_policy:
             out["relabel_ms"] = relabel_replay_buffer(
-                self.model, self._env_rewards, self.reward_model, self.config
-            )  # type: ignore[arg-type]
+                self.model,  # type: ignore[arg-type]
+                self._env_rewards,
+                self.reward_model,
+                self.config,
+            )
         pending = self.queue.pending(self.run_id)
         if pending:
             _, pvar = self.reward_model.predict_windows(stack_windows([w for _, w in pending]))

@@ -26,13 +26,17 @@ class RewardNetConfig:
     )
     ensemble_size: int = 5  # members, each fit on its own bootstrap resample
     hidden: tuple[int, ...] = (64, 64)  # widths of each member's hidden layers (ReLU)
-    prior_scale: float = 1.0  # weight of each member's fixed random prior net (0: plain ensemble)
-    prior_gain: float = 10.0  # first-layer gain of the prior: its wiggles are ~1/gain in scaled input units
-    lr: float = 1e-3  # Adam learning rate
+    prior_scale: float = 0.2  # std of each member's fixed random prior function, label units (0: none)
+    prior_gain: float = 5.0  # the prior's length scale is ~1/gain in scaled input units
+    prior_features: int = 64  # random Fourier features of the prior
+    lr: float = 3e-3  # Adam learning rate
     weight_decay: float = 1e-4  # Adam L2 penalty
-    batch_size: int = 64  # windows per minibatch
+    batch_size: int = 128  # windows per minibatch
     max_epochs: int = 200  # upper bound on passes over the training split per fit
     patience: int = 10  # epochs without validation improvement before the fit stops early
+    min_rel_improvement: float = (
+        0.0  # an epoch improves only if it lowers the best validation loss by this share
+    )
     min_updates_per_epoch: int = 10  # minibatch updates per epoch, however few the windows
     val_fraction: float = 0.2  # held-out share of the labelled windows (none below 10 windows)
     bootstrap: bool = True  # resample each member's training split with replacement

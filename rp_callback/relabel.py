@@ -11,7 +11,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from rp_callback.config import FeedbackConfig
 from rp_callback.reward_net import RewardModel
 
-CHUNK = 65_536
+CHUNK = 2048  # rows per forward: small enough that the activations stay in cache
 
 
 def relabel_replay_buffer(

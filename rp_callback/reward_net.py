@@ -50,6 +50,12 @@ class Featurizer(nn.Module):
     on the labelled data (``fit``). Discrete actions become one-hot; Box actions are scaled to [-1, 1].
     """
 
+    bounded: Tensor
+    obs_center: Tensor
+    obs_half: Tensor
+    act_center: Tensor
+    act_half: Tensor
+
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Discrete | spaces.Box) -> None:
         super().__init__()
         check_spaces(observation_space, action_space)
@@ -126,6 +132,30 @@ class EnsembleMLP(nn.Module):
         return x.squeeze(-1)
 
 
+class RandomFourierPrior(nn.Module):
+    """K fixed random smooth functions ``sqrt(2/F) * cos(x W_k + b_k) a_k``, unit variance, length scale ~1/gain.
+
+    Much cheaper than a second MLP (one (in x F) matmul per member) and never trained.
+    """
+
+    w: Tensor
+    b: Tensor
+    a: Tensor
+
+    def __init__(self, k: int, in_dim: int, n_features: int, gain: float, generator: torch.Generator) -> None:
+        super().__init__()
+        self.register_buffer("w", torch.randn(k, in_dim, n_features, generator=generator) * gain)
+        self.register_buffer("b", torch.rand(k, 1, n_features, generator=generator) * 2 * math.pi)
+        self.register_buffer(
+            "a", torch.randn(k, n_features, 1, generator=generator) * math.sqrt(2.0 / n_features)
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() == 2:
+            x = x.unsqueeze(0).expand(self.w.shape[0], -1, -1)
+        return torch.bmm(torch.cos(torch.baddbmm(self.b, x, self.w)), self.a).squeeze(-1)
+
+
 class RewardModel(nn.Module):
     """Ensemble reward predictor in one of three per-step forms (see ``RewardNetConfig.form``).
 
@@ -134,6 +164,11 @@ class RewardModel(nn.Module):
     the potential form ``r_k = Phi_k(s') - Phi_k(s)``, so a window's sum telescopes and a step that changes
     nothing (a bump into a wall, standing still) earns exactly 0.
     """
+
+    r_mean: Tensor
+    r_std: Tensor
+    phi_center: Tensor
+    n_labels: Tensor
 
     def __init__(
         self,
@@ -151,14 +186,11 @@ class RewardModel(nn.Module):
         in_dim = {"potential": do, "free": do + da, "sas": 2 * do + da}[self.config.form]
         gen = torch.Generator().manual_seed(seed)
         self.net = EnsembleMLP(self.config.ensemble_size, in_dim, self.config.hidden, gen)
-        # Randomised prior functions: a fixed, untrained random net per member keeps the members apart where
-        # no label has pinned them down, so ensemble variance stays high on unlabelled states.
-        self.prior = EnsembleMLP(self.config.ensemble_size, in_dim, self.config.hidden, gen)
-        self.prior.requires_grad_(False)
-        with torch.no_grad():
-            self.prior.weights[0].mul_(
-                self.config.prior_gain
-            )  # a shorter length scale than the trained net's
+        # Randomised prior functions: a fixed, untrained random function per member keeps the members apart
+        # where no label has pinned them down, so ensemble variance stays high on unlabelled states.
+        self.prior = RandomFourierPrior(
+            self.config.ensemble_size, in_dim, self.config.prior_features, self.config.prior_gain, gen
+        )
         self.offset = nn.Parameter(torch.zeros(self.config.ensemble_size))
         # Statistics of the ensemble-mean per-step reward on labelled steps, for the agent's normalised reward.
         self.register_buffer("r_mean", torch.zeros(()))
@@ -196,15 +228,24 @@ class RewardModel(nn.Module):
     def window_returns(self, obs: Tensor, actions: Tensor, next_obs: Tensor, mask: Tensor) -> Tensor:
         """Per-member window return in label units.
 
+        In the potential form the masked sum telescopes to ``Phi(last next_obs) - Phi(first obs)`` (windows
+        are contiguous: ``next_obs[t] == obs[t + 1]``), so only two states per window are evaluated.
+
         Args:
             obs, next_obs: (B, W, obs_dim) or (K, B, W, obs_dim) raw.
             actions: (B, W, ...) or (K, B, W, ...).
-            mask: (B, W) or (K, B, W) bool.
+            mask: (B, W) or (K, B, W) bool, real steps first.
         Returns:
             (K, B).
         """
         lead = obs.shape[:-2]
         w = obs.shape[-2]
+        if self.config.form == "potential":
+            last = (mask.long().sum(-1) - 1).clamp_min(0)  # (*lead,)
+            idx = last[..., None, None].expand(*lead, 1, next_obs.shape[-1])
+            end = torch.gather(next_obs, -2, idx).squeeze(-2)
+            phi_end, phi_start = self.f(self.feat.obs(end)), self.f(self.feat.obs(obs[..., 0, :]))
+            return phi_end - phi_start + self.offset[:, None]
         flat = (*lead[:-1], lead[-1] * w)
         r = self.step_rewards(obs.reshape(*flat, -1), actions.reshape(*flat, -1), next_obs.reshape(*flat, -1))
         r = r.reshape(self.config.ensemble_size, lead[-1], w)

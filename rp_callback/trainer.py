@@ -80,7 +80,7 @@ def fit_reward_model(
             losses.append(loss.item() / k)
         train_loss = float(np.mean(losses))
         monitor = _mse(model, t, y, val_idx) if n_val else train_loss
-        if monitor < best_loss - 1e-6:
+        if monitor < best_loss * (1.0 - cfg.min_rel_improvement):
             best_loss, best_state, bad = monitor, copy.deepcopy(model.state_dict()), 0
         else:
             bad += 1

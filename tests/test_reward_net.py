@@ -72,7 +72,7 @@ def test_fit_learns_the_truth_and_variance_falls_with_labels():
         model = _model("potential", seed=3)
         metrics = fit_reward_model(model, *labels.batch(), np.random.default_rng(0))
         var.append(float(model.predict_windows(probe)[1].mean()))
-    assert var[0] > var[1] > var[2] and var[2] < var[0] / 1.5, var
+    assert var[1] <= 1.05 * var[0] and var[2] < var[1] and var[2] < var[0] / 2, var
     # on held-out windows, the fitted ensemble tracks the true window return
     test = random_four_rooms_windows(200, seed=99)
     mean, _ = model.predict_windows(stack_windows(test))

@@ -1,0 +1,261 @@
+"""What the plugin costs: callback overhead on PPO, reward-model costs, queue costs, and how they scale.
+
+    python -m benchmarks.core_bench            # full (a few minutes on 2 cores)
+    python -m benchmarks.core_bench --quick    # smoke run
+
+Speed figures are ratios against a baseline run in the same process, alternating, same seed. Prints a table
+and writes ``benchmarks/results/core.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+
+import experiments  # noqa: F401  (registers FourRooms-v0)
+from experiments.envs import FourRoomsEnv
+from labeller.queue import FeedbackQueue
+from labeller.scorer import SimulatedScorer
+from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
+from rp_callback.config import FeedbackConfig
+from rp_callback.trainer import LabelSet, fit_reward_model
+from rp_callback.uncertainty import UncertaintyGate
+from rp_callback.window import Window, WindowBuffer, stack_windows
+
+ENV = FourRoomsEnv()
+
+
+def random_windows(n: int, window_len: int = 10, seed: int = 0) -> list[Window]:
+    """``n`` windows of random walks from random free cells of four rooms, with truth and render states."""
+    gen = np.random.default_rng(seed)
+    free = np.argwhere(~ENV.walls)
+    buf = WindowBuffer(1, window_len)
+    out: list[Window] = []
+    while len(out) < n:
+        ENV.reset()
+        ENV._pos = tuple(int(v) for v in free[gen.integers(len(free))])
+        obs = ENV._obs()
+        for _ in range(window_len):
+            a = int(gen.integers(4))
+            nxt, _, term, trunc, info = ENV.step(a)
+            done = term or trunc
+            if done:
+                info = dict(info, terminal_observation=nxt)
+            out += buf.add(obs[None], np.array([a]), nxt[None], np.array([done]), [info], "dense_reward")
+            obs = nxt
+            if done:
+                break
+    return out[:n]
+
+
+def labelled(n: int, seed: int = 0) -> LabelSet:
+    scorer = SimulatedScorer("discrete", -10, 10)
+    labels = LabelSet()
+    for w in random_windows(n, seed=seed):
+        labels.add(w, scorer.score(w))  # type: ignore[arg-type]
+    return labels
+
+
+def timed(fn: Callable[[], Any], repeat: int = 5) -> list[float]:
+    """Seconds per call, ``repeat`` calls."""
+    out = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def model(k: int = 5, seed: int = 0) -> RewardModel:
+    return RewardModel(ENV.observation_space, ENV.action_space, RewardNetConfig(ensemble_size=k), seed=seed)
+
+
+# --- 1. callback overhead ---------------------------------------------------------------------------------
+def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
+    """PPO four rooms, 8 envs: plain vs + callback (frozen RP with gating; retraining at default cadence)."""
+    frozen = model()
+    fit_reward_model(frozen, *labelled(200).batch(), np.random.default_rng(0))
+
+    def learn(variant: str, i: int) -> float:
+        env = make_vec_env("FourRooms-v0", n_envs=8, seed=0)
+        algo = PPO("MlpPolicy", env, n_steps=256, batch_size=256, seed=0)
+        cb = None
+        if variant == "frozen_gating":
+            cb = TrajectoryFeedbackCallback(
+                db=tmp / f"f{i}.sqlite",
+                reward_model=frozen,
+                train_reward_model=True,
+                retrain_every=10**9,
+                label_budget=200,
+                run_name=f"f{i}",
+            )
+        elif variant == "retraining":
+            cb = TrajectoryFeedbackCallback(
+                db=tmp / f"r{i}.sqlite",
+                scorer=SimulatedScorer("discrete", -10, 10),
+                label_budget=200,
+                run_name=f"r{i}",
+            )
+        t0 = time.perf_counter()
+        algo.learn(steps, callback=cb)
+        return steps / (time.perf_counter() - t0)
+
+    rates: dict[str, list[float]] = {"plain": [], "frozen_gating": [], "retraining": []}
+    for i in range(rounds):  # alternate so drift on a shared machine hits every variant alike
+        for variant in rates:
+            rates[variant].append(learn(variant, i))
+    med = {k: float(np.median(v)) for k, v in rates.items()}
+    return {
+        "steps_per_run": steps,
+        "rounds": rounds,
+        "steps_per_s": med,
+        "ratio_frozen_gating": med["frozen_gating"] / med["plain"],
+        "ratio_retraining": med["retraining"] / med["plain"],
+        "goal": {"ratio_frozen_gating": 0.95, "ratio_retraining": 0.90},
+    }
+
+
+# --- 2. reward-model costs ---------------------------------------------------------------------------------
+def rp_costs(quick: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for n in (500,) if quick else (500, 2000):
+        labels = labelled(n, seed=n)
+        fresh = [model(seed=s) for s in range(2 if quick else 3)]
+        secs = [fit_reward_model(m, *labels.batch(), np.random.default_rng(0))["seconds"] for m in fresh]
+        out[f"retrain_{n}_windows_s"] = float(np.median(secs))
+    m = model()
+    fit_reward_model(m, *labelled(200).batch(), np.random.default_rng(0))
+    batch = stack_windows(random_windows(5000, seed=7))
+    gate = UncertaintyGate(FeedbackConfig(label_budget=10**6), np.random.default_rng(0))
+
+    def gate_5000() -> None:
+        _, var = m.predict_windows(batch)
+        gate.select(var, 0, 1)
+
+    out["gate_5000_windows_ms"] = 1000 * float(np.median(timed(gate_5000, 5)))
+    n = 100_000
+    obs = np.random.default_rng(0).uniform(0, 1, (n, 4)).astype(np.float32)
+    acts = np.random.default_rng(1).integers(4, size=n)
+    out["relabel_100k_transitions_ms"] = 1000 * float(
+        np.median(timed(lambda: m.agent_reward(obs, acts, obs), 5))
+    )
+    for n_envs in (1, 8):
+        o, a = obs[:n_envs], acts[:n_envs]
+        per = np.median(timed(lambda: m.agent_reward(o, a, o), 2000))  # noqa: B023
+        out[f"step_inference_us_per_subenv_n{n_envs}"] = 1e6 * float(per) / n_envs
+    out["goal"] = {
+        "retrain_2000_windows_s": 1.0,
+        "gate_5000_windows_ms": 50,
+        "relabel_100k_transitions_ms": 150,
+    }
+    return out
+
+
+# --- 3. queue costs ----------------------------------------------------------------------------------------
+def queue_costs(tmp: Path, quick: bool) -> dict[str, Any]:
+    q = FeedbackQueue(tmp / "bench_queue.sqlite")
+    run = q.ensure_run("bench")
+    windows = random_windows(200)
+    batches = 3 if quick else 10
+    secs = timed(lambda: q.enqueue(run, windows, [0.0] * len(windows)), batches)
+    ids = [i for i, _ in q.pending(run, limit=400 if quick else 1500)]
+    lat = []
+    for wid in ids:
+        t0 = time.perf_counter()
+        q.label(wid, 5, "bench")
+        lat.append(time.perf_counter() - t0)
+    return {
+        "enqueue_windows_per_s": float(len(windows) / np.median(secs)),
+        "label_write_ms_p50": 1000 * float(np.percentile(lat, 50)),
+        "label_write_ms_p99": 1000 * float(np.percentile(lat, 99)),
+        "label_writes": len(lat),
+        "durability": "WAL, synchronous=FULL: committed before label() returns",
+    }
+
+
+# --- 4. scaling --------------------------------------------------------------------------------------------
+def scaling(quick: bool) -> dict[str, Any]:
+    rows = []
+    base = labelled(1000, seed=3)
+    for k in (1, 5) if quick else (1, 3, 5, 10):
+        for n in (250, 1000) if quick else (250, 500, 1000):
+            sub = LabelSet()
+            for w, t in zip(base.windows[:n], base.targets[:n], strict=True):
+                sub.add(w, t * 4.5 + 5.5)
+            m = model(k)
+            fit = fit_reward_model(m, *sub.batch(), np.random.default_rng(0))
+            batch = stack_windows(base.windows[:n])
+            gate_ms = 1000 * float(np.median(timed(lambda: m.predict_windows(batch), 3)))  # noqa: B023
+            rows.append(
+                {
+                    "ensemble": k,
+                    "windows": n,
+                    "fit_s": fit["seconds"],
+                    "fit_epochs": fit["epochs"],
+                    "gate_ms": gate_ms,
+                }
+            )
+    for n_envs in (1, 8, 32):
+        m = model(5)
+        fit_reward_model(m, *base.batch(), np.random.default_rng(0))
+        o = np.random.default_rng(0).uniform(0, 1, (n_envs, 4)).astype(np.float32)
+        a = np.zeros(n_envs, dtype=np.int64)
+        per = float(np.median(timed(lambda: m.agent_reward(o, a, o), 1000)))  # noqa: B023
+        rows.append({"ensemble": 5, "n_envs": n_envs, "step_inference_us": 1e6 * per})
+    return {"rows": rows}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", default="benchmarks/results/core.json")
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        results = {
+            "machine": {"torch_threads": torch.get_num_threads(), "cpu_count": __import__("os").cpu_count()},
+            "rp": rp_costs(a.quick),
+            "queue": queue_costs(tmp, a.quick),
+            "scaling": scaling(a.quick),
+            "ppo_overhead": ppo_overhead(4096 if a.quick else 61_440, 1 if a.quick else 3, tmp),
+        }
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
+    print(format_report(results))
+    return results
+
+
+def format_report(r: dict[str, Any]) -> str:
+    rp, q, ppo = r["rp"], r["queue"], r["ppo_overhead"]
+    lines = ["| figure | value | goal |", "|---|---|---|"]
+    lines.append(
+        f"| PPO four rooms + callback, frozen RP + gating (ratio of steps/s) | {ppo['ratio_frozen_gating']:.3f} | >= 0.95 |"
+    )
+    lines.append(
+        f"| PPO four rooms + callback, retraining (ratio of steps/s) | {ppo['ratio_retraining']:.3f} | >= 0.90 |"
+    )
+    for k, v in rp.items():
+        if k != "goal":
+            goal = rp["goal"].get(k, "")
+            lines.append(f"| {k} | {v:.3g} | {'<= ' + str(goal) if goal != '' else ''} |")
+    lines.append(f"| queue enqueue (windows/s) | {q['enqueue_windows_per_s']:.0f} | |")
+    lines.append(
+        f"| label write p50 / p99 (ms) | {q['label_write_ms_p50']:.2f} / {q['label_write_ms_p99']:.2f} | |"
+    )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,183 @@
+"""The core-loop study: sparse and dense baselines vs sparse + learned reward, several seeds.
+
+    python -m experiments.core_study                       # 3 seeds x 6 conditions, 300K transitions each
+    python -m experiments.core_study --quick               # a smoke run (seconds), for the tests
+
+Writes ``<out>/results.json`` (every run and the per-condition aggregate), ``<out>/results.csv`` and
+``<out>/curves.png`` (success vs transitions, mean and range over seeds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from experiments.four_rooms import Args, main, parse_args
+
+# condition name -> overrides of four_rooms.Args
+CONDITIONS: dict[str, dict[str, Any]] = {
+    "sparse": {"reward": "sparse"},
+    "dense-progress": {"reward": "dense", "truth": "progress"},
+    "dense-dijkstra": {"reward": "dense", "truth": "dijkstra"},
+    "feedback-potential-b100": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "form": "potential",
+    },
+    "feedback-potential-b50": {"reward": "feedback", "scorer": "discrete", "budget": 50, "form": "potential"},
+    "feedback-free-b100": {"reward": "feedback", "scorer": "discrete", "budget": 100, "form": "free"},
+    "feedback-potential-b100-opt1": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "optimism": 1.0,
+    },
+    "feedback-potential-b200": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 200,
+        "form": "potential",
+    },
+}
+
+
+@dataclass
+class StudyArgs:
+    conditions: str = ",".join(CONDITIONS)  # comma-separated names from CONDITIONS
+    seeds: int = 3
+    steps: int = 300_000
+    workers: int = 2  # runs in parallel (one core each)
+    eval_every: int = 20_000
+    out: str = "results/core"  # committed figures and numbers
+    runs: str = "runs/core"  # per-run directories (not committed)
+    quick: bool = False  # a tiny smoke run
+
+
+def _one(job: tuple[str, int, dict[str, Any]]) -> dict[str, Any]:
+    name, seed, overrides = job
+    summary = main(Args(**overrides, seed=seed, progress_bar=False, fresh=True, name=f"{name}-s{seed}"))
+    return {"condition": name, "seed": seed, **{k: v for k, v in summary.items() if k != "args"}}
+
+
+def run(a: StudyArgs) -> dict[str, Any]:
+    """Runs every condition x seed and writes the outputs; returns the results dict."""
+    if a.quick:
+        a = dataclasses.replace(a, seeds=1, steps=2048, eval_every=1024, workers=1)
+    names = [c.strip() for c in a.conditions.split(",") if c.strip()]
+    unknown = [n for n in names if n not in CONDITIONS]
+    if unknown:
+        raise SystemExit(f"unknown condition(s) {unknown}; choose from {list(CONDITIONS)}")
+    common = {"steps": a.steps, "eval_every": a.eval_every, "runs": a.runs}
+    if a.quick:
+        common.update(n_steps=128, n_epochs=1, eval_episodes=4)
+    jobs = [(n, s, {**common, **CONDITIONS[n]}) for n in names for s in range(a.seeds)]
+    if a.workers > 1:
+        with mp.get_context("spawn").Pool(a.workers) as pool:
+            rows = pool.map(_one, jobs, chunksize=1)
+    else:
+        rows = [_one(j) for j in jobs]
+    results = {
+        "settings": dataclasses.asdict(a),
+        "ppo": _ppo_settings(common),
+        "runs": rows,
+        "aggregate": aggregate(rows),
+    }
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    write_csv(out / "results.csv", rows)
+    plot_curves(out / "curves.png", rows, "Four rooms, PPO: success vs transitions")
+    print(format_table(results["aggregate"]))
+    return results
+
+
+def _ppo_settings(common: dict[str, Any]) -> dict[str, Any]:
+    base = Args(**{k: v for k, v in common.items() if k in Args.__dataclass_fields__})
+    keys = ("n_envs", "n_steps", "batch_size", "n_epochs", "ent_coef", "learning_rate", "gamma", "steps")
+    return {k: getattr(base, k) for k in keys}
+
+
+def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per condition: mean/min/max success, solved seeds (success >= 0.9), mean labels and final distance."""
+    out: dict[str, dict[str, float]] = {}
+    for name in dict.fromkeys(r["condition"] for r in rows):
+        rs = [r for r in rows if r["condition"] == name]
+        succ = np.array([r["success"] for r in rs])
+        out[name] = {
+            "seeds": len(rs),
+            "success_mean": float(succ.mean()),
+            "success_min": float(succ.min()),
+            "success_max": float(succ.max()),
+            "solved_seeds": int((succ >= 0.9).sum()),
+            "labels_mean": float(np.mean([r["labels_used"] for r in rs])),
+            "final_distance_mean": float(np.mean([r["final_distance"] for r in rs])),
+            "transitions": float(np.mean([r["transitions"] for r in rs])),
+        }
+    return out
+
+
+def format_table(agg: dict[str, dict[str, float]]) -> str:
+    """A markdown table of the aggregate."""
+    lines = [
+        "| condition | seeds | success mean (min-max) | solved seeds | labels | final distance |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, g in agg.items():
+        lines.append(
+            f"| {name} | {g['seeds']:.0f} | {g['success_mean']:.2f} ({g['success_min']:.2f}-{g['success_max']:.2f}) | "
+            f"{g['solved_seeds']:.0f}/{g['seeds']:.0f} | {g['labels_mean']:.0f} | {g['final_distance_mean']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """One line per run: condition, seed, success, labels, final distance, transitions, seconds."""
+    keys = [
+        "condition",
+        "seed",
+        "success",
+        "deterministic_success",
+        "labels_used",
+        "windows_queued",
+        "final_distance",
+        "transitions",
+        "seconds",
+    ]
+    lines = [",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def plot_curves(path: Path, rows: list[dict[str, Any]], title: str, key: str = "success") -> None:
+    """Mean (line) and range over seeds (band) of ``key`` vs transitions, one line per condition."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for name in dict.fromkeys(r["condition"] for r in rows):
+        curves = [r["curve"] for r in rows if r["condition"] == name and r["curve"]]
+        n = min(len(c) for c in curves)
+        x = np.array([c[i]["transitions"] for i in range(n) for c in curves[:1]])
+        y = np.array([[c[i][key] for i in range(n)] for c in curves])
+        ax.plot(x, y.mean(0), label=f"{name} ({len(curves)} seeds)")
+        ax.fill_between(x, y.min(0), y.max(0), alpha=0.15)
+    ax.set_xlabel("environment transitions")
+    ax.set_ylabel(key)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    run(parse_args(cls=StudyArgs))

@@ -137,7 +137,7 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
         info = self._info(progress=float(d_before - self.dist[self._pos]))
         return self._obs(), float(terminated), terminated, truncated, info
 
-    def render(self) -> np.ndarray | None:  # type: ignore[override]
+    def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
         return draw_four_rooms(self.walls, self.goal, self._pos, self.cell_pixels)

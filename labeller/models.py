@@ -76,3 +76,16 @@ class MetricRow(SQLModel, table=True):
     key: str = Field(index=True)
     value: float = 0.0
     created_at: float = 0.0
+
+
+class GifRow(SQLModel, table=True):
+    """A window's replay GIF, built by the web process on first request and kept (the trainer never renders).
+
+    ``key`` names the renderer and playback settings it was built with; a request with another key rebuilds it.
+    """
+
+    __tablename__ = "gifs"
+    window_id: int = Field(foreign_key="windows.id", primary_key=True)
+    key: str = ""
+    gif: bytes
+    created_at: float = 0.0

@@ -231,6 +231,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
         figures.update({k: float(v) for k, v in self.stats.items()})
         figures["labels_used"] = float(len(self.labels))
         figures["labels_dropped"] = float(self.labels.dropped)
+        # The agent's own figures on the env's reward (Monitor sits inside the shaping), for the page.
+        if self.model.ep_info_buffer:
+            figures["ep_rew_mean"] = float(np.mean([ep["r"] for ep in self.model.ep_info_buffer]))
+        if self.model.ep_success_buffer:
+            figures["success"] = float(np.mean(self.model.ep_success_buffer))
         for k, v in figures.items():
             self.logger.record(f"feedback/{k}", v)
         self.queue.record_metrics(self.run_id, self.num_timesteps, figures)

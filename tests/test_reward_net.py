@@ -127,3 +127,25 @@ def test_unbounded_observations_are_standardised():
     model.feat.fit(obs)
     z = model.feat.obs(torch.as_tensor(obs, dtype=torch.float32))
     assert abs(float(z.mean())) < 0.1 and abs(float(z.std()) - 1) < 0.1
+
+
+def test_potential_shaping_pays_nothing_for_dawdling_and_reaching_the_goal_wins():
+    """The report's RP-shaped agents stopped short of the goal; the potential form cannot pay for that."""
+    model = _model("potential")
+    fit_reward_model(model, *_labelled(300).batch(), np.random.default_rng(0))
+    scale = 0.1
+
+    def shaped_return(cells, reached_goal):
+        obs = np.array([[r, c, 11, 27] for r, c in cells], dtype=np.float32) / 30
+        r_hat = model.agent_reward(obs[:-1], np.zeros(len(cells) - 1, dtype=np.int64), obs[1:])
+        return float(reached_goal) + scale * float(r_hat.sum())
+
+    # a loop that comes back to where it started earns exactly nothing, however long it is
+    loop = [(5, 20), (5, 21), (6, 21), (6, 20), (5, 20)] * 10
+    assert shaped_return(loop, False) == pytest.approx(0.0, abs=1e-4)
+    # going into the goal beats stopping one cell short and bumping a wall until the time limit
+    start = (11, 20)
+    to_goal = [(11, c) for c in range(20, 28)]
+    stall = [(11, c) for c in range(20, 27)] + [(11, 26)] * 100
+    assert to_goal[0] == start and stall[0] == start
+    assert shaped_return(to_goal, True) > shaped_return(stall, False) + 0.5

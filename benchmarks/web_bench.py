@@ -1,0 +1,262 @@
+"""Web labeller benchmarks: GIF build time per four-rooms window, and request latency under 16 labellers.
+
+    python -m benchmarks.web_bench [--windows 100] [--clients 16] [--rounds 40] [--max-seconds 30]
+
+1. GIF build: render + encode of a 10-step four-rooms window (goal <= 20 ms), and a first request through the
+   GIF store (database read, build, cache write).
+2. Latency: a real uvicorn (``python -m webui``) on loopback over a temporary queue; ``--clients`` labellers
+   at once, each looping next window -> cached GIF -> score; p50/p99 per request kind (goal: cached GIF and
+   next window p99 <= 50 ms). Twice: "burst", each client asking again the moment it has scored (the server
+   saturated: latency is mostly queueing), and "paced", each pausing ``--think-ms`` first (still several
+   times faster than a person). Bounded by ``--rounds`` per client and ``--max-seconds`` per run.
+
+The load generator shares the machine with the server; ``machine.loadavg`` says how busy it was.
+
+Prints the figures and writes them to ``benchmarks/results/web.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from experiments.envs import FourRoomsEnv
+from labeller.queue import FeedbackQueue
+from labeller.render import default_renderers, real_states
+from rp_callback.window import Window
+from webui.gifs import GifStore
+
+RESULTS = Path(__file__).parent / "results" / "web.json"
+GOALS_MS = {"gif_build_median": 20.0, "gif_p99": 50.0, "next_p99": 50.0}
+
+
+def four_rooms_windows(n: int, window_len: int = 10, seed: int = 0) -> list[Window]:
+    """``n`` random-walk windows from random free cells of the four-rooms map, with render states."""
+    env = FourRoomsEnv()
+    rng = np.random.default_rng(seed)
+    free = np.argwhere(~env.walls)
+    out: list[Window] = []
+    while len(out) < n:
+        env.reset(seed=int(rng.integers(1 << 30)))
+        row, col = free[rng.integers(len(free))]
+        env._pos = (int(row), int(col))
+        obs, acts, nxt, states = [], [], [], []
+        for _ in range(window_len):
+            obs.append(env._obs())
+            a = int(rng.integers(4))
+            o, _, term, trunc, info = env.step(a)
+            acts.append(a)
+            nxt.append(o)
+            states.append(info["render_state"])
+            if term or trunc:
+                break
+        k = len(obs)
+        pad = window_len - k
+        out.append(
+            Window(
+                obs=np.pad(np.array(obs, np.float32), ((0, pad), (0, 0))),
+                actions=np.pad(np.array(acts, np.int64), (0, pad)),
+                next_obs=np.pad(np.array(nxt, np.float32), ((0, pad), (0, 0))),
+                mask=np.arange(window_len) < k,
+                render_states=np.pad(np.array(states, np.int64), ((0, pad), (0, 0))),
+            )
+        )
+    return out
+
+
+def summary(ms: list[float]) -> dict[str, float]:
+    """Median, p99, mean and max of a list of milliseconds."""
+    a = np.asarray(ms)
+    return {
+        "n": len(a),
+        "median": round(float(np.median(a)), 3),
+        "p99": round(float(np.percentile(a, 99)), 3),
+        "mean": round(float(a.mean()), 3),
+        "max": round(float(a.max()), 3),
+    }
+
+
+def bench_gif_build(windows: list[Window], db: Path) -> dict[str, Any]:
+    """Render + encode per window (warm), and a first request through the GIF store (with the database)."""
+    registry = default_renderers()
+    entry = registry.find("FourRooms-v0", np.zeros((1, 2), np.int64))
+    entry.gif(real_states(windows[0].render_states, windows[0].mask))  # warm imageio's plugin
+    build = []
+    for w in windows:
+        t0 = time.perf_counter()
+        entry.gif(real_states(w.render_states, w.mask))
+        build.append(1000 * (time.perf_counter() - t0))
+    queue = FeedbackQueue(db)
+    ids = queue.enqueue(queue.ensure_run("gif-bench"), windows, [0.0] * len(windows))
+    store = GifStore(queue, registry)
+    first = []
+    for i in ids:
+        t0 = time.perf_counter()
+        store.gif(i)
+        first.append(1000 * (time.perf_counter() - t0))
+    return {"render_encode_ms": summary(build), "first_request_ms": summary(first)}
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc; 0 elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def _labeller(
+    client: httpx.AsyncClient,
+    name: str,
+    rounds: int,
+    stop_at: float,
+    lat: dict[str, list[float]],
+    think_s: float,
+) -> None:
+    for r in range(rounds):
+        await asyncio.sleep(think_s)
+        if time.monotonic() > stop_at:
+            return
+        t0 = time.perf_counter()
+        res = await client.post("/api/next", json={"labeller": name})
+        lat["next"].append(1000 * (time.perf_counter() - t0))
+        window = res.json()["window"]
+        if window is None:
+            return
+        t0 = time.perf_counter()
+        gif = await client.get(window["gif_url"])
+        lat["gif"].append(1000 * (time.perf_counter() - t0))
+        assert gif.status_code == 200 and gif.headers["content-type"] == "image/gif"
+        t0 = time.perf_counter()
+        res = await client.post(
+            f"/api/windows/{window['id']}/label", json={"score": 1 + r % 10, "labeller": name, "seconds": 1.0}
+        )
+        lat["label"].append(1000 * (time.perf_counter() - t0))
+        assert res.status_code == 201, res.text
+
+
+async def _load(
+    url: str, clients: int, rounds: int, max_seconds: float, think_s: float
+) -> dict[str, list[float]]:
+    lat: dict[str, list[float]] = {"next": [], "gif": [], "label": []}
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as client:
+        stop_at = time.monotonic() + max_seconds
+        await asyncio.gather(
+            *(_labeller(client, f"bench-{i}", rounds, stop_at, lat, think_s) for i in range(clients))
+        )
+    return lat
+
+
+def bench_latency(
+    windows: list[Window], db: Path, clients: int, rounds: int, max_seconds: float, think_s: float = 0.0
+) -> dict[str, Any]:
+    """Starts ``python -m webui`` on loopback, warms every GIF, then runs the labellers."""
+    queue = FeedbackQueue(db)
+    ids = queue.enqueue(
+        queue.ensure_run("latency-bench", label_budget=len(windows)),
+        windows,
+        list(np.linspace(1, 0, len(windows))),
+    )
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    server = subprocess.Popen(
+        [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port)], stdout=subprocess.DEVNULL
+    )
+    try:
+        with httpx.Client(base_url=url, timeout=10) as c:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    if c.get("/api/stats").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    if time.monotonic() > deadline or server.poll() is not None:
+                        raise
+                    time.sleep(0.2)
+            for i in ids:  # cached from here on
+                c.get(f"/api/windows/{i}/gif").raise_for_status()
+        cpu0, t0 = _cpu_seconds(server.pid), time.perf_counter()
+        lat = asyncio.run(_load(url, clients, rounds, max_seconds, think_s))
+        seconds, cpu = time.perf_counter() - t0, _cpu_seconds(server.pid) - cpu0
+    finally:
+        server.terminate()
+        server.wait(15)
+    out: dict[str, Any] = {k: summary(v) for k, v in lat.items() if v}
+    requests = sum(len(v) for v in lat.values())
+    out.update(
+        clients=clients,
+        seconds=round(seconds, 2),
+        requests=requests,
+        server_cpu_ms_per_request=round(1000 * cpu / max(requests, 1), 3),
+    )
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Runs both benchmarks, prints them and writes ``benchmarks/results/web.json``."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks.web_bench", description=__doc__)
+    p.add_argument("--windows", type=int, default=100, help="windows for the GIF build benchmark")
+    p.add_argument("--clients", type=int, default=16)
+    p.add_argument("--rounds", type=int, default=40, help="next -> GIF -> score loops per client")
+    p.add_argument("--think-ms", type=float, default=500.0, help="paced run: pause before each next window")
+    p.add_argument("--max-seconds", type=float, default=30.0, help="limit on each latency run")
+    p.add_argument("--out", type=Path, default=RESULTS)
+    a = p.parse_args(argv)
+    n = a.clients * a.rounds + a.clients
+    with tempfile.TemporaryDirectory() as tmp:
+        gif = bench_gif_build(four_rooms_windows(a.windows, seed=0), Path(tmp) / "gif.sqlite")
+        burst = bench_latency(
+            four_rooms_windows(n, seed=1), Path(tmp) / "burst.sqlite", a.clients, a.rounds, a.max_seconds
+        )
+        paced = bench_latency(
+            four_rooms_windows(n, seed=2),
+            Path(tmp) / "paced.sqlite",
+            a.clients,
+            a.rounds // 2,
+            a.max_seconds,
+            think_s=a.think_ms / 1000,
+        )
+    paced["think_ms"] = a.think_ms
+    result = {
+        "gif_build": gif,
+        "latency_ms": {"burst": burst, "paced": paced},
+        "goals_ms": GOALS_MS,
+        "met": {
+            "gif_build_median": gif["render_encode_ms"]["median"] <= GOALS_MS["gif_build_median"],
+            **{
+                f"{kind}_{run}": r[kind]["p99"] <= GOALS_MS[f"{kind}_p99"]
+                for run, r in (("burst", burst), ("paced", paced))
+                for kind in ("gif", "next")
+            },
+        },
+        "machine": {"cpus": os.cpu_count(), "loadavg_1m_at_end": round(os.getloadavg()[0], 2)},
+        "when": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()

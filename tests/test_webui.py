@@ -1,0 +1,227 @@
+import io
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+from conftest import random_four_rooms_windows
+from fastapi.testclient import TestClient
+from PIL import Image
+from pydantic import ValidationError
+
+from labeller.queue import FeedbackQueue
+from rp_callback.window import Window
+from webui.app import create_app
+from webui.settings import Settings
+
+TOKEN = "a-long-random-labeller-token"
+
+
+@pytest.fixture
+def db(tmp_path):
+    return tmp_path / "feedback.sqlite"
+
+
+@pytest.fixture
+def queue(db):
+    q = FeedbackQueue(db)
+    run = q.ensure_run("rooms", label_budget=40)  # env id "" as the callback stores it for a VecEnv
+    windows = random_four_rooms_windows(6)
+    q.enqueue(run, windows, priorities=[0.1, 0.5, 0.3, 0.9, 0.2, 0.4])
+    return q
+
+
+def _client(db, **kw):
+    return TestClient(create_app(Settings(db=db, **kw)))
+
+
+@pytest.fixture
+def client(db, queue):
+    return _client(db)
+
+
+def _next(client, who="ada", **kw):
+    res = client.post("/api/next", json={"labeller": who}, **kw)
+    assert res.status_code == 200, res.text
+    return res.json()["window"]
+
+
+def _label(client, window_id, score=7, who="ada", **kw):
+    return client.post(f"/api/windows/{window_id}/label", json={"score": score, "labeller": who}, **kw)
+
+
+def test_next_gives_the_highest_priority_window_and_no_truth(client, queue):
+    win = _next(client)
+    assert win["id"] == 4  # priority 0.9
+    assert set(win) == {"id", "run_id", "length", "gif_url", "lease_expires", "legend"}
+    assert win["length"] == queue.window(4).length
+    assert _next(client)["id"] == 4  # a reload gets the same lease back
+
+
+@pytest.mark.parametrize("score", [5.5, "7", True, False, 0, 11, -3, None, 7.0, [7], {"v": 7}])
+def test_scores_must_be_integers_from_1_to_10(client, score):
+    res = _label(client, 4, score=score)
+    assert res.status_code == 422
+    assert "score" in res.json()["detail"]
+    assert res.json()["errors"][0]["loc"] == ["score"]
+
+
+@pytest.mark.parametrize("score", [1, 10])
+def test_the_ends_of_the_scale_are_accepted(client, queue, score):
+    res = _label(client, 4, score=score)
+    assert res.status_code == 201, res.text
+    assert res.json() == {
+        "label_id": res.json()["label_id"],
+        "window_id": 4,
+        "score": score,
+        "labeller": "ada",
+    }
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        '{"score": 7, "labeller": ',
+        "not json",
+        '{"score": 7}',
+        '{"score": 7, "labeller": ""}',
+        '{"score": 7, "labeller": "a", "truth": 1}',
+    ],
+)
+def test_malformed_bodies_get_a_readable_422(client, body):
+    res = client.post("/api/windows/4/label", content=body, headers={"Content-Type": "application/json"})
+    assert res.status_code == 422
+    detail = res.json()["detail"]
+    assert isinstance(detail, str) and len(detail) > 5
+
+
+def test_a_label_stores_labeller_score_and_seconds(client, queue):
+    res = client.post("/api/windows/2/label", json={"score": 3, "labeller": " bo ", "seconds": 4.5})
+    assert res.status_code == 201
+    (scored,) = queue.labels_since(0)
+    assert (scored.window_id, scored.score) == (2, 3.0)
+    assert queue.counts()["labelled"] == 1
+    assert (
+        client.post("/api/windows/2/label", json={"score": 3, "labeller": "bo", "seconds": -1}).status_code
+        == 422
+    )
+
+
+def test_unknown_window_is_404(client):
+    assert _label(client, 999).status_code == 404
+    assert client.get("/api/windows/999/gif").status_code == 404
+    assert client.post("/api/windows/999/skip", json={"labeller": "ada"}).status_code == 404
+    assert "no window" in _label(client, 999).json()["detail"]
+
+
+def test_second_score_is_409(client):
+    assert _label(client, 3, 5).status_code == 201
+    res = _label(client, 3, 6, who="bo")
+    assert res.status_code == 409 and "already" in res.json()["detail"]
+    assert client.post("/api/windows/3/skip", json={"labeller": "bo"}).status_code == 409
+
+
+def test_skip_sets_the_window_aside(client, queue):
+    win = _next(client)
+    res = client.post(f"/api/windows/{win['id']}/skip", json={"labeller": "ada"})
+    assert res.status_code == 200 and res.json()["status"] == "skipped"
+    assert _next(client)["id"] != win["id"]
+    assert queue.counts()["skipped"] == 1
+
+
+def test_expired_lease_returns_the_window_to_the_pool(db, queue):
+    client = _client(db, lease_seconds=0.3)
+    first = _next(client, "ada")["id"]
+    assert _next(client, "bo")["id"] != first  # the lease holds
+    time.sleep(0.45)
+    assert _next(client, "cy")["id"] == first  # expired: the highest priority window again
+
+
+def test_concurrent_labellers_never_share_a_window(client):
+    names = [f"labeller-{i}" for i in range(6)]
+    with ThreadPoolExecutor(6) as pool:
+        got = list(pool.map(lambda n: _next(client, n)["id"], names))
+    assert len(set(got)) == 6
+    assert _next(client, "late") is None  # all six are leased
+    # asking again, each keeps their own window
+    assert [_next(client, n)["id"] for n in names] == got
+
+
+def test_gif_has_one_frame_per_step_and_is_cached(client, queue):
+    w = queue.window(1)
+    mask = np.zeros_like(w.mask)
+    mask[:4] = True
+    short = Window(w.obs, w.actions, w.next_obs, mask, w.render_states, w.truth)
+    (short_id,) = queue.enqueue(1, [short], [0.0])
+    for wid, length in ((1, w.length), (short_id, 4)):
+        res = client.get(f"/api/windows/{wid}/gif")
+        assert res.status_code == 200
+        assert res.headers["content-type"] == "image/gif"
+        assert Image.open(io.BytesIO(res.content)).n_frames == length
+    again = client.get("/api/windows/1/gif")
+    assert again.content == client.get("/api/windows/1/gif").content
+    with queue.engine.connect() as conn:
+        assert conn.exec_driver_sql("SELECT COUNT(*) FROM gifs").scalar_one() == 2
+
+
+def test_window_without_render_states_is_404_with_a_reason(client, queue):
+    w = queue.window(1)
+    (wid,) = queue.enqueue(1, [Window(w.obs, w.actions, w.next_obs, w.mask)], [0.0])
+    res = client.get(f"/api/windows/{wid}/gif")
+    assert res.status_code == 404 and "render states" in res.json()["detail"]
+
+
+def test_stats_show_progress_and_rp_figures_but_never_ground_truth(client, queue):
+    queue.record_metrics(1, 1000, {"rp_val_loss": 0.25, "labels_used": 1.0, "rp_truth_corr": 0.9})
+    _label(client, 4, 8)
+    s = client.get("/api/stats").json()
+    assert (s["labelled"], s["pending"], s["label_budget"]) == (1, 5, 40)
+    assert s["labels_per_minute"] > 0
+    keys = {m["key"] for m in s["metrics"]}
+    assert "rp_val_loss" in keys and "rp_truth_corr" not in keys
+    assert "truth" not in client.get("/api/stats").text and "truth" not in client.get("/").text
+
+
+def test_run_scope(db, queue):
+    other = queue.ensure_run("other", label_budget=5)
+    queue.enqueue(other, random_four_rooms_windows(1, seed=3), [5.0])
+    client = _client(db, run="rooms")
+    assert _next(client)["run_id"] == 1
+    assert client.get("/api/stats").json()["label_budget"] == 40
+    assert _next(_client(db, run="not-yet"), "bo") is None
+
+
+def test_token_guards_state_changes(db, queue):
+    client = _client(db, token=TOKEN)
+    assert client.post("/api/next", json={"labeller": "ada"}).status_code == 401
+    assert (
+        client.post("/api/next", json={"labeller": "ada"}, headers={"X-Labeller-Token": "nope"}).status_code
+        == 401
+    )
+    assert _label(client, 4).status_code == 401
+    win = _next(client, headers={"X-Labeller-Token": TOKEN})
+    assert _label(client, win["id"], headers={"X-Labeller-Token": TOKEN}).status_code == 201
+    assert client.get(f"/api/windows/{win['id']}/gif").status_code == 200  # reads need no token
+    assert client.get("/api/stats").status_code == 200
+
+
+def test_exposed_host_needs_a_token(db):
+    with pytest.raises(ValidationError, match="token"):
+        Settings(db=db, host="0.0.0.0")
+    with pytest.raises(ValidationError, match="empty"):
+        Settings(db=db, token="")
+    assert Settings(db=db, host="0.0.0.0", token=TOKEN).host == "0.0.0.0"
+    assert Settings(db=db, host="::1").host == "::1"
+
+
+def test_page_and_openapi(client):
+    page = client.get("/")
+    assert page.status_code == 200 and "labeller.js" in page.text
+    assert client.get("/static/labeller.js").status_code == 200
+    paths = client.get("/openapi.json").json()["paths"]
+    assert {
+        "/api/next",
+        "/api/windows/{window_id}/gif",
+        "/api/windows/{window_id}/label",
+        "/api/stats",
+    } <= set(paths)

@@ -1,0 +1,129 @@
+"""The JSON API: next window for a labeller, a window's GIF, submit a score, skip, stats. Routes stay thin."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from typing import Any
+
+from fastapi import APIRouter, Depends, HTTPException, Response
+from starlette.concurrency import run_in_threadpool
+
+from labeller.queue import AlreadyLabelledError, InvalidScoreError, UnknownWindowError
+from labeller.render import NoRendererError
+from webui.deps import GifsDep, QueueDep, RunDep, SettingsDep, WriteLockDep, require_token
+from webui.schemas import (
+    ErrorOut,
+    LabelIn,
+    LabelOut,
+    NextIn,
+    NextOut,
+    SkipIn,
+    SkipOut,
+    StatsOut,
+    ValidationErrorOut,
+    WindowOut,
+)
+from webui.stats import page_stats
+
+router = APIRouter(prefix="/api", tags=["labelling"])
+MALFORMED: dict[int | str, dict[str, Any]] = {422: {"model": ValidationErrorOut}}
+NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut, "description": "no such window"}}
+TOKEN: dict[int | str, dict[str, Any]] = {401: {"model": ErrorOut, "description": "labeller token missing"}}
+GIF_CACHE = "private, max-age=86400"  # a window's GIF never changes once built
+
+
+def _unknown(window_id: int) -> HTTPException:
+    return HTTPException(404, f"no window with id {window_id}; ask POST /api/next for a window to score")
+
+
+def _labelled(window_id: int) -> HTTPException:
+    return HTTPException(
+        409, f"window {window_id} already has a score; ask POST /api/next for another window"
+    )
+
+
+@router.post(
+    "/next", dependencies=[Depends(require_token)], responses={**MALFORMED, **TOKEN}, summary="Next window"
+)
+def next_window(
+    body: NextIn, queue: QueueDep, gifs: GifsDep, settings: SettingsDep, run_id: RunDep, writes: WriteLockDep
+) -> NextOut:
+    """Leases the most uncertain waiting window to the labeller (or returns the one they already hold)."""
+    with writes:
+        window_id = queue.next_window(body.labeller, settings.lease_seconds, run_id=run_id)
+    if window_id is None:
+        return NextOut(window=None, retry_after_s=settings.poll_seconds)
+    window = WindowOut(**asdict(gifs.view(window_id)), gif_url=f"/api/windows/{window_id}/gif")
+    return NextOut(window=window, retry_after_s=settings.poll_seconds)
+
+
+@router.get(
+    "/windows/{window_id}/gif",
+    response_class=Response,
+    responses={200: {"content": {"image/gif": {}}, "description": "a looping GIF"}, **NOT_FOUND},
+    summary="A window's GIF",
+)
+async def window_gif(window_id: int, gifs: GifsDep) -> Response:
+    """The window replayed from its render states: one frame per step, looping; built once, then cached."""
+    try:
+        data = gifs.in_memory(window_id) or await run_in_threadpool(gifs.gif, window_id)
+    except UnknownWindowError as e:
+        raise _unknown(window_id) from e
+    except NoRendererError as e:
+        raise HTTPException(404, f"window {window_id} cannot be replayed: {e}") from e
+    return Response(content=data, media_type="image/gif", headers={"Cache-Control": GIF_CACHE})
+
+
+@router.post(
+    "/windows/{window_id}/label",
+    status_code=201,
+    dependencies=[Depends(require_token)],
+    responses={
+        **NOT_FOUND,
+        409: {"model": ErrorOut, "description": "already labelled"},
+        **MALFORMED,
+        **TOKEN,
+    },
+    summary="Score a window",
+)
+def label_window(window_id: int, body: LabelIn, queue: QueueDep, writes: WriteLockDep) -> LabelOut:
+    """Stores an integer score 1..10 for the window, with the labeller and the seconds they took."""
+    try:
+        with writes:
+            label_id = queue.label(window_id, body.score, body.labeller, body.seconds)
+    except UnknownWindowError as e:
+        raise _unknown(window_id) from e
+    except AlreadyLabelledError as e:
+        raise _labelled(window_id) from e
+    except InvalidScoreError as e:
+        raise HTTPException(422, str(e)) from e
+    return LabelOut(label_id=label_id, window_id=window_id, score=body.score, labeller=body.labeller)
+
+
+@router.post(
+    "/windows/{window_id}/skip",
+    dependencies=[Depends(require_token)],
+    responses={
+        **NOT_FOUND,
+        409: {"model": ErrorOut, "description": "already labelled"},
+        **MALFORMED,
+        **TOKEN,
+    },
+    summary="Skip a window",
+)
+def skip_window(window_id: int, body: SkipIn, queue: QueueDep, writes: WriteLockDep) -> SkipOut:
+    """ "Can't tell": sets the window aside; it is not shown again."""
+    try:
+        with writes:
+            queue.skip(window_id, body.labeller)
+    except UnknownWindowError as e:
+        raise _unknown(window_id) from e
+    except AlreadyLabelledError as e:
+        raise _labelled(window_id) from e
+    return SkipOut(window_id=window_id, status="skipped")
+
+
+@router.get("/stats", summary="Progress and RP figures")
+def stats(queue: QueueDep, settings: SettingsDep, run_id: RunDep) -> StatsOut:
+    """Labelled, pending and budget, labels per minute, and the trainer's latest RP figures (no ground truth)."""
+    return page_stats(queue, run_id, settings.run)

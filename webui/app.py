@@ -1,0 +1,92 @@
+"""The app factory: one FastAPI app over the SQLite queue file the trainer writes."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+from fastapi.templating import Jinja2Templates
+
+from labeller.queue import FeedbackQueue
+from labeller.render import default_renderers
+from webui.api import router
+from webui.deps import SettingsDep
+from webui.gifs import GifStore
+from webui.settings import Settings
+
+HERE = Path(__file__).parent
+
+
+def readable_errors(errors: list[dict]) -> tuple[str, list[dict]]:
+    """One line saying what is wrong with a request, and the per-field list (without echoing inputs)."""
+    fields, parts = [], []
+    for err in errors:
+        loc = [p for p in err.get("loc", ()) if p != "body"]
+        msg = str(err.get("msg", "invalid"))
+        if err.get("type") == "json_invalid":
+            msg = 'the body is not valid JSON; send e.g. {"score": 7, "labeller": "ada"}'
+        fields.append({"loc": loc, "msg": msg, "type": str(err.get("type", ""))})
+        parts.append(f"{'.'.join(map(str, loc))}: {msg}" if loc else msg)
+    return "; ".join(parts) or "malformed request", fields
+
+
+async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    detail, fields = readable_errors(list(exc.errors()))
+    return JSONResponse(status_code=422, content={"detail": detail, "errors": fields})
+
+
+def create_app(settings: Settings) -> FastAPI:
+    """The labelling app: page, JSON API (documented at ``/docs``) and static files.
+
+    Opens the queue at ``settings.db`` (WAL, busy timeout; created if missing unless ``create_db`` is off), so
+    the web server may start before the trainer.
+    """
+    queue = FeedbackQueue(settings.db, create=settings.create_db)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        yield
+        queue.engine.dispose()  # close pooled connections, so the WAL is checkpointed on the way out
+
+    app = FastAPI(
+        title="Trajectory feedback labeller",
+        summary="Score short windows of an agent's behaviour 1..10 while it trains.",
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.queue = queue
+    app.state.run_ids = {}
+    app.state.write_lock = threading.Lock()
+    app.state.gifs = GifStore(
+        queue,
+        default_renderers(settings.cell_pixels, settings.frame_ms, settings.last_frame_ms),
+        memory_items=settings.gif_memory_items,
+        write_lock=app.state.write_lock,
+    )
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.include_router(router)
+    app.mount("/static", StaticFiles(directory=HERE / "static"), name="static")
+    templates = Jinja2Templates(directory=HERE / "templates")
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    def page(request: Request, settings: SettingsDep) -> HTMLResponse:
+        return templates.TemplateResponse(
+            request,
+            "index.html",
+            {
+                "token_required": settings.token is not None,
+                "poll_ms": int(settings.poll_seconds * 1000),
+                "run": settings.run,
+                "db_name": settings.db.name,
+            },
+        )
+
+    return app

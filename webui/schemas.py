@@ -1,0 +1,123 @@
+"""Request and response bodies of the labelling API (what FastAPI validates and documents)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, StringConstraints
+
+LabellerName = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=100),
+    Field(description="who is scoring: a name given once on the page", examples=["ada"]),
+]
+
+
+class Body(BaseModel):
+    """Request bodies refuse unknown fields, so a typo is a 422, not a silently ignored value."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class NextIn(Body):
+    """Ask for the next window to score."""
+
+    labeller: LabellerName
+
+
+class LabelIn(Body):
+    """A score for one window."""
+
+    score: Annotated[StrictInt, Field(ge=1, le=10, description="an integer from 1 (worst) to 10 (best)")]
+    labeller: LabellerName
+    seconds: (
+        Annotated[
+            float,
+            Field(
+                ge=0, le=86_400, strict=True, allow_inf_nan=False, description="seconds spent on this window"
+            ),
+        ]
+        | None
+    ) = None
+
+
+class SkipIn(Body):
+    """ "Can't tell": set the window aside."""
+
+    labeller: LabellerName
+
+
+class WindowOut(BaseModel):
+    """A window leased to the labeller who asked. Never carries the window's true return."""
+
+    id: int
+    run_id: int
+    length: int = Field(description="real steps in the window: the GIF has one frame per step")
+    gif_url: str
+    lease_expires: float | None = Field(description="unix time when the window returns to the pool")
+    legend: str = Field(description="what the GIF's colours mean")
+
+
+class NextOut(BaseModel):
+    """The next window, or None when nothing is waiting (ask again after ``retry_after_s``)."""
+
+    window: WindowOut | None
+    retry_after_s: float
+
+
+class LabelOut(BaseModel):
+    """A stored score: it is on disk before this response is sent."""
+
+    label_id: int
+    window_id: int
+    score: int
+    labeller: str
+
+
+class SkipOut(BaseModel):
+    """A window set aside."""
+
+    window_id: int
+    status: str
+
+
+class Metric(BaseModel):
+    """One of the trainer's latest figures."""
+
+    key: str
+    label: str
+    value: float
+
+
+class StatsOut(BaseModel):
+    """Progress of the labelling and the reward model's latest figures (no ground truth)."""
+
+    run: str | None
+    labelled: int
+    pending: int
+    leased: int
+    skipped: int
+    label_budget: int | None
+    labels_per_minute: float = Field(description="over the last five minutes")
+    metrics: list[Metric]
+
+
+class ErrorOut(BaseModel):
+    """What went wrong and how to fix it."""
+
+    detail: str
+
+
+class FieldError(BaseModel):
+    """One invalid field."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationErrorOut(BaseModel):
+    """A malformed request: ``detail`` is one readable line, ``errors`` lists each field."""
+
+    detail: str
+    errors: list[FieldError]

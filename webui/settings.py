@@ -1,0 +1,58 @@
+"""The web app's settings: one pydantic model, read from arguments or ``WEBUI_*`` environment variables."""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def is_loopback(host: str) -> bool:
+    """True for ``localhost`` and loopback addresses (127.0.0.0/8, ::1)."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class Settings(BaseSettings):
+    """Where the queue is, how the server is exposed, and how windows are leased and replayed.
+
+    Every field can also come from the environment, e.g. ``WEBUI_TOKEN=...`` (keeps the token out of ``ps``).
+    """
+
+    model_config = SettingsConfigDict(env_prefix="WEBUI_", frozen=True, extra="forbid")
+
+    db: Path = Field(description="the SQLite queue file the trainer writes (created if missing)")
+    host: str = Field("127.0.0.1", description="address to bind; anything but loopback needs a token")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
+    token: SecretStr | None = Field(
+        None, description="labeller token; when set, state-changing requests need X-Labeller-Token"
+    )
+    lease_seconds: float = Field(120.0, gt=0, description="how long a window shown to one labeller is theirs")
+    run: str | None = Field(
+        None, description="serve only this run's windows (default: every run in the file)"
+    )
+    create_db: bool = Field(True, description="create the queue file if the trainer has not yet")
+    cell_pixels: int = Field(16, ge=2, le=64, description="four rooms: pixels per grid cell in the GIF")
+    frame_ms: int = Field(300, ge=20, le=10_000, description="GIF: milliseconds per step")
+    last_frame_ms: int = Field(1200, ge=20, le=60_000, description="GIF: pause on the last step")
+    gif_memory_items: int = Field(512, ge=0, description="GIFs also kept in memory (most recent first)")
+    poll_seconds: float = Field(
+        2.0, gt=0, description="page: wait before asking again when nothing is queued"
+    )
+
+    @model_validator(mode="after")
+    def _exposure_needs_token(self) -> Settings:
+        if self.token is not None and not self.token.get_secret_value():
+            raise ValueError("token must not be empty: pass a long random string or leave it unset")
+        if not is_loopback(self.host) and self.token is None:
+            raise ValueError(
+                f"refusing to serve on {self.host!r} without a labeller token: anyone who can reach it could "
+                "score windows. Set --token (or WEBUI_TOKEN) to a long random string, or bind 127.0.0.1"
+            )
+        return self

@@ -1,0 +1,168 @@
+// The labelling page: lease the next window, show its GIF, send a score (keys 1-9, 0 = 10, s, r), repeat.
+// User data (the labeller's name, server messages) only ever goes into textContent, never innerHTML.
+"use strict";
+
+(function () {
+  const body = document.body;
+  const tokenRequired = body.dataset.tokenRequired === "true";
+  const pollMs = Number(body.dataset.pollMs) || 2000;
+  const $ = (id) => document.getElementById(id);
+  const img = $("replay");
+  const state = { name: localStorage.getItem("labeller") || "", token: localStorage.getItem("labellerToken") || "",
+                  window: null, shownAt: 0, busy: false, replays: 0, pollTimer: 0 };
+
+  function say(text) { $("message").textContent = text; }
+
+  async function api(method, path, payload) {
+    const headers = { "Content-Type": "application/json" };
+    if (state.token) headers["X-Labeller-Token"] = state.token;
+    const res = await fetch(path, { method, headers, body: payload === undefined ? undefined : JSON.stringify(payload) });
+    let data = null;
+    try { data = await res.json(); } catch (e) { data = null; }
+    if (res.status === 401) askName("The labeller token is missing or wrong.");
+    return { status: res.status, ok: res.ok, data };
+  }
+
+  function setButtons(enabled) {
+    document.querySelectorAll("#scores button, #skip, #replay-button").forEach((b) => { b.disabled = !enabled; });
+  }
+
+  function show(win) {
+    state.window = win;
+    state.replays = 0;
+    img.dataset.windowId = String(win.id);
+    img.dataset.length = String(win.length);
+    img.dataset.loaded = "false";
+    img.src = win.gif_url;
+    $("legend").textContent = win.legend;
+    say("Window " + win.id + ": " + win.length + " steps.");
+    setButtons(true);
+  }
+
+  async function next() {
+    clearTimeout(state.pollTimer);
+    const res = await api("POST", "/api/next", { labeller: state.name });
+    if (res.status === 401) return;
+    if (!res.ok) { say(res.data && res.data.detail ? String(res.data.detail) : "The server did not answer; retrying."); }
+    if (res.ok && res.data.window) { show(res.data.window); return; }
+    state.window = null;
+    img.removeAttribute("src");
+    delete img.dataset.windowId;
+    setButtons(false);
+    if (res.ok) say("No windows waiting: the trainer queues them as it trains. Checking again shortly.");
+    state.pollTimer = setTimeout(next, res.ok ? res.data.retry_after_s * 1000 || pollMs : pollMs);
+  }
+
+  async function send(kind, score) {
+    const win = state.window;
+    if (!win || state.busy) return;
+    state.busy = true;
+    setButtons(false);
+    const seconds = state.shownAt ? (performance.now() - state.shownAt) / 1000 : null;
+    const path = "/api/windows/" + win.id + "/" + kind;
+    const payload = kind === "label" ? { score, labeller: state.name, seconds } : { labeller: state.name };
+    try {
+      const res = await api("POST", path, payload);
+      if (res.ok || res.status === 404 || res.status === 409) {
+        if (!res.ok) say(String(res.data.detail));
+        await next();
+        refreshStats();
+      } else {
+        say(res.data && res.data.detail ? String(res.data.detail) : "Not saved; try again.");
+        setButtons(true);
+      }
+    } catch (e) {
+      say("Not saved (no connection); try again.");
+      setButtons(true);
+    } finally {
+      state.busy = false;
+    }
+  }
+
+  function replay() {
+    if (!state.window) return;
+    state.replays += 1;
+    img.src = state.window.gif_url + "?replay=" + state.replays;  // a new URL restarts the GIF at frame 0
+  }
+
+  img.addEventListener("load", () => {
+    if (img.dataset.loaded !== "true" && state.replays === 0) state.shownAt = performance.now();
+    img.dataset.loaded = "true";
+  });
+  img.addEventListener("error", () => {
+    if (state.window) say("This window cannot be replayed; press s to skip it.");
+  });
+
+  function formatValue(v) { return Math.abs(v) >= 100 || Number.isInteger(v) ? String(Math.round(v)) : v.toFixed(3); }
+
+  async function refreshStats() {
+    try {
+      const res = await api("GET", "/api/stats");
+      if (!res.ok) return;
+      const s = res.data;
+      $("stat-labelled").textContent = String(s.labelled);
+      $("stat-budget").textContent = s.label_budget === null ? "none" : String(s.label_budget);
+      $("stat-pending").textContent = String(s.pending);
+      $("stat-leased").textContent = String(s.leased);
+      $("stat-skipped").textContent = String(s.skipped);
+      $("stat-rate").textContent = s.labels_per_minute.toFixed(1);
+      const dl = $("metrics");
+      dl.replaceChildren();
+      for (const m of s.metrics) {
+        const dt = document.createElement("dt");
+        dt.textContent = m.label;
+        const dd = document.createElement("dd");
+        dd.textContent = formatValue(m.value);
+        dl.append(dt, dd);
+      }
+      if (!s.metrics.length) { const dd = document.createElement("dd"); dd.textContent = "none yet"; dl.append(dd); }
+    } catch (e) { /* the next refresh will try again */ }
+  }
+
+  function askName(reason) {
+    $("labelling").hidden = true;
+    $("who").hidden = true;
+    $("name-form").hidden = false;
+    $("name").value = state.name;
+    if (reason) say(reason);
+    $("name").focus();
+  }
+
+  function start() {
+    $("name-form").hidden = true;
+    $("labelling").hidden = false;
+    $("who").hidden = false;
+    $("labeller-name").textContent = state.name;
+    refreshStats();
+    next();
+  }
+
+  $("name-form").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    const name = $("name").value.trim();
+    if (!name) return;
+    state.name = name;
+    localStorage.setItem("labeller", name);
+    if (tokenRequired) { state.token = $("token").value; localStorage.setItem("labellerToken", state.token); }
+    start();
+  });
+  $("change-name").addEventListener("click", () => askName(""));
+  document.querySelectorAll("#scores button").forEach((b) => {
+    b.addEventListener("click", () => send("label", Number(b.dataset.score)));
+  });
+  $("skip").addEventListener("click", () => send("skip"));
+  $("replay-button").addEventListener("click", replay);
+
+  document.addEventListener("keydown", (ev) => {
+    if (ev.target instanceof HTMLInputElement || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+    if (ev.key >= "1" && ev.key <= "9") send("label", Number(ev.key));
+    else if (ev.key === "0") send("label", 10);
+    else if (ev.key === "s" || ev.key === "S") send("skip");
+    else if (ev.key === "r" || ev.key === "R") replay();
+    else return;
+    ev.preventDefault();
+  });
+
+  setInterval(refreshStats, 5000);
+  if (state.name && (!tokenRequired || state.token)) start(); else askName("");
+})();

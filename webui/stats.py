@@ -1,0 +1,60 @@
+"""What the page shows about progress: counts, budget, labelling rate and the trainer's figures.
+
+Only figures named in ``PAGE_METRICS`` leave the server: the trainer also records diagnostics derived from the
+ground truth (``rp_truth_corr``), and a person scoring windows must never see those.
+"""
+
+from __future__ import annotations
+
+import time
+
+from sqlalchemy import func, select
+
+from labeller.models import LabelRow
+from labeller.queue import FeedbackQueue
+from webui.schemas import Metric, StatsOut
+
+PAGE_METRICS: dict[str, str] = {
+    "rp_val_loss": "RP validation loss",
+    "rp_train_loss": "RP training loss",
+    "fits": "RP fits",
+    "labels_used": "labels used by the RP",
+    "windows_queued": "windows queued",
+    "success": "agent success rate",
+    "eval_success": "agent success rate",
+    "ep_rew_mean": "agent return",
+}
+RATE_WINDOW_S = 300.0
+
+
+def labels_per_minute(queue: FeedbackQueue, run_id: int | None, now: float | None = None) -> float:
+    """Labels per minute over the last five minutes (or since the first of them, if later)."""
+    now = time.time() if now is None else now
+    q = select(func.count(), func.min(LabelRow.created_at)).where(LabelRow.created_at >= now - RATE_WINDOW_S)  # type: ignore[arg-type]
+    if run_id is not None:
+        q = q.where(LabelRow.run_id == run_id)  # type: ignore[arg-type]
+    with queue.engine.connect() as conn:
+        n, first = conn.execute(q).one()
+    if not n:
+        return 0.0
+    return 60.0 * n / max(60.0, now - float(first))
+
+
+def page_stats(queue: FeedbackQueue, run_id: int | None, run_name: str | None) -> StatsOut:
+    """Counts, budget, rate and the allowed trainer figures for the run (``run_id`` None: every run)."""
+    counts = queue.counts(run_id)
+    runs = [r for r in queue.runs() if run_id is None or r.id == run_id]
+    budgets = [r.label_budget for r in runs if r.label_budget is not None]
+    latest = queue.latest_metrics(run_id)
+    return StatsOut(
+        run=run_name,
+        labelled=counts["labelled"],
+        pending=counts["pending"],
+        leased=counts["leased"],
+        skipped=counts["skipped"],
+        label_budget=sum(budgets) if budgets else None,
+        labels_per_minute=round(labels_per_minute(queue, run_id), 2),
+        metrics=[
+            Metric(key=k, label=label, value=latest[k]) for k, label in PAGE_METRICS.items() if k in latest
+        ],
+    )

@@ -18,7 +18,7 @@ $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
-	$(PY) -m pip install -q -e ".[web,dev]"
+	$(PY) -m pip install -q -e ".[web,dev,mujoco]"
 	touch $@
 
 # Four-rooms PPO with the callback. SCORER=human (default) also serves the labelling page;

@@ -177,7 +177,23 @@ def default_renderers(
             accepts=_looks_like_grid_cells,
         ),
     )
+    registry.register(
+        "SparseHopper-v0",
+        RendererEntry(
+            name="hopper-320x240-cheap-v1",
+            legend="The Hopper, slowed down so the window lasts about a second; the camera is fixed, so "
+            "forward progress shows as the body moving across the floor.",
+            gif=_hopper_gif,
+            accepts=lambda s: s.ndim == 2 and s.shape[1] == 12 and np.issubdtype(s.dtype, np.floating),
+        ),
+    )
     return registry
+
+
+def _hopper_gif(states: np.ndarray) -> bytes:
+    from labeller.render_hopper import hopper_gif  # mujoco is imported only when a Hopper window is shown
+
+    return hopper_gif(states)
 
 
 def encode_gif(clip: Clip, frame_ms: int = 250, last_frame_ms: int = 1000) -> bytes:

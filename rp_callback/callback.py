@@ -117,6 +117,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 self.model.action_space,  # type: ignore[arg-type]
                 self.config.net,
                 seed=self.config.seed,
+                window_len=self.config.window_len,
             )
         self.off_policy = isinstance(self.model, OffPolicyAlgorithm)
         self.sync_every = self.config.sync_every or (1000 if self.off_policy else 1)

@@ -26,7 +26,8 @@ class RewardNetConfig:
     )
     ensemble_size: int = 5  # members, each fit on its own bootstrap resample
     hidden: tuple[int, ...] = (64, 64)  # widths of each member's hidden layers (ReLU)
-    prior_scale: float = 0.2  # std of each member's fixed random prior function, label units (0: none)
+    prior_scale: float | None = None  # std of each member's random prior function f; None: 0.2 for the
+    # potential form (a window return is f(end) - f(start)), 0.2 / window_len for "free"/"sas" (a sum of W f's)
     prior_gain: float = 5.0  # the prior's length scale is ~1/gain in scaled input units
     prior_features: int = 64  # random Fourier features of the prior
     lr: float = 3e-3  # Adam learning rate

@@ -165,6 +165,7 @@ class RewardModel(nn.Module):
     nothing (a bump into a wall, standing still) earns exactly 0.
     """
 
+    prior_scale: Tensor
     r_mean: Tensor
     r_std: Tensor
     phi_center: Tensor
@@ -176,9 +177,16 @@ class RewardModel(nn.Module):
         action_space: spaces.Discrete | spaces.Box,
         config: RewardNetConfig | None = None,
         seed: int = 0,
+        window_len: int = 10,
     ) -> None:
         super().__init__()
         self.config = config or RewardNetConfig()
+        # The prior's per-step scale, so that a window return's prior std is about 0.2 label units whatever
+        # the form: f(end) - f(start) for the potential form, a sum of W terms for the others.
+        scale = self.config.prior_scale
+        if scale is None:
+            scale = 0.2 if self.config.form == "potential" else 0.2 / window_len
+        self.register_buffer("prior_scale", torch.tensor(float(scale)))
         self.observation_space = observation_space
         self.action_space = action_space
         self.feat = Featurizer(observation_space, action_space)
@@ -202,8 +210,8 @@ class RewardModel(nn.Module):
     def f(self, x: Tensor) -> Tensor:
         """The members' scalar function (Phi, or r): trained net plus scaled fixed prior; (K?, N, in) -> (K, N)."""
         out = self.net(x)
-        if self.config.prior_scale:
-            out = out + self.config.prior_scale * self.prior(x)
+        if self.config.prior_scale != 0:
+            out = out + self.prior_scale * self.prior(x)
         return out
 
     @property

@@ -38,6 +38,7 @@ def fit_reward_model(
         raise ValueError("fit_reward_model needs at least one scored window")
     if cfg.reinit:
         fresh = RewardModel(model.observation_space, model.action_space, cfg, seed=int(rng.integers(2**31)))
+        fresh.prior_scale.copy_(model.prior_scale)
         model.load_state_dict(fresh.state_dict())
     order = rng.permutation(n)
     n_val = int(round(n * cfg.val_fraction)) if n >= 10 else 0

@@ -63,8 +63,10 @@ def test_registry_by_id_prefix_fallback_and_refusal():
     registry = default_renderers()
     cells = np.zeros((3, 2), dtype=np.int64)
     assert registry.find("experiments:FourRooms-v0", cells).name.startswith("four-rooms")
+    # qpos/qvel states of an unknown id fall back on the Hopper renderer; other shapes have none
+    assert registry.find("Hopper-v5", np.zeros((3, 12))).name.startswith("hopper")
     with pytest.raises(NoRendererError, match="no renderer"):
-        registry.find("Hopper-v5", np.zeros((3, 12)))  # qpos/qvel: no renderer registered yet
+        registry.find("Walker2d-v5", np.zeros((3, 18)))
     with pytest.raises(NoRendererError):
         real_states(None, np.ones(3, dtype=bool))
 

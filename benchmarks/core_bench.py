@@ -125,9 +125,48 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
     }
 
 
+def sac_hopper_overhead(steps: int, rounds: int) -> dict[str, Any]:
+    """SAC on sparse Hopper (64x64 nets, one env): plain vs + callback with a frozen RP (fitted on random windows)."""
+    import gymnasium as gym
+    from stable_baselines3 import SAC
+
+    env = gym.make("SparseHopper-v0")
+    rm = RewardModel(env.observation_space, env.action_space, RewardNetConfig(form="sas"), window_len=25)  # type: ignore[arg-type]
+    rm.n_labels.fill_(1)  # a frozen model that pays a reward (its weights need not be fitted for timing)
+
+    def learn(with_callback: bool) -> float:
+        algo = SAC(
+            "MlpPolicy",
+            gym.make("SparseHopper-v0"),
+            learning_starts=100,
+            policy_kwargs={"net_arch": [64, 64]},
+            seed=0,
+        )
+        cb = TrajectoryFeedbackCallback(db=None, reward_model=rm, reward_scale=1.0) if with_callback else None
+        t0 = time.perf_counter()
+        algo.learn(steps, callback=cb)
+        return steps / (time.perf_counter() - t0)
+
+    rates: dict[str, list[float]] = {"plain": [], "frozen": []}
+    for _ in range(rounds):
+        rates["plain"].append(learn(False))
+        rates["frozen"].append(learn(True))
+    med = {k: float(np.median(v)) for k, v in rates.items()}
+    return {
+        "steps_per_run": steps,
+        "rounds": rounds,
+        "steps_per_s": med,
+        "ratio_frozen": med["frozen"] / med["plain"],
+        "goal": 0.97,
+    }
+
+
 # --- 2. reward-model costs ---------------------------------------------------------------------------------
 def rp_costs(quick: bool) -> dict[str, Any]:
     out: dict[str, Any] = {}
+    torch.optim.Adam(
+        [torch.zeros(1, requires_grad=True)]
+    )  # the first optimizer imports torch._dynamo (~4 s, once)
     for n in (500,) if quick else (500, 2000):
         labels = labelled(n, seed=n)
         fresh = [model(seed=s) for s in range(2 if quick else 3)]
@@ -219,6 +258,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default="benchmarks/results/core.json")
+    p.add_argument("--no-hopper", action="store_true", help="skip the SAC Hopper overhead (needs mujoco)")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as d:
@@ -230,6 +270,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "scaling": scaling(a.quick),
             "ppo_overhead": ppo_overhead(4096 if a.quick else 61_440, 1 if a.quick else 3, tmp),
         }
+        if not a.no_hopper:
+            results["sac_hopper_overhead"] = sac_hopper_overhead(
+                300 if a.quick else 3000, 1 if a.quick else 3
+            )
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
@@ -246,6 +290,10 @@ def format_report(r: dict[str, Any]) -> str:
     lines.append(
         f"| PPO four rooms + callback, retraining (ratio of steps/s) | {ppo['ratio_retraining']:.3f} | >= 0.90 |"
     )
+    if "sac_hopper_overhead" in r:
+        lines.append(
+            f"| SAC sparse Hopper + callback, frozen RP (ratio of steps/s) | {r['sac_hopper_overhead']['ratio_frozen']:.3f} | >= 0.97 |"
+        )
     for k, v in rp.items():
         if k != "goal":
             goal = rp["goal"].get(k, "")

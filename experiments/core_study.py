@@ -45,6 +45,31 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "budget": 200,
         "form": "potential",
     },
+    "feedback-potential-b100-noprior": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "prior_scale": 0.0,
+    },
+    "feedback-potential-b100-smoothprior": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "prior_gain": 1.0,
+    },
+    "feedback-continuous-b100": {"reward": "feedback", "scorer": "continuous", "budget": 100},
+    "feedback-potential-b100-range6": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "score_range": 6.0,
+    },
+    "feedback-potential-b100-ent03": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "ent_coef": 0.03,
+    },
 }
 
 
@@ -94,6 +119,7 @@ def run(a: StudyArgs) -> dict[str, Any]:
     (out / "results.json").write_text(json.dumps(results, indent=2))
     write_csv(out / "results.csv", rows)
     plot_curves(out / "curves.png", rows, "Four rooms, PPO: success vs transitions")
+    (out / "table.md").write_text(format_table(results["aggregate"]) + "\n")
     print(format_table(results["aggregate"]))
     return results
 

@@ -50,8 +50,11 @@ class Args:
     uniform_fraction: float = 0.25
     budget_horizon: float = 0.8  # spend the label budget over this fraction of the run
     noise_std: float = 1.0  # score points, for --scorer noisy
+    score_range: float = 0.0  # the window return mapped onto 1 and 10 is -R..R (progress); 0: the whole -W..W
     reward_scale: float = 0.1  # feedback: r_env + reward_scale * r_hat / sigma
     optimism: float = 0.0
+    prior_scale: float = -1.0  # std of the ensemble's random prior per member; < 0: the library's default
+    prior_gain: float = 5.0  # the prior's length scale is ~1/gain in scaled observation units
     dense_scale: float = 0.1  # dense baseline: r_env + dense_scale * truth
     n_envs: int = 8
     n_steps: int = 256  # PPO rollout length per sub-env
@@ -163,6 +166,8 @@ def main(a: Args) -> dict[str, Any]:
     elif a.reward == "feedback":
         # A window's true return spans [-W, W] for progress and [-W, 0] for dijkstra: mapped onto 1..10.
         low, high = {"progress": (-a.window_len, a.window_len), "dijkstra": (-a.window_len, 0.0)}[a.truth]
+        if a.score_range > 0:
+            low, high = (-a.score_range, a.score_range) if a.truth == "progress" else (-a.score_range, 0.0)
         noise = a.noise_std if a.scorer == "noisy" else 0.0
         scorer = (
             None
@@ -181,6 +186,8 @@ def main(a: Args) -> dict[str, Any]:
             threshold=a.threshold,
             uniform_fraction=a.uniform_fraction,
             budget_horizon=a.budget_horizon,
+            prior_scale=None if a.prior_scale < 0 else a.prior_scale,
+            prior_gain=a.prior_gain,
             reward_scale=a.reward_scale,
             optimism=a.optimism,
             seed=a.seed,

@@ -21,13 +21,36 @@ if TYPE_CHECKING:
     from labeller.scorer import Scorer
 
 
+RELABEL_EVERY = 64  # off-policy: steps between shaping the newest stored transitions in one batch
+
+
+class RolloutRecord:
+    """The (obs, action, next_obs) of each step of an on-policy rollout, indexed like SB3's rollout buffer."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.arrays: list[np.ndarray] = []
+
+    def record(self, pos: int, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
+        if not self.arrays:
+            self.arrays = [np.zeros((self.size, *x.shape), dtype=x.dtype) for x in (obs, actions, next_obs)]
+        for store, x in zip(self.arrays, (obs, actions, next_obs), strict=True):
+            store[pos] = x
+
+    def get(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The first ``n`` steps, flattened to (n * n_envs, ...)."""
+        o, a, x = (arr[:n].reshape(n * arr.shape[1], *arr.shape[2:]) for arr in self.arrays)
+        return o, a, x
+
+
 class TrajectoryFeedbackCallback(BaseCallback):
     """Learns a reward from 1..10 scores of short windows while an SB3 agent trains, and pays it to the agent.
 
-    The learner sees ``r_env + reward_scale * r_hat / sigma``, added in ``_on_step`` before the transition is
-    stored, so for PPO it is in the rollout buffer before returns and advantages are computed, and SB3's
-    time-out bootstrap is kept (added to, never overwritten). For off-policy algorithms the replay buffer's
-    rewards are recomputed after every reward-model update.
+    The learner sees ``r_env + reward_scale * r_hat / sigma``. For on-policy algorithms (PPO) the whole
+    rollout is shaped in one batch at rollout end, added to the stored rewards (so SB3's time-out bootstrap
+    is kept, never overwritten), and returns and advantages are recomputed before the policy update. For
+    off-policy algorithms (SAC, DQN) the newest stored transitions are shaped every 64 steps in one batch and
+    the whole replay buffer is relabelled after every reward-model update.
 
     Args:
         db: path of the SQLite queue (created if missing), or an open ``FeedbackQueue``. None only with a
@@ -124,6 +147,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self.off_policy:
             rb = self.model.replay_buffer  # type: ignore[attr-defined]
             self._env_rewards = np.zeros_like(rb.rewards)
+            self._unshaped_from, self._steps_since_flush = rb.pos, 0
+        else:
+            self._rollout = RolloutRecord(self.model.rollout_buffer.buffer_size)  # type: ignore[attr-defined]
         if not self.train_reward_model:
             return
         self.buffer = WindowBuffer(
@@ -159,35 +185,75 @@ class TrajectoryFeedbackCallback(BaseCallback):
         assert self.reward_model is not None
         loc = self.locals
         obs: np.ndarray = self.model._last_obs  # type: ignore[assignment]  # pre-step obs: SB3 replaces it after this hook
-        actions = loc.get("clipped_actions", loc["actions"])
+        actions = np.asarray(loc.get("clipped_actions", loc["actions"]))
         dones, infos, rewards = loc["dones"], loc["infos"], loc["rewards"]
-        next_obs = np.array(loc["new_obs"], copy=True)
-        for i, done in enumerate(dones):
-            if done and "terminal_observation" in infos[i]:
-                next_obs[i] = infos[i]["terminal_observation"]
         if self.off_policy:
             rb = self.model.replay_buffer  # type: ignore[attr-defined]
             self._env_rewards[rb.pos] = rewards  # this step's env reward, where the buffer will store it
-        if self.reward_model.trained:
-            r_hat = self.config.reward_scale * self.reward_model.agent_reward(
-                obs, actions, next_obs, normalize=self.config.normalize_reward, optimism=self.config.optimism
-            )
-            bad = ~np.isfinite(r_hat)
-            if bad.any():
-                self.stats["nonfinite_dropped"] += int(bad.sum())
-                r_hat[bad] = 0.0
-            rewards += r_hat.astype(rewards.dtype)  # in place: this array is what SB3 stores next
+            self._steps_since_flush += 1
+            if self._steps_since_flush >= RELABEL_EVERY:
+                self._shape_new_transitions()
+        else:
+            # Kept until rollout end, where the whole rollout is shaped in one batch (see _shape_rollout).
+            next_obs = np.array(loc["new_obs"], copy=True)
+            for i, done in enumerate(dones):
+                if done and "terminal_observation" in infos[i]:
+                    next_obs[i] = infos[i]["terminal_observation"]
+            self._rollout.record(self.model.rollout_buffer.pos, obs, actions, next_obs)  # type: ignore[attr-defined]
         if self.train_reward_model:
             self._collect(obs, actions, dones, infos)
         return True
 
     def _on_rollout_end(self) -> None:
+        if not self.off_policy:
+            self._shape_rollout()
         if self.train_reward_model and self.num_timesteps - self._last_sync >= self.sync_every:
             self.sync()
 
     def _on_training_end(self) -> None:
+        if self.off_policy:
+            self._shape_new_transitions()
         if self.train_reward_model:
             self.sync()
+
+    # --- shaping the learner's reward ----------------------------------------------------------------------
+    def _shaped(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``reward_scale * r_hat`` for a batch of transitions, non-finite values zeroed (and counted)."""
+        assert self.reward_model is not None
+        r_hat = self.config.reward_scale * self.reward_model.agent_reward(
+            obs, actions, next_obs, normalize=self.config.normalize_reward, optimism=self.config.optimism
+        )
+        bad = ~np.isfinite(r_hat)
+        if bad.any():
+            self.stats["nonfinite_dropped"] += int(bad.sum())
+            r_hat[bad] = 0.0
+        return r_hat
+
+    def _shape_rollout(self) -> None:
+        """Adds the learned reward to the whole rollout buffer in one batch, then recomputes returns/advantages.
+
+        SB3 has already added the time-out bootstrap ``gamma * V(terminal_obs)`` to ``rewards``; this adds to
+        it, never overwrites it, and the recomputation uses the same last values and dones SB3 used.
+        """
+        assert self.reward_model is not None
+        if not self.reward_model.trained:
+            return
+        rb = self.model.rollout_buffer  # type: ignore[attr-defined]
+        n = rb.buffer_size if rb.full else rb.pos
+        obs, actions, next_obs = self._rollout.get(n)
+        r_hat = self._shaped(obs, actions, next_obs)
+        rb.rewards[:n] += r_hat.reshape(n, -1).astype(rb.rewards.dtype)
+        rb.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
+
+    def _shape_new_transitions(self) -> None:
+        """Off-policy: gives the transitions stored since the last call the current learned reward."""
+        assert self.reward_model is not None
+        rb = self.model.replay_buffer  # type: ignore[attr-defined]
+        start, end = self._unshaped_from, rb.pos
+        self._unshaped_from, self._steps_since_flush = end, 0
+        if self.reward_model.trained and start != end:
+            positions = np.arange(start, end if end > start else end + rb.buffer_size) % rb.buffer_size
+            relabel_replay_buffer(self.model, self._env_rewards, self.reward_model, self.config, positions)  # type: ignore[arg-type]
 
     # --- the work, handed to the parts ---------------------------------------------------------------------
     def _collect(
@@ -276,6 +342,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self.checkpoint_path is not None:
             self.reward_model.save(self.checkpoint_path)
         if self.off_policy:
+            self._unshaped_from, self._steps_since_flush = self.model.replay_buffer.pos, 0  # type: ignore[attr-defined]
             out["relabel_ms"] = relabel_replay_buffer(
                 self.model,  # type: ignore[arg-type]
                 self._env_rewards,

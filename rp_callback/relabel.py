@@ -15,34 +15,38 @@ CHUNK = 2048  # rows per forward: small enough that the activations stay in cach
 
 
 def relabel_replay_buffer(
-    model: OffPolicyAlgorithm, env_rewards: np.ndarray, reward_model: RewardModel, config: FeedbackConfig
+    model: OffPolicyAlgorithm,
+    env_rewards: np.ndarray,
+    reward_model: RewardModel,
+    config: FeedbackConfig,
+    positions: np.ndarray | None = None,
 ) -> float:
-    """Sets every stored reward to ``env_reward + reward_scale * r_hat(s, a, s')``; returns milliseconds taken.
+    """Sets stored rewards to ``env_reward + reward_scale * r_hat(s, a, s')``; returns milliseconds taken.
 
     Args:
         model: the off-policy algorithm whose ``replay_buffer`` is rewritten in place.
         env_rewards: (buffer_size, n_envs) the env's own rewards, aligned with the buffer's positions.
-        reward_model: the updated model.
+        reward_model: the current model.
         config: ``reward_scale``, ``normalize_reward`` and ``optimism`` as used for new transitions.
+        positions: buffer positions to rewrite; None: every stored transition (after a model update).
     """
     t0 = time.perf_counter()
     rb = model.replay_buffer
     assert rb is not None
-    n = rb.buffer_size if rb.full else rb.pos
-    if n == 0:
+    if positions is None:
+        positions = np.arange(rb.buffer_size if rb.full else rb.pos)
+    if len(positions) == 0:
         return 0.0
-    obs = rb.observations[:n]
+    obs = rb.observations[positions]
     if rb.optimize_memory_usage:
-        next_obs = rb.observations[(np.arange(n) + 1) % rb.buffer_size]
+        next_obs = rb.observations[(positions + 1) % rb.buffer_size]
     else:
-        next_obs = rb.next_observations[:n]
-    actions = rb.actions[:n]
+        next_obs = rb.next_observations[positions]
+    actions = rb.actions[positions]
     if isinstance(model.action_space, spaces.Box):
         actions = model.policy.unscale_action(actions)  # the buffer holds actions scaled to [-1, 1]
-    flat = n * rb.n_envs
-    obs = obs.reshape(flat, -1)
-    next_obs = next_obs.reshape(flat, -1)
-    actions = actions.reshape(flat, -1)
+    n, flat = len(positions), len(positions) * rb.n_envs
+    obs, next_obs, actions = obs.reshape(flat, -1), next_obs.reshape(flat, -1), actions.reshape(flat, -1)
     r_hat = np.empty(flat, dtype=np.float32)
     for s in range(0, flat, CHUNK):
         e = min(s + CHUNK, flat)
@@ -50,5 +54,5 @@ def relabel_replay_buffer(
             obs[s:e], actions[s:e], next_obs[s:e], normalize=config.normalize_reward, optimism=config.optimism
         )
     r_hat[~np.isfinite(r_hat)] = 0.0
-    rb.rewards[:n] = env_rewards[:n] + config.reward_scale * r_hat.reshape(n, rb.n_envs)
+    rb.rewards[positions] = env_rewards[positions] + config.reward_scale * r_hat.reshape(n, rb.n_envs)
     return (time.perf_counter() - t0) * 1000.0

@@ -1,3 +1,5 @@
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -48,7 +50,14 @@ class Recorder(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         if self.buffer_rewards is None:  # first rollout, before the policy is trained on it
-            self.buffer_rewards = self.model.rollout_buffer.rewards.copy()
+            rb = self.model.rollout_buffer
+            self.buffer_rewards = rb.rewards.copy()
+            # the advantages PPO will use are those of the shaped rewards
+            fresh = copy.deepcopy(rb)
+            fresh.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
+            self.advantages_consistent = np.allclose(fresh.advantages, rb.advantages) and np.allclose(
+                fresh.returns, rb.returns
+            )
             for step in self.steps:
                 step["terminal_values"] = {}
                 for i, info in enumerate(step["infos"]):
@@ -64,7 +73,8 @@ def test_ppo_rollout_buffer_holds_env_reward_plus_scaled_prediction_and_keeps_ti
     model = PPO("MlpPolicy", env, n_steps=32, batch_size=32, n_epochs=1, gamma=0.9, seed=0)
     rec = Recorder()
     fb = TrajectoryFeedbackCallback(db=None, reward_model=rm, reward_scale=0.5)
-    model.learn(64, callback=CallbackList([rec, fb]))
+    model.learn(64, callback=CallbackList([fb, rec]))
+    assert rec.advantages_consistent
     n_timeouts = 0
     for t, step in enumerate(rec.steps[:32]):
         nxt = step["new_obs"].copy()

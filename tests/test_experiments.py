@@ -1,0 +1,81 @@
+"""Smoke runs of the study scripts: they run end to end and write well-formed outputs (not the results)."""
+
+import csv
+import json
+
+import pytest
+
+from experiments import core_study, four_rooms
+
+
+def test_four_rooms_headless_run_writes_its_run_directory(tmp_path):
+    args = four_rooms.Args(
+        steps=2048,
+        n_steps=128,
+        n_epochs=1,
+        budget=20,
+        eval_every=1024,
+        eval_episodes=3,
+        runs=str(tmp_path),
+        name="t",
+        progress_bar=False,
+    )
+    summary = four_rooms.main(args)
+    out = tmp_path / "t"
+    for name in ("feedback.sqlite", "rp.pt", "metrics.csv", "eval.csv", "summary.json"):
+        assert (out / name).exists(), name
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["transitions"] == summary["transitions"] >= 2048
+    assert 0 < saved["labels_used"] <= 20 and saved["eval_episodes"] >= 20
+    assert 0.0 <= saved["success"] <= 1.0
+    header = next(csv.reader((out / "metrics.csv").open()))
+    assert "feedback/labels_used" in header and "rollout/ep_rew_mean" in header
+
+
+def test_offline_mode_trains_on_a_frozen_reward_model(tmp_path):
+    first = four_rooms.Args(
+        steps=1024,
+        n_steps=128,
+        n_epochs=1,
+        budget=10,
+        eval_every=0,
+        eval_episodes=2,
+        runs=str(tmp_path),
+        name="collect",
+        progress_bar=False,
+    )
+    four_rooms.main(first)
+    offline = four_rooms.Args(
+        steps=1024,
+        n_steps=128,
+        n_epochs=1,
+        eval_every=0,
+        eval_episodes=2,
+        runs=str(tmp_path),
+        name="offline",
+        reward_model=str(tmp_path / "collect" / "rp.pt"),
+        progress_bar=False,
+    )
+    summary = four_rooms.main(offline)
+    assert summary["labels_used"] == 0 and not (tmp_path / "offline" / "feedback.sqlite").exists()
+
+
+def test_core_study_quick_writes_results(tmp_path):
+    args = core_study.StudyArgs(
+        conditions="sparse,feedback-potential-b100",
+        quick=True,
+        out=str(tmp_path / "out"),
+        runs=str(tmp_path / "runs"),
+    )
+    results = core_study.run(args)
+    out = tmp_path / "out"
+    assert set(results["aggregate"]) == {"sparse", "feedback-potential-b100"}
+    for name in ("results.json", "results.csv", "curves.png", "table.md"):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert len(list(csv.reader((out / "results.csv").open()))) == 3
+
+
+def test_unknown_condition_is_refused(tmp_path):
+    with pytest.raises(SystemExit, match="unknown condition"):
+        core_study.run(core_study.StudyArgs(conditions="nope", quick=True, out=str(tmp_path)))

@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 # The CPU build of torch, installed before the package so pip never resolves a CUDA build.
 TORCH ?= torch==2.13.0
 SCORER ?= human
-STEPS ?= 300000
+STEPS ?=
 BUDGET ?= 100
 SEED ?= 0
 PORT ?= 8000
@@ -24,7 +24,7 @@ $(VENV)/.installed: pyproject.toml
 # Four-rooms PPO with the callback. SCORER=human (default) also serves the labelling page;
 # SCORER=discrete|continuous|noisy runs headless with a simulated scorer.
 demo: venv
-	$(PY) -m experiments.demo --scorer $(SCORER) --steps $(STEPS) --budget $(BUDGET) --seed $(SEED) --port $(PORT)
+	$(PY) -m experiments.demo --scorer $(SCORER) $(if $(STEPS),--steps $(STEPS)) --budget $(BUDGET) --seed $(SEED) --port $(PORT)
 
 test: venv
 	$(PY) -m pytest -q $(PYTEST_ARGS)

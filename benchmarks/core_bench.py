@@ -24,38 +24,16 @@ from stable_baselines3.common.env_util import make_vec_env
 
 import experiments  # noqa: F401  (registers FourRooms-v0)
 from experiments.envs import FourRoomsEnv
+from experiments.envs import random_walk_windows as random_windows
 from labeller.queue import FeedbackQueue
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
 from rp_callback.config import FeedbackConfig
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.uncertainty import UncertaintyGate
-from rp_callback.window import Window, WindowBuffer, stack_windows
+from rp_callback.window import stack_windows
 
 ENV = FourRoomsEnv()
-
-
-def random_windows(n: int, window_len: int = 10, seed: int = 0) -> list[Window]:
-    """``n`` windows of random walks from random free cells of four rooms, with truth and render states."""
-    gen = np.random.default_rng(seed)
-    free = np.argwhere(~ENV.walls)
-    buf = WindowBuffer(1, window_len)
-    out: list[Window] = []
-    while len(out) < n:
-        ENV.reset()
-        ENV._pos = tuple(int(v) for v in free[gen.integers(len(free))])
-        obs = ENV._obs()
-        for _ in range(window_len):
-            a = int(gen.integers(4))
-            nxt, _, term, trunc, info = ENV.step(a)
-            done = term or trunc
-            if done:
-                info = dict(info, terminal_observation=nxt)
-            out += buf.add(obs[None], np.array([a]), nxt[None], np.array([done]), [info], "dense_reward")
-            obs = nxt
-            if done:
-                break
-    return out[:n]
 
 
 def labelled(n: int, seed: int = 0) -> LabelSet:

@@ -32,7 +32,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from experiments.envs import FourRoomsEnv
+from experiments.envs import random_walk_windows
 from labeller.queue import FeedbackQueue
 from labeller.render import default_renderers, real_states
 from rp_callback.window import Window
@@ -44,36 +44,7 @@ GOALS_MS = {"gif_build_median": 20.0, "gif_p99": 50.0, "next_p99": 50.0}
 
 def four_rooms_windows(n: int, window_len: int = 10, seed: int = 0) -> list[Window]:
     """``n`` random-walk windows from random free cells of the four-rooms map, with render states."""
-    env = FourRoomsEnv()
-    rng = np.random.default_rng(seed)
-    free = np.argwhere(~env.walls)
-    out: list[Window] = []
-    while len(out) < n:
-        env.reset(seed=int(rng.integers(1 << 30)))
-        row, col = free[rng.integers(len(free))]
-        env._pos = (int(row), int(col))
-        obs, acts, nxt, states = [], [], [], []
-        for _ in range(window_len):
-            obs.append(env._obs())
-            a = int(rng.integers(4))
-            o, _, term, trunc, info = env.step(a)
-            acts.append(a)
-            nxt.append(o)
-            states.append(info["render_state"])
-            if term or trunc:
-                break
-        k = len(obs)
-        pad = window_len - k
-        out.append(
-            Window(
-                obs=np.pad(np.array(obs, np.float32), ((0, pad), (0, 0))),
-                actions=np.pad(np.array(acts, np.int64), (0, pad)),
-                next_obs=np.pad(np.array(nxt, np.float32), ((0, pad), (0, 0))),
-                mask=np.arange(window_len) < k,
-                render_states=np.pad(np.array(states, np.int64), ((0, pad), (0, 0))),
-            )
-        )
-    return out
+    return random_walk_windows(n, window_len, seed)
 
 
 def summary(ms: list[float]) -> dict[str, float]:

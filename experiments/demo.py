@@ -27,7 +27,7 @@ SCORERS = ("human", "discrete", "continuous", "noisy")
 @dataclass(frozen=True)
 class DemoArgs:
     scorer: str = "human"  # "human": the labelling page; else a simulated scorer, headless
-    steps: int = 300_000  # environment transitions
+    steps: int = 0  # environment transitions; 0: 2M with people (about 15 minutes), 300K headless
     budget: int = 100  # label budget
     seed: int = 0
     port: int = 8000  # labelling page port (human mode)
@@ -55,9 +55,10 @@ def parse_args(argv: list[str] | None = None) -> DemoArgs:
 
 def trainer_command(a: DemoArgs) -> list[str]:
     """The trainer process: writes ``runs/<name>/`` (queue, reward model, metrics)."""
+    steps = a.steps or (2_000_000 if a.scorer == "human" else 300_000)
     return [
         sys.executable, "-m", "experiments.four_rooms", "--scorer", a.scorer, "--name", a.name,
-        "--runs", a.runs, "--steps", str(a.steps), "--budget", str(a.budget), "--seed", str(a.seed),
+        "--runs", a.runs, "--steps", str(steps), "--budget", str(a.budget), "--seed", str(a.seed),
     ]  # fmt: skip
 
 
@@ -124,6 +125,9 @@ def main(a: DemoArgs) -> int:
         trainer = _start(trainer_command(a))
         rc = trainer.wait()
         print(f"training finished (exit {rc}); the run is in {run_dir}/", flush=True)
+        if web is not None and rc == 0:
+            print("the page stays up so the last windows can still be seen; Ctrl-C stops it", flush=True)
+            web.wait()
         return rc
     except KeyboardInterrupt:
         print(f"\nstopping; the run directory {run_dir}/ is kept", flush=True)

@@ -171,3 +171,35 @@ def register_envs() -> None:
     """Registers ``FourRooms-v0`` (also reachable from any process as ``experiments:FourRooms-v0``)."""
     if "FourRooms-v0" not in gym.registry:
         gym.register(id="FourRooms-v0", entry_point="experiments.envs:FourRoomsEnv")
+
+
+def random_walk_windows(n: int, window_len: int = 10, seed: int = 0, truth: Truth = "progress") -> list[Any]:
+    """``n`` windows of uniformly random moves, each from a random free cell of four rooms.
+
+    Cut by the same ``WindowBuffer`` a training run uses, with truth and render states: data for tests,
+    benchmarks and offline fits that covers the whole map.
+    """
+    from rp_callback.window import WindowBuffer
+
+    env = FourRoomsEnv(truth=truth)
+    gen = np.random.default_rng(seed)
+    free = np.argwhere(~env.walls)
+    buf = WindowBuffer(1, window_len)
+    out: list[Any] = []
+    while len(out) < n:
+        env.reset(seed=int(gen.integers(1 << 30)))
+        env._pos = tuple(int(v) for v in free[gen.integers(len(free))])  # type: ignore[assignment]
+        obs = env._obs()
+        for _ in range(window_len):
+            a = int(gen.integers(4))
+            nxt, _, term, trunc, info = env.step(a)
+            done = term or trunc
+            if done:
+                info = dict(info, terminal_observation=nxt)
+            out += buf.add(
+                obs[None], np.array([a]), nxt[None], np.array([done]), [info], truth_key="dense_reward"
+            )
+            obs = nxt
+            if done:
+                break
+    return out[:n]

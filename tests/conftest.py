@@ -81,28 +81,7 @@ def rng() -> np.random.Generator:
 
 
 def random_four_rooms_windows(n: int, window_len: int = 10, seed: int = 0, truth: str = "progress") -> list:
-    """``n`` windows cut from random-walk episodes of four rooms (starting at random free cells)."""
-    from experiments.envs import FourRoomsEnv
-    from rp_callback.window import WindowBuffer
+    """``n`` random-walk windows spread over the four-rooms map (see ``experiments.envs``)."""
+    from experiments.envs import random_walk_windows
 
-    env = FourRoomsEnv(truth=truth)  # type: ignore[arg-type]
-    gen = np.random.default_rng(seed)
-    free = np.argwhere(~env.walls)
-    buf = WindowBuffer(1, window_len)
-    out: list = []
-    while len(out) < n:
-        env.reset(seed=int(gen.integers(1 << 30)))
-        env._pos = tuple(int(v) for v in free[gen.integers(len(free))])  # spread windows over the map
-        obs = env._obs()
-        for _ in range(window_len):
-            a = int(gen.integers(4))
-            nxt, _, term, trunc, info = env.step(a)
-            done = term or trunc
-            info = dict(info, terminal_observation=nxt) if done else info
-            out += buf.add(
-                obs[None], np.array([a]), nxt[None], np.array([done]), [info], truth_key="dense_reward"
-            )
-            obs = nxt
-            if done:
-                break
-    return out[:n]
+    return random_walk_windows(n, window_len, seed, truth)  # type: ignore[arg-type]

@@ -128,6 +128,10 @@ def test_demo_points_server_and_trainer_at_one_file():
     assert web[web.index("--db") + 1] == str(Path("somewhere") / "d" / "feedback.sqlite")
     assert trainer[trainer.index("--runs") + 1] == "somewhere" and trainer[trainer.index("--name") + 1] == "d"
     assert trainer[trainer.index("--scorer") + 1] == "human" and "--fresh" not in trainer
+    # people need time: the default run is long with them, the usual 300K headless
+    assert trainer[trainer.index("--steps") + 1] == "2000000"
+    headless = trainer_command(DemoArgs(scorer="discrete"))
+    assert headless[headless.index("--steps") + 1] == "300000"
 
 
 def _processes_mentioning(text: str) -> list[int]:

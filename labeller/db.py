@@ -19,8 +19,18 @@ class QueueFileError(RuntimeError):
     """The queue file cannot be used as it is (not SQLite, a newer schema, not writable)."""
 
 
-def make_engine(path: str | Path, create: bool = True) -> Engine:
+def make_engine(
+    path: str | Path, create: bool = True, synchronous: str = "FULL", check: bool = True
+) -> Engine:
     """Opens (and by default creates) the queue file at ``path``; checks it before touching it.
+
+    Args:
+        path: the SQLite file.
+        create: create it if missing.
+        synchronous: SQLite's ``synchronous`` for this engine's connections: "FULL" (each commit is on disk
+            before it returns: labels) or "NORMAL" (in WAL mode, survives a process crash but maybe not a power
+            cut: leases, enqueued windows, figures).
+        check: check an existing file first (skip for a second engine on a file already checked).
 
     Raises:
         QueueFileError: the directory is not writable, the file is not a SQLite database, or it was written
@@ -41,23 +51,25 @@ def make_engine(path: str | Path, create: bool = True) -> Engine:
             raise QueueFileError(
                 f"cannot create the queue database at {path}: {e}; pass a writable db path"
             ) from e
-    else:
+    elif check:
         _check_existing(path)
     engine = create_engine(
         f"sqlite:///{path}", connect_args={"timeout": BUSY_TIMEOUT_MS / 1000, "check_same_thread": False}
     )
-    event.listen(engine, "connect", _on_connect)
+    if synchronous not in ("FULL", "NORMAL"):
+        raise ValueError(f"synchronous must be 'FULL' or 'NORMAL', got {synchronous!r}")
+    event.listen(engine, "connect", lambda conn, rec: _on_connect(conn, rec, synchronous))
     SQLModel.metadata.create_all(engine)
     with engine.begin() as conn:
         conn.exec_driver_sql(f"PRAGMA user_version = {SCHEMA_VERSION}")
     return engine
 
 
-def _on_connect(dbapi_conn: Any, _record: Any) -> None:
+def _on_connect(dbapi_conn: Any, _record: Any, synchronous: str = "FULL") -> None:
     cur = dbapi_conn.cursor()
     cur.execute("PRAGMA journal_mode=WAL")
     cur.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
-    cur.execute("PRAGMA synchronous=FULL")  # a label is on disk before anyone is told it was saved
+    cur.execute(f"PRAGMA synchronous={synchronous}")
     cur.execute("PRAGMA foreign_keys=ON")
     cur.close()
 

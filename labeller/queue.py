@@ -81,7 +81,9 @@ class FeedbackQueue:
 
     def __init__(self, path: str | Path, create: bool = True) -> None:
         self.path = Path(path)
-        self.engine: Engine = make_engine(self.path, create=create)
+        self.engine: Engine = make_engine(self.path, create=create)  # labels: on disk before acknowledged
+        # Leases, enqueued windows and figures can be redone, so they skip the per-commit disk flush.
+        self.fast_engine: Engine = make_engine(self.path, synchronous="NORMAL", check=False)
 
     # --- runs ----------------------------------------------------------------------------------------------
     def ensure_run(
@@ -142,7 +144,7 @@ class FeedbackQueue:
             }
             for w, p in zip(windows, priorities, strict=True)
         ]
-        with self.engine.begin() as conn:
+        with self.fast_engine.begin() as conn:
             conn.execute(insert(WindowRow), rows)
             # The batch holds the write lock from its first row on, so its rowids are consecutive.
             last = int(conn.execute(text("SELECT last_insert_rowid()")).scalar_one())
@@ -171,7 +173,7 @@ class FeedbackQueue:
         """
         now = time.time()
         run_clause = "" if run_id is None else "AND run_id = :run"
-        with self.engine.begin() as conn:
+        with self.fast_engine.begin() as conn:
             held = conn.execute(
                 text(
                     f"UPDATE windows SET lease_expires = :exp WHERE id = (SELECT id FROM windows WHERE status = 'leased' "
@@ -204,7 +206,7 @@ class FeedbackQueue:
 
     def update_priorities(self, ids: Sequence[int], priorities: Sequence[float]) -> None:
         """Re-prioritises windows still pending or leased (after the reward model changed)."""
-        with self.engine.begin() as conn:
+        with self.fast_engine.begin() as conn:
             conn.execute(
                 text("UPDATE windows SET priority = :p WHERE id = :i AND status IN ('pending', 'leased')"),
                 [{"p": float(p), "i": int(i)} for i, p in zip(ids, priorities, strict=True)],
@@ -212,7 +214,7 @@ class FeedbackQueue:
 
     def expire(self, ids: Sequence[int]) -> None:
         """Takes still-pending windows out of the pool (the model no longer needs them)."""
-        with self.engine.begin() as conn:
+        with self.fast_engine.begin() as conn:
             conn.execute(
                 text("UPDATE windows SET status = 'expired' WHERE id = :i AND status = 'pending'"),
                 [{"i": int(i)} for i in ids],
@@ -326,7 +328,7 @@ class FeedbackQueue:
             if math.isfinite(float(v))
         ]
         if rows:
-            with self.engine.begin() as conn:
+            with self.fast_engine.begin() as conn:
                 conn.execute(insert(MetricRow), rows)
 
     def latest_metrics(self, run_id: int | None = None) -> dict[str, float]:

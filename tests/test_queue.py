@@ -144,3 +144,12 @@ def test_unwritable_newer_and_corrupt_files_are_refused_untouched(tmp_path):
     assert junk.read_bytes() == b"this is not a database" * 100
     with pytest.raises(FileNotFoundError, match="no queue database"):
         FeedbackQueue(tmp_path / "absent.sqlite", create=False)
+
+
+def test_labels_commit_with_a_full_sync_and_leases_without(queue):
+    from sqlalchemy import text
+
+    with queue.engine.connect() as conn:
+        assert conn.execute(text("PRAGMA synchronous")).scalar_one() == 2  # FULL
+    with queue.fast_engine.connect() as conn:
+        assert conn.execute(text("PRAGMA synchronous")).scalar_one() == 1  # NORMAL

@@ -54,6 +54,7 @@ def create_app(settings: Settings) -> FastAPI:
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         yield
         queue.engine.dispose()  # close pooled connections, so the WAL is checkpointed on the way out
+        queue.fast_engine.dispose()
 
     app = FastAPI(
         title="Trajectory feedback labeller",

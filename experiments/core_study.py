@@ -70,12 +70,54 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "budget": 100,
         "ent_coef": 0.03,
     },
+    "feedback-potential-b100-opt3": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "optimism": 3.0,
+    },
+    "feedback-potential-b100-w20": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "window_len": 20,
+    },
+    "feedback-potential-b100-scale003": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "reward_scale": 0.03,
+    },
+    "feedback-potential-b100-g999": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "gamma": 0.999,
+    },
+    "feedback-potential-b100-random": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 100,
+        "uniform_fraction": 1.0,
+    },
 }
+
+
+# What ``python -m experiments.core_study`` runs; the other conditions are the sweeps behind the defaults.
+DEFAULT = [
+    "sparse",
+    "dense-progress",
+    "dense-dijkstra",
+    "feedback-potential-b100",
+    "feedback-potential-b200",
+    "feedback-potential-b100-random",
+    "feedback-free-b100",
+]
 
 
 @dataclass
 class StudyArgs:
-    conditions: str = ",".join(CONDITIONS)  # comma-separated names from CONDITIONS
+    conditions: str = ",".join(DEFAULT)  # comma-separated names from CONDITIONS
     seeds: int = 3
     steps: int = 300_000
     workers: int = 2  # runs in parallel (one core each)

@@ -225,3 +225,27 @@ def test_page_and_openapi(client):
         "/api/windows/{window_id}/label",
         "/api/stats",
     } <= set(paths)
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/api/windows/..%2F..%2Fetc%2Fpasswd/label",
+        "/api/windows/1;DROP TABLE labels/label",
+        "/api/windows/1.5/label",
+    ],
+)
+def test_hostile_window_ids_are_422_and_change_nothing(client, queue, path):
+    before = queue.counts()
+    res = client.post(path, json={"score": 7, "labeller": "eve"})
+    assert res.status_code in (404, 422) and "detail" in res.json()
+    assert queue.counts() == before
+
+
+def test_oversized_bodies_are_refused(client, queue):
+    wid = client.post("/api/next", json={"labeller": "eve"}).json()["window"]["id"]
+    big = '{"score": 7, "labeller": "' + "x" * 70_000 + '"}'
+    res = client.post(f"/api/windows/{wid}/label", content=big, headers={"content-type": "application/json"})
+    assert res.status_code == 413 and "bytes" in res.json()["detail"]
+    assert queue.counts()["labels"] == 0
+    assert client.post(f"/api/windows/{wid}/label", json={"score": 7, "labeller": "eve"}).status_code == 201

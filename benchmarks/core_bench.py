@@ -146,10 +146,14 @@ def rp_costs(quick: bool) -> dict[str, Any]:
         [torch.zeros(1, requires_grad=True)]
     )  # the first optimizer imports torch._dynamo (~4 s, once)
     for n in (500,) if quick else (500, 2000):
-        labels = labelled(n, seed=n)
-        fresh = [model(seed=s) for s in range(2 if quick else 3)]
-        secs = [fit_reward_model(m, *labels.batch(), np.random.default_rng(0))["seconds"] for m in fresh]
-        out[f"retrain_{n}_windows_s"] = float(np.median(secs))
+        labels, more = labelled(n, seed=n), labelled(int(n * 1.1), seed=n)  # the same windows, +10%
+        fresh, warm = [], []
+        for s in range(2 if quick else 3):
+            m = model(seed=s)
+            fresh.append(fit_reward_model(m, *labels.batch(), np.random.default_rng(0))["seconds"])
+            warm.append(fit_reward_model(m, *more.batch(), np.random.default_rng(1))["seconds"])
+        out[f"retrain_{n}_windows_s"] = float(np.median(fresh))
+        out[f"warm_retrain_{n}_windows_s"] = float(np.median(warm))  # what the callback does: 10% new labels
     m = model()
     fit_reward_model(m, *labelled(200).batch(), np.random.default_rng(0))
     batch = stack_windows(random_windows(5000, seed=7))
@@ -160,12 +164,9 @@ def rp_costs(quick: bool) -> dict[str, Any]:
         gate.select(var, 0, 1)
 
     out["gate_5000_windows_ms"] = 1000 * float(np.median(timed(gate_5000, 5)))
-    n = 100_000
-    obs = np.random.default_rng(0).uniform(0, 1, (n, 4)).astype(np.float32)
-    acts = np.random.default_rng(1).integers(4, size=n)
-    out["relabel_100k_transitions_ms"] = 1000 * float(
-        np.median(timed(lambda: m.agent_reward(obs, acts, obs), 5))
-    )
+    out["relabel_100k_transitions_ms"] = float(np.median([relabel_100k(m) for _ in range(5)]))
+    obs = np.random.default_rng(0).uniform(0, 1, (8, 4)).astype(np.float32)
+    acts = np.random.default_rng(1).integers(4, size=8)
     for n_envs in (1, 8):
         o, a = obs[:n_envs], acts[:n_envs]
         per = np.median(timed(lambda: m.agent_reward(o, a, o), 2000))  # noqa: B023
@@ -176,6 +177,26 @@ def rp_costs(quick: bool) -> dict[str, Any]:
         "relabel_100k_transitions_ms": 150,
     }
     return out
+
+
+def relabel_100k(m: RewardModel) -> float:
+    """Milliseconds to relabel a full 100K-transition DQN replay buffer of four-rooms random walks."""
+    from stable_baselines3 import DQN
+
+    from rp_callback.relabel import relabel_replay_buffer
+
+    algo = DQN("MlpPolicy", FourRoomsEnv(), buffer_size=100_000, policy_kwargs={"net_arch": [8]}, seed=0)
+    rb = algo.replay_buffer
+    assert rb is not None
+    env, gen = FourRoomsEnv(), np.random.default_rng(0)
+    o, _ = env.reset()
+    for i in range(rb.buffer_size):
+        a = int(gen.integers(4))
+        n, _, term, trunc, _ = env.step(a)
+        rb.observations[i, 0], rb.next_observations[i, 0], rb.actions[i, 0, 0] = o, n, a
+        o = env.reset()[0] if term or trunc else n
+    rb.full, rb.pos = True, 0
+    return relabel_replay_buffer(algo, np.zeros_like(rb.rewards), m, FeedbackConfig())
 
 
 # --- 3. queue costs ----------------------------------------------------------------------------------------

@@ -38,8 +38,8 @@ class RolloutRecord:
             store[pos] = x
 
     def get(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The first ``n`` steps, flattened to (n * n_envs, ...)."""
-        o, a, x = (arr[:n].reshape(n * arr.shape[1], *arr.shape[2:]) for arr in self.arrays)
+        """The first ``n`` steps, flattened env by env to (n_envs * n, ...): each env's steps consecutive."""
+        o, a, x = (arr[:n].swapaxes(0, 1).reshape(-1, *arr.shape[2:]) for arr in self.arrays)
         return o, a, x
 
 
@@ -118,6 +118,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._labels_at_fit = 0
         self._last_sync = 0
         self._truth_checked = False
+        self._corr_due = True
 
     def _open_queue(self, db: str | Path | FeedbackQueue | None) -> FeedbackQueue | None:
         if db is None:
@@ -241,8 +242,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
         rb = self.model.rollout_buffer  # type: ignore[attr-defined]
         n = rb.buffer_size if rb.full else rb.pos
         obs, actions, next_obs = self._rollout.get(n)
-        r_hat = self._shaped(obs, actions, next_obs)
-        rb.rewards[:n] += r_hat.reshape(n, -1).astype(rb.rewards.dtype)
+        r_hat = self._shaped(obs, actions, next_obs)  # env-major, see RolloutRecord.get
+        rb.rewards[:n] += r_hat.reshape(-1, n).T.astype(rb.rewards.dtype)
         rb.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
 
     def _shape_new_transitions(self) -> None:
@@ -318,7 +319,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.queue.enqueue(self.run_id, picked, var[decision.picked].tolist())
         self.stats["windows_queued"] += len(picked)
         out = {"gate_threshold": decision.threshold, "candidate_var_mean": float(var.mean())}
-        if self.reward_model.trained and all(w.truth is not None for w in cands):
+        # Diagnostic, once per model: how the freshly fit model's per-step reward tracks the truth on new windows.
+        if self._corr_due and self.reward_model.trained and all(w.truth is not None for w in cands):
+            self._corr_due = False
             m = batch["mask"]
             pred, _ = self.reward_model.predict_steps(
                 batch["obs"][m], batch["actions"][m], batch["next_obs"][m]
@@ -335,6 +338,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         metrics = fit_reward_model(self.reward_model, batch, targets, self.rng)
         self._labels_at_fit = len(self.labels)
         self.stats["fits"] += 1
+        self._corr_due = True
         _, var = self.reward_model.predict_windows(batch)
         out = {f"rp_{k}": v for k, v in metrics.items()}
         out["labelled_var_mean"] = float(var.mean())

@@ -11,7 +11,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from rp_callback.config import FeedbackConfig
 from rp_callback.reward_net import RewardModel
 
-CHUNK = 2048  # rows per forward: small enough that the activations stay in cache
+CHUNK = 4096  # rows per forward: small enough that the activations stay in cache
 
 
 def relabel_replay_buffer(
@@ -46,7 +46,8 @@ def relabel_replay_buffer(
     if isinstance(model.action_space, spaces.Box):
         actions = model.policy.unscale_action(actions)  # the buffer holds actions scaled to [-1, 1]
     n, flat = len(positions), len(positions) * rb.n_envs
-    obs, next_obs, actions = obs.reshape(flat, -1), next_obs.reshape(flat, -1), actions.reshape(flat, -1)
+    # Env-major order, so each env's transitions are consecutive and the model can reuse next_obs[i] = obs[i+1].
+    obs, next_obs, actions = (x.swapaxes(0, 1).reshape(flat, -1) for x in (obs, next_obs, actions))
     r_hat = np.empty(flat, dtype=np.float32)
     for s in range(0, flat, CHUNK):
         e = min(s + CHUNK, flat)
@@ -54,5 +55,6 @@ def relabel_replay_buffer(
             obs[s:e], actions[s:e], next_obs[s:e], normalize=config.normalize_reward, optimism=config.optimism
         )
     r_hat[~np.isfinite(r_hat)] = 0.0
-    rb.rewards[positions] = env_rewards[positions] + config.reward_scale * r_hat.reshape(n, rb.n_envs)
+    by_position = r_hat.reshape(rb.n_envs, n).T
+    rb.rewards[positions] = env_rewards[positions] + config.reward_scale * by_position
     return (time.perf_counter() - t0) * 1000.0

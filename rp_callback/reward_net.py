@@ -122,11 +122,15 @@ class EnsembleMLP(nn.Module):
             self.biases.append(nn.Parameter((torch.rand(k, 1, b, generator=generator) * 2 - 1) * bound))
 
     def forward(self, x: Tensor) -> Tensor:
-        if x.dim() == 2:
-            x = x.unsqueeze(0).expand(self.k, -1, -1)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.baddbmm(b, x, w)
+            if x.dim() == 2:  # input shared by all members: one matmul against their weights side by side
+                k, d_in, d_out = w.shape
+                x = (x @ w.permute(1, 0, 2).reshape(d_in, k * d_out)).reshape(-1, k, d_out).transpose(
+                    0, 1
+                ) + b
+            else:
+                x = torch.baddbmm(b, x, w)
             if i < last:
                 x = torch.relu(x)
         return x.squeeze(-1)
@@ -151,9 +155,12 @@ class RandomFourierPrior(nn.Module):
         )
 
     def forward(self, x: Tensor) -> Tensor:
-        if x.dim() == 2:
-            x = x.unsqueeze(0).expand(self.w.shape[0], -1, -1)
-        return torch.bmm(torch.cos(torch.baddbmm(self.b, x, self.w)), self.a).squeeze(-1)
+        if x.dim() == 2:  # shared input: one matmul against every member's features side by side
+            k, d_in, f = self.w.shape
+            z = (x @ self.w.permute(1, 0, 2).reshape(d_in, k * f)).reshape(-1, k, f).transpose(0, 1) + self.b
+        else:
+            z = torch.baddbmm(self.b, x, self.w)
+        return torch.bmm(torch.cos(z), self.a).squeeze(-1)
 
 
 class RewardModel(nn.Module):
@@ -249,15 +256,15 @@ class RewardModel(nn.Module):
         lead = obs.shape[:-2]
         w = obs.shape[-2]
         if self.config.form == "potential":
-            last = (mask.long().sum(-1) - 1).clamp_min(0)  # (*lead,)
-            idx = last[..., None, None].expand(*lead, 1, next_obs.shape[-1])
-            end = torch.gather(next_obs, -2, idx).squeeze(-2)
-            phi_end, phi_start = self.f(self.feat.obs(end)), self.f(self.feat.obs(obs[..., 0, :]))
-            return phi_end - phi_start + self.offset[:, None]
+            return self.endpoint_returns(*window_endpoints(obs, next_obs, mask))
         flat = (*lead[:-1], lead[-1] * w)
         r = self.step_rewards(obs.reshape(*flat, -1), actions.reshape(*flat, -1), next_obs.reshape(*flat, -1))
         r = r.reshape(self.config.ensemble_size, lead[-1], w)
         return (r * mask.float()).sum(-1) + self.offset[:, None]
+
+    def endpoint_returns(self, start: Tensor, end: Tensor) -> Tensor:
+        """Potential form: per-member window return from its first and last states, (..., obs_dim) -> (K, ...)."""
+        return self.f(self.feat.obs(end)) - self.f(self.feat.obs(start)) + self.offset[:, None]
 
     # --- numpy conveniences --------------------------------------------------------------------------------
     @torch.no_grad()
@@ -294,9 +301,18 @@ class RewardModel(nn.Module):
             return np.zeros(len(obs), dtype=np.float32)
         o, a, n = _as_tensors(obs, actions, next_obs)
         if self.config.form == "potential":
-            r = self._phi(self.feat.obs(n), optimism) - self._phi(self.feat.obs(o), optimism)
+            phi_o = self._phi(self.feat.obs(o), optimism)
+            # Rows of one trajectory in order (a replay buffer, env by env) share states: next_obs[i] is
+            # obs[i + 1], whose Phi is already known. Only the other next states are evaluated.
+            chained = torch.zeros(len(o), dtype=torch.bool)
+            if len(o) > 1:
+                chained[:-1] = (n[:-1] == o[1:]).all(-1)
+            phi_n = torch.empty_like(phi_o)
+            phi_n[:-1][chained[:-1]] = phi_o[1:][chained[:-1]]
+            if (~chained).any():
+                phi_n[~chained] = self._phi(self.feat.obs(n[~chained]), optimism)
             scale = self.r_std if normalize else torch.ones(())
-            return (r / scale).numpy().astype(np.float32)
+            return ((phi_n - phi_o) / scale).numpy().astype(np.float32)
         r = self.step_rewards(o, a, n).mean(0)
         if normalize:
             r = (r - self.r_mean) / self.r_std
@@ -350,6 +366,14 @@ class RewardModel(nn.Module):
         )
         model.load_state_dict(payload["state_dict"])
         return model
+
+
+def window_endpoints(obs: Tensor, next_obs: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """First observation and last real next observation of each window: (..., W, d) -> two (..., d)."""
+    lead = obs.shape[:-2]
+    last = (mask.long().sum(-1) - 1).clamp_min(0)
+    idx = last[..., None, None].expand(*lead, 1, next_obs.shape[-1])
+    return obs[..., 0, :], torch.gather(next_obs, -2, idx).squeeze(-2)
 
 
 def _as_tensors(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:

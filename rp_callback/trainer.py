@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from rp_callback.config import score_to_target
-from rp_callback.reward_net import RewardModel, _to_tensors
+from rp_callback.reward_net import RewardModel, _to_tensors, window_endpoints
 from rp_callback.window import Window, stack_windows
 
 
@@ -47,6 +47,8 @@ def fit_reward_model(
     model.feat.fit(batch["obs"][train_idx][mask_np[train_idx]])
 
     t = _to_tensors(batch)
+    if cfg.form == "potential":  # a window's return needs only its two end states: gather those once
+        t["start"], t["end"] = window_endpoints(t["obs"], t["next_obs"], t["mask"])
     y = torch.as_tensor(targets, dtype=torch.float32)
     k = cfg.ensemble_size
     n_tr = len(train_idx)
@@ -73,7 +75,7 @@ def fit_reward_model(
             idx = torch.as_tensor(
                 np.take_along_axis(members, rng.integers(n_tr, size=(k, bs)), axis=1)
             )  # (K, bs)
-            pred = model.window_returns(t["obs"][idx], t["actions"][idx], t["next_obs"][idx], t["mask"][idx])
+            pred = _returns(model, t, idx)
             loss = ((pred - y[idx]) ** 2).mean(1).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -100,13 +102,20 @@ def fit_reward_model(
     }
 
 
+def _returns(model: RewardModel, t: dict[str, torch.Tensor], idx: torch.Tensor) -> torch.Tensor:
+    """Per-member predicted returns of the windows at ``idx`` ((b,) or (K, b)): (K, b)."""
+    if "start" in t:
+        return model.endpoint_returns(t["start"][idx], t["end"][idx])
+    return model.window_returns(t["obs"][idx], t["actions"][idx], t["next_obs"][idx], t["mask"][idx])
+
+
 @torch.no_grad()
 def _mse(model: RewardModel, t: dict[str, torch.Tensor], y: torch.Tensor, idx: np.ndarray) -> float:
     """MSE of the ensemble-mean window return on ``idx``."""
     if len(idx) == 0:
         return float("nan")
     i = torch.as_tensor(idx)
-    pred = model.window_returns(t["obs"][i], t["actions"][i], t["next_obs"][i], t["mask"][i]).mean(0)
+    pred = _returns(model, t, i).mean(0)
     return float(((pred - y[i]) ** 2).mean())
 
 

@@ -63,6 +63,8 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
     """PPO four rooms, 8 envs: plain vs + callback (frozen RP with gating; retraining at default cadence)."""
     frozen = model()
     fit_reward_model(frozen, *labelled(200).batch(), np.random.default_rng(0))
+    # The default cadence of a 300K-transition run with 200 labels, scaled to this run's length.
+    budget = max(10, round(200 * steps / 300_000))
 
     def learn(variant: str, i: int) -> float:
         env = make_vec_env("FourRooms-v0", n_envs=8, seed=0)
@@ -74,14 +76,14 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
                 reward_model=frozen,
                 train_reward_model=True,
                 retrain_every=10**9,
-                label_budget=200,
+                label_budget=budget,
                 run_name=f"f{i}",
             )
         elif variant == "retraining":
             cb = TrajectoryFeedbackCallback(
                 db=tmp / f"r{i}.sqlite",
                 scorer=SimulatedScorer("discrete", -10, 10),
-                label_budget=200,
+                label_budget=budget,
                 run_name=f"r{i}",
             )
         t0 = time.perf_counter()
@@ -99,6 +101,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
         "steps_per_s": med,
         "ratio_frozen_gating": med["frozen_gating"] / med["plain"],
         "ratio_retraining": med["retraining"] / med["plain"],
+        "label_budget": budget,
         "goal": {"ratio_frozen_gating": 0.95, "ratio_retraining": 0.90},
     }
 

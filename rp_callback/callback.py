@@ -292,9 +292,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         for scored in self.queue.labels_since(self._last_label_id, self.run_id):
             self._last_label_id = scored.label_id
             self.labels.add(scored.window, scored.score)
-        if len(self.labels) - self._labels_at_fit >= self.config.retrain_every or (
-            len(self.labels) and not self.reward_model.trained
-        ):
+        if self._refit_due():
             figures.update(self.update_reward_model())
         figures.update({k: float(v) for k, v in self.stats.items()})
         figures["labels_used"] = float(len(self.labels))
@@ -308,6 +306,14 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self.logger.record(f"feedback/{k}", v)
         self.queue.record_metrics(self.run_id, self.num_timesteps, figures)
         return figures
+
+    def _refit_due(self) -> bool:
+        """Whether enough labels arrived since the last fit (fits cost more as the label set grows)."""
+        assert self.reward_model is not None
+        new = len(self.labels) - self._labels_at_fit
+        if len(self.labels) and not self.reward_model.trained:
+            return True
+        return new >= max(self.config.retrain_every, self.config.retrain_growth * self._labels_at_fit)
 
     def _gate_candidates(self) -> dict[str, float]:
         assert self.queue is not None and self.reward_model is not None

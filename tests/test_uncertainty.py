@@ -60,3 +60,15 @@ def test_threshold_gate_asks_above_the_line_only_within_budget():
 def test_bad_config_says_what_to_change(kwargs, match):
     with pytest.raises(ValueError, match=match):
         FeedbackConfig(**kwargs)
+
+
+def test_refits_can_thin_out_as_the_label_set_grows(tmp_path):
+    from rp_callback import TrajectoryFeedbackCallback
+
+    cb = TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", retrain_every=10, retrain_growth=0.2)
+    cb.reward_model = type("M", (), {"trained": True})()
+    cb.labels.windows = [None] * 115  # type: ignore[list-item]
+    cb._labels_at_fit = 100
+    assert not cb._refit_due()  # 15 new labels, but 20% of 100 is 20
+    cb.labels.windows = [None] * 120  # type: ignore[list-item]
+    assert cb._refit_due()

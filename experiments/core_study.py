@@ -100,6 +100,18 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "budget": 100,
         "uniform_fraction": 1.0,
     },
+    "feedback-potential-b200-opt1": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 200,
+        "optimism": 1.0,
+    },
+    "feedback-potential-b200-opt05": {
+        "reward": "feedback",
+        "scorer": "discrete",
+        "budget": 200,
+        "optimism": 0.5,
+    },
 }
 
 

@@ -21,6 +21,15 @@ if TYPE_CHECKING:
     from labeller.scorer import Scorer
 
 
+def _env_id(venv: Any) -> str:
+    """The gymnasium id of the first sub-env (the web page picks its renderer by it), or "" if unknown."""
+    try:
+        spec = venv.get_attr("spec", [0])[0]
+    except (AttributeError, IndexError):
+        return ""
+    return str(getattr(spec, "id", "") or "")
+
+
 RELABEL_EVERY = 64  # off-policy: steps between shaping the newest stored transitions in one batch
 
 
@@ -158,14 +167,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         )
         self.gate = UncertaintyGate(self.config, self.rng)
         assert self.queue is not None
-        env_id = str(
-            getattr(
-                self.training_env.unwrapped if hasattr(self.training_env, "unwrapped") else self.training_env,
-                "spec",
-                "",
-            )
-            or ""
-        )
+        self.env_id = env_id = _env_id(self.training_env)
         self.run_id = self.queue.ensure_run(
             self.run_name,
             env_id=env_id,
@@ -322,7 +324,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         _, var = self.reward_model.predict_windows(batch)
         decision = self.gate.select(var, self.num_timesteps, self.total_timesteps)
         picked = [cands[i] for i in decision.picked]
-        self.queue.enqueue(self.run_id, picked, var[decision.picked].tolist())
+        self.queue.enqueue(self.run_id, picked, var[decision.picked].tolist(), env_id=self.env_id)
         self.stats["windows_queued"] += len(picked)
         out = {"gate_threshold": decision.threshold, "candidate_var_mean": float(var.mean())}
         # Diagnostic, once per model: how the freshly fit model's per-step reward tracks the truth on new windows.

@@ -70,7 +70,9 @@ class FeedbackConfig:
     initial_fraction: float = 0.1  # "budget" mode: share of the budget allowed at the first gate
     uniform_fraction: float = 0.25  # share of each gate's picks drawn uniformly instead of by variance
     retrain_every: int = 10  # retrain the reward model once this many new labels have arrived ...
-    retrain_growth: float = 0.0  # ... and the label set has grown by this share since the last fit (0.2: fewer fits)
+    retrain_growth: float = (
+        0.0  # ... and the label set has grown by this share since the last fit (0.2: fewer fits)
+    )
     sync_every: int | None = (
         None  # env transitions between gate/label syncs; None: every rollout (PPO) or 1000
     )

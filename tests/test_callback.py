@@ -204,6 +204,7 @@ def test_budget_is_never_exceeded_and_figures_are_logged(tmp_path):
     ):
         assert f"feedback/{key}" in logged or key in fb.queue.latest_metrics(fb.run_id), key
     assert (tmp_path / "rp.pt").exists() and RewardModel.load(tmp_path / "rp.pt").trained
+    assert fb.queue.runs()[0].env_id == "FourRooms-v0"  # the page picks its renderer by it
 
 
 def test_human_mode_trains_on_env_reward_until_labels_arrive(tmp_path):

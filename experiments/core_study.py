@@ -20,98 +20,31 @@ import numpy as np
 
 from experiments.four_rooms import Args, main, parse_args
 
-# condition name -> overrides of four_rooms.Args
+# condition name -> overrides of four_rooms.Args. Feedback conditions pin optimism to the value they were
+# measured with (the sweeps behind the default ran before the default became 0.5).
+FEEDBACK: dict[str, Any] = {"reward": "feedback", "scorer": "discrete", "budget": 100, "optimism": 0.0}
 CONDITIONS: dict[str, dict[str, Any]] = {
     "sparse": {"reward": "sparse"},
     "dense-progress": {"reward": "dense", "truth": "progress"},
     "dense-dijkstra": {"reward": "dense", "truth": "dijkstra"},
-    "feedback-potential-b100": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "form": "potential",
-    },
-    "feedback-potential-b50": {"reward": "feedback", "scorer": "discrete", "budget": 50, "form": "potential"},
-    "feedback-free-b100": {"reward": "feedback", "scorer": "discrete", "budget": 100, "form": "free"},
-    "feedback-potential-b100-opt1": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "optimism": 1.0,
-    },
-    "feedback-potential-b200": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 200,
-        "form": "potential",
-    },
-    "feedback-potential-b100-noprior": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "prior_scale": 0.0,
-    },
-    "feedback-potential-b100-smoothprior": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "prior_gain": 1.0,
-    },
-    "feedback-continuous-b100": {"reward": "feedback", "scorer": "continuous", "budget": 100},
-    "feedback-potential-b100-range6": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "score_range": 6.0,
-    },
-    "feedback-potential-b100-ent03": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "ent_coef": 0.03,
-    },
-    "feedback-potential-b100-opt3": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "optimism": 3.0,
-    },
-    "feedback-potential-b100-w20": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "window_len": 20,
-    },
-    "feedback-potential-b100-scale003": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "reward_scale": 0.03,
-    },
-    "feedback-potential-b100-g999": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "gamma": 0.999,
-    },
-    "feedback-potential-b100-random": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 100,
-        "uniform_fraction": 1.0,
-    },
-    "feedback-potential-b200-opt1": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 200,
-        "optimism": 1.0,
-    },
-    "feedback-potential-b200-opt05": {
-        "reward": "feedback",
-        "scorer": "discrete",
-        "budget": 200,
-        "optimism": 0.5,
-    },
+    "feedback-potential-b100": FEEDBACK,
+    "feedback-potential-b50": {**FEEDBACK, "budget": 50},
+    "feedback-potential-b200": {**FEEDBACK, "budget": 200},
+    "feedback-free-b100": {**FEEDBACK, "form": "free"},
+    "feedback-potential-b100-random": {**FEEDBACK, "uniform_fraction": 1.0},
+    "feedback-potential-b100-opt05": {**FEEDBACK, "optimism": 0.5},
+    "feedback-potential-b200-opt05": {**FEEDBACK, "budget": 200, "optimism": 0.5},
+    "feedback-potential-b200-opt1": {**FEEDBACK, "budget": 200, "optimism": 1.0},
+    "feedback-potential-b100-opt1": {**FEEDBACK, "optimism": 1.0},
+    "feedback-potential-b100-opt3": {**FEEDBACK, "optimism": 3.0},
+    "feedback-potential-b100-noprior": {**FEEDBACK, "prior_scale": 0.0},
+    "feedback-potential-b100-smoothprior": {**FEEDBACK, "prior_gain": 1.0},
+    "feedback-continuous-b100": {**FEEDBACK, "scorer": "continuous"},
+    "feedback-potential-b100-range6": {**FEEDBACK, "score_range": 6.0},
+    "feedback-potential-b100-ent03": {**FEEDBACK, "ent_coef": 0.03},
+    "feedback-potential-b100-w20": {**FEEDBACK, "window_len": 20},
+    "feedback-potential-b100-scale003": {**FEEDBACK, "reward_scale": 0.03},
+    "feedback-potential-b100-g999": {**FEEDBACK, "gamma": 0.999},
 }
 
 
@@ -131,6 +64,7 @@ DEFAULT = [
 class StudyArgs:
     conditions: str = ",".join(DEFAULT)  # comma-separated names from CONDITIONS
     seeds: int = 3
+    first_seed: int = 0  # seeds first_seed .. first_seed + seeds - 1
     steps: int = 300_000
     workers: int = 2  # runs in parallel (one core each)
     eval_every: int = 20_000
@@ -156,7 +90,8 @@ def run(a: StudyArgs) -> dict[str, Any]:
     common = {"steps": a.steps, "eval_every": a.eval_every, "runs": a.runs}
     if a.quick:
         common.update(n_steps=128, n_epochs=1, eval_episodes=4)
-    jobs = [(n, s, {**common, **CONDITIONS[n]}) for n in names for s in range(a.seeds)]
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
+    jobs = [(n, s, {**common, **CONDITIONS[n]}) for n in names for s in seeds]
     if a.workers > 1:
         with mp.get_context("spawn").Pool(a.workers) as pool:
             rows = pool.map(_one, jobs, chunksize=1)

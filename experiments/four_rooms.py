@@ -52,7 +52,7 @@ class Args:
     noise_std: float = 1.0  # score points, for --scorer noisy
     score_range: float = 0.0  # the window return mapped onto 1 and 10 is -R..R (progress); 0: the whole -W..W
     reward_scale: float = 0.1  # feedback: r_env + reward_scale * r_hat / sigma
-    optimism: float = 0.0
+    optimism: float = 0.5  # potential form: pay for moving toward states the ensemble disagrees on
     prior_scale: float = -1.0  # std of the ensemble's random prior per member; < 0: the library's default
     prior_gain: float = 5.0  # the prior's length scale is ~1/gain in scaled observation units
     dense_scale: float = 0.1  # dense baseline: r_env + dense_scale * truth

@@ -78,7 +78,7 @@ class FeedbackConfig:
     )
     reward_scale: float = 0.1  # the agent sees r_env + reward_scale * r_hat / sigma(r_hat)
     normalize_reward: bool = True  # divide r_hat by its per-step std on labelled data (sigma above)
-    optimism: float = 0.0  # potential form: Phi + optimism * ensemble std(Phi), a pull toward unknown states
+    optimism: float = 0.5  # potential form: Phi + optimism * ensemble std(Phi), a pull toward unknown states
     truth_key: str | None = "dense_reward"  # info key of the per-step truth (simulated scorers, diagnostics)
     nonfinite: Literal["skip", "raise"] = "skip"  # NaN/inf in a window: drop it (counted) or raise
     lease_seconds: float = 120.0  # how long a window shown to one labeller stays theirs

@@ -74,7 +74,7 @@ def test_ppo_rollout_buffer_holds_env_reward_plus_scaled_prediction_and_keeps_ti
     rec = Recorder()
     fb = TrajectoryFeedbackCallback(db=None, reward_model=rm, reward_scale=0.5)
     model.learn(64, callback=CallbackList([fb, rec]))
-    assert rec.advantages_consistent
+    assert rec.advantages_consistent and fb.config.optimism == 0.5
     n_timeouts = 0
     for t, step in enumerate(rec.steps[:32]):
         nxt = step["new_obs"].copy()
@@ -83,7 +83,11 @@ def test_ppo_rollout_buffer_holds_env_reward_plus_scaled_prediction_and_keeps_ti
                 nxt[i] = step["infos"][i]["terminal_observation"]
         # the potential-form reward computed by hand from the members' Phi
         with torch.no_grad():
-            phi = lambda x: (rm.f(rm.feat.obs(torch.as_tensor(x))) - rm.phi_center[:, None]).mean(0)  # noqa: E731
+
+            def phi(x):  # the members' mean potential plus 0.5 (the default optimism) of their spread
+                members = rm.f(rm.feat.obs(torch.as_tensor(x))) - rm.phi_center[:, None]
+                return members.mean(0) + fb.config.optimism * members.std(0, unbiased=False)
+
             r_hat = ((phi(nxt) - phi(step["obs"])) / rm.r_std).numpy()
         expected = step["rewards"] + 0.5 * r_hat
         for i, d in enumerate(step["dones"]):
@@ -136,7 +140,8 @@ def test_off_policy_replay_buffer_is_relabelled_after_each_update(tmp_path):
     n = rb.pos
     obs, nxt = rb.observations[:n].reshape(-1, 2), rb.next_observations[:n].reshape(-1, 2)
     acts = model.policy.unscale_action(rb.actions[:n]).reshape(-1, 1)
-    expected = fb._env_rewards[:n] + 0.3 * fb.reward_model.agent_reward(obs, acts, nxt).reshape(n, 2)
+    r_hat = fb.reward_model.agent_reward(obs, acts, nxt, optimism=fb.config.optimism)
+    expected = fb._env_rewards[:n] + 0.3 * r_hat.reshape(n, 2)
     # the first transitions were stored before any label, yet carry the latest model's reward
     np.testing.assert_allclose(rb.rewards[:n], expected, rtol=1e-4, atol=1e-5)
     assert np.abs(rb.rewards[:50]).sum() > 0 and (fb._env_rewards[:n] == 0).all()

@@ -128,6 +128,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._last_sync = 0
         self._truth_checked = False
         self._corr_due = True
+        self._env_rewards = np.zeros(0, dtype=np.float32)  # off-policy: the env's own reward per buffer slot
 
     def _open_queue(self, db: str | Path | FeedbackQueue | None) -> FeedbackQueue | None:
         if db is None:
@@ -156,7 +157,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.sync_every = self.config.sync_every or (1000 if self.off_policy else 1)
         if self.off_policy:
             rb = self.model.replay_buffer  # type: ignore[attr-defined]
-            self._env_rewards = np.zeros_like(rb.rewards)
+            # Kept across learn() calls; transitions stored before the callback count as env reward.
+            if self._env_rewards.shape != rb.rewards.shape:
+                self._env_rewards = rb.rewards.copy()
             self._unshaped_from, self._steps_since_flush = rb.pos, 0
         else:
             self._rollout = RolloutRecord(self.model.rollout_buffer.buffer_size)  # type: ignore[attr-defined]

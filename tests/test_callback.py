@@ -145,6 +145,10 @@ def test_off_policy_replay_buffer_is_relabelled_after_each_update(tmp_path):
     # the first transitions were stored before any label, yet carry the latest model's reward
     np.testing.assert_allclose(rb.rewards[:n], expected, rtol=1e-4, atol=1e-5)
     assert np.abs(rb.rewards[:50]).sum() > 0 and (fb._env_rewards[:n] == 0).all()
+    # a second learn() keeps the env's own rewards of the stored transitions (marked here as 1)
+    fb._env_rewards[:n] = 1.0
+    model.learn(200, callback=fb, reset_num_timesteps=False)
+    assert (fb._env_rewards[:n] == 1.0).all()
 
 
 def test_dqn_discrete_off_policy_works(tmp_path):

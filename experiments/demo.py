@@ -59,6 +59,7 @@ def trainer_command(a: DemoArgs) -> list[str]:
     return [
         sys.executable, "-m", "experiments.four_rooms", "--scorer", a.scorer, "--name", a.name,
         "--runs", a.runs, "--steps", str(steps), "--budget", str(a.budget), "--seed", str(a.seed),
+        "--resume",  # a rerun continues the same run: its agent, labels and reward model
     ]  # fmt: skip
 
 

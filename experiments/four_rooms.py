@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -70,6 +71,8 @@ class Args:
     runs: str = "runs"
     progress_bar: bool = True
     fresh: bool = False  # delete an existing run directory first
+    resume: bool = False  # continue runs/<name>/: its PPO checkpoint, label queue and reward model
+    checkpoint_every: int = 50_000  # transitions between PPO checkpoints (ppo.zip, written atomically)
 
 
 class EvalCallback(BaseCallback):
@@ -155,9 +158,13 @@ def main(a: Args) -> dict[str, Any]:
         seed=a.seed,
         verbose=0,
     )
+    checkpoint = out / "ppo.zip"
+    resumed = a.resume and checkpoint.exists()
+    if resumed:
+        model = PPO.load(checkpoint, env=env, device="cpu")
     model.set_logger(configure(str(out), ["csv"]))
     evaluator = EvalCallback(a.truth, a.eval_every, a.eval_episodes, seed=10_000 + a.seed)
-    callbacks: list[BaseCallback] = [evaluator]
+    callbacks: list[BaseCallback] = [evaluator, Checkpoint(checkpoint, a.checkpoint_every)]
     feedback: TrajectoryFeedbackCallback | None = None
     if a.reward_model:
         feedback = TrajectoryFeedbackCallback(
@@ -174,9 +181,12 @@ def main(a: Args) -> dict[str, Any]:
             if a.scorer == "human"
             else SimulatedScorer(a.scorer, low=low, high=high, noise_std=noise, seed=a.seed)
         )
+        rp_path = out / "rp.pt"
         feedback = TrajectoryFeedbackCallback(
             db=out / "feedback.sqlite",
             scorer=scorer,
+            reward_model=rp_path if resumed and rp_path.exists() else None,
+            train_reward_model=True,
             window_len=a.window_len,
             ensemble_size=a.ensemble_size,
             label_budget=a.budget,
@@ -195,7 +205,14 @@ def main(a: Args) -> dict[str, Any]:
     if feedback is not None:
         callbacks.append(feedback)
     t0 = time.perf_counter()
-    model.learn(a.steps, callback=CallbackList(callbacks), progress_bar=a.progress_bar)
+    remaining = max(0, a.steps - model.num_timesteps) if resumed else a.steps
+    model.learn(
+        remaining,
+        callback=CallbackList(callbacks),
+        progress_bar=a.progress_bar,
+        reset_num_timesteps=not resumed,
+    )
+    save_atomically(model, checkpoint)
     seconds = time.perf_counter() - t0
     final = evaluate(model, a.truth, max(a.eval_episodes, 20), seed=20_000 + a.seed)
     final_det = evaluate(model, a.truth, 1, seed=0, deterministic=True)
@@ -221,9 +238,29 @@ def main(a: Args) -> dict[str, Any]:
         "curve": evaluator.rows,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    if a.reward_model == "" and a.reward == "feedback" and feedback is not None:
-        model.save(out / "ppo.zip")
     return summary
+
+
+def save_atomically(model: PPO, path: Path) -> None:
+    """Saves the agent to a temporary file and renames it, so a crash never leaves half a checkpoint."""
+    tmp = path.with_name(path.name + ".tmp.zip")
+    model.save(tmp)
+    os.replace(tmp, path)
+
+
+class Checkpoint(BaseCallback):
+    """Saves the agent every ``every`` transitions (0: never; the run saves once more at its end)."""
+
+    def __init__(self, path: Path, every: int) -> None:
+        super().__init__()
+        self.path, self.every = path, every
+        self._next = every
+
+    def _on_step(self) -> bool:
+        if self.every and self.num_timesteps >= self._next:
+            self._next = self.num_timesteps + self.every
+            save_atomically(self.model, self.path)  # type: ignore[arg-type]
+        return True
 
 
 def _write_csv(path: Path, rows: list[dict[str, float]]) -> None:

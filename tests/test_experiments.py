@@ -79,3 +79,29 @@ def test_core_study_quick_writes_results(tmp_path):
 def test_unknown_condition_is_refused(tmp_path):
     with pytest.raises(SystemExit, match="unknown condition"):
         core_study.run(core_study.StudyArgs(conditions="nope", quick=True, out=str(tmp_path)))
+
+
+def test_a_run_resumes_with_its_agent_labels_and_spent_budget(tmp_path):
+    common = dict(
+        n_steps=128,
+        n_epochs=1,
+        budget=30,
+        eval_every=0,
+        eval_episodes=2,
+        runs=str(tmp_path),
+        name="r",
+        progress_bar=False,
+        checkpoint_every=1024,
+    )
+    four_rooms.main(four_rooms.Args(steps=2048, **common))
+    from labeller.queue import FeedbackQueue
+
+    queue = FeedbackQueue(tmp_path / "r" / "feedback.sqlite", create=False)
+    before = queue.counts()["labels"]
+    assert before > 0 and (tmp_path / "r" / "ppo.zip").exists()
+    summary = four_rooms.main(four_rooms.Args(steps=4096, resume=True, **common))
+    assert 4096 <= summary["transitions"] < 4096 + 2048  # continued from the checkpoint, not from 0
+    after = queue.counts()
+    assert after["labels"] >= before and summary["labels_used"] == after["labels"]
+    assert sum(v for k, v in after.items() if k != "labels") <= 30  # the budget was not spent twice
+    assert not list((tmp_path / "r").glob("*.tmp*"))

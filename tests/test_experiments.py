@@ -105,3 +105,12 @@ def test_a_run_resumes_with_its_agent_labels_and_spent_budget(tmp_path):
     assert after["labels"] >= before and summary["labels_used"] == after["labels"]
     assert sum(v for k, v in after.items() if k != "labels") <= 30  # the budget was not spent twice
     assert not list((tmp_path / "r").glob("*.tmp*"))
+
+
+def test_reward_maps_quick_writes_a_figure_and_summary(tmp_path):
+    from experiments import reward_maps
+
+    summary = reward_maps.run(reward_maps.MapArgs(quick=True, out=str(tmp_path)))
+    assert (tmp_path / "maps.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((tmp_path / "summary.json").read_text())["mean_corr"] == summary["mean_corr"]
+    assert -1.0 <= summary["mean_corr"]["10"] <= 1.0

@@ -1,0 +1,111 @@
+"""Predicted vs true reward over the four-rooms map (the report's fig. 17), for RPs fit on few and more windows.
+
+    python -m experiments.reward_maps                  # 50 and 200 windows, 3 seeds each (about a minute)
+    python -m experiments.reward_maps --quick          # a smoke run
+
+Windows are random walks from random free cells, scored by the discrete simulated scorer on the `progress`
+truth; the fitted potential-form RP's Phi per cell is drawn beside the true potential (-BFS distance), and
+its correlation with it is saved. Writes ``<out>/maps.png`` and ``<out>/summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from experiments.envs import GOAL, FourRoomsEnv, random_walk_windows
+from experiments.four_rooms import parse_args
+from labeller.scorer import SimulatedScorer
+from rp_callback import RewardModel, RewardNetConfig
+from rp_callback.trainer import LabelSet, fit_reward_model
+
+
+@dataclass
+class MapArgs:
+    windows: str = "50,200"  # comma-separated label counts
+    seeds: int = 3
+    out: str = "results/reward_maps"
+    quick: bool = False
+
+
+def potential_map(model: RewardModel, env: FourRoomsEnv) -> np.ndarray:
+    """The ensemble-mean Phi of every free cell, (30, 30) with NaN on walls."""
+    free = np.argwhere(~env.walls)
+    obs = torch.as_tensor(np.array([[r, c, *GOAL] for r, c in free], dtype=np.float32) / 30)
+    with torch.no_grad():
+        phi = (model.f(model.feat.obs(obs)) - model.phi_center[:, None]).mean(0).numpy()
+    out = np.full(env.walls.shape, np.nan)
+    out[tuple(free.T)] = phi
+    return out
+
+
+def run(a: MapArgs) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    env = FourRoomsEnv()
+    truth = np.where(env.walls, np.nan, -env.dist.astype(float))
+    counts = [int(n) for n in a.windows.split(",")] if not a.quick else [10]
+    seeds = 1 if a.quick else a.seeds
+    scorer = SimulatedScorer("discrete", -10, 10)
+    rows, maps = [], {}
+    for n in counts:
+        for seed in range(seeds):
+            labels = LabelSet()
+            for w in random_walk_windows(n, seed=1000 + seed):
+                labels.add(w, scorer.score(w))  # type: ignore[arg-type]
+            model = RewardModel(env.observation_space, env.action_space, RewardNetConfig(), seed=seed)
+            fit = fit_reward_model(model, *labels.batch(), np.random.default_rng(seed))
+            phi = potential_map(model, env)
+            ok = ~np.isnan(truth)
+            rows.append(
+                {
+                    "windows": n,
+                    "seed": seed,
+                    "corr_with_true_potential": float(np.corrcoef(phi[ok], truth[ok])[0, 1]),
+                    "val_loss": fit["val_loss"],
+                }
+            )
+            maps.setdefault(n, phi)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {
+        "settings": asdict(a),
+        "runs": rows,
+        "mean_corr": {
+            str(n): float(np.mean([r["corr_with_true_potential"] for r in rows if r["windows"] == n]))
+            for n in counts
+        },
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _plot(out / "maps.png", truth, maps, summary["mean_corr"])
+    print(json.dumps(summary["mean_corr"]))
+    return summary
+
+
+def _plot(path: Path, truth: np.ndarray, maps: dict[int, np.ndarray], corr: dict[str, float]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(maps) + 1, figsize=(4 * (len(maps) + 1), 4))
+    panels = [("true potential (-BFS distance)", truth)] + [
+        (f"learned Phi, {n} windows (corr {corr[str(n)]:.2f})", m) for n, m in maps.items()
+    ]
+    for ax, (title, img) in zip(np.atleast_1d(axes), panels, strict=True):
+        ax.imshow(img, cmap="viridis")
+        ax.plot(GOAL[1], GOAL[0], "r*", markersize=10)
+        ax.set_title(title, fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    run(parse_args(cls=MapArgs))

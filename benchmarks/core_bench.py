@@ -58,6 +58,15 @@ def model(k: int = 5, seed: int = 0) -> RewardModel:
     return RewardModel(ENV.observation_space, ENV.action_space, RewardNetConfig(ensemble_size=k), seed=seed)
 
 
+def alternate(variants: dict[str, Callable[[int], float]], rounds: int) -> dict[str, float]:
+    """Median steps/s of each variant over ``rounds``, run in turn so drift on a shared machine hits all alike."""
+    rates: dict[str, list[float]] = {k: [] for k in variants}
+    for i in range(rounds):
+        for name, run in variants.items():
+            rates[name].append(run(i))
+    return {k: float(np.median(v)) for k, v in rates.items()}
+
+
 # --- 1. callback overhead ---------------------------------------------------------------------------------
 def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
     """PPO four rooms, 8 envs: plain vs + callback (frozen RP with gating; retraining at default cadence)."""
@@ -90,11 +99,9 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
         algo.learn(steps, callback=cb)
         return steps / (time.perf_counter() - t0)
 
-    rates: dict[str, list[float]] = {"plain": [], "frozen_gating": [], "retraining": []}
-    for i in range(rounds):  # alternate so drift on a shared machine hits every variant alike
-        for variant in rates:
-            rates[variant].append(learn(variant, i))
-    med = {k: float(np.median(v)) for k, v in rates.items()}
+    med = alternate(
+        {v: (lambda i, v=v: learn(v, i)) for v in ("plain", "frozen_gating", "retraining")}, rounds
+    )
     return {
         "steps_per_run": steps,
         "rounds": rounds,
@@ -107,7 +114,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
 
 
 def sac_hopper_overhead(steps: int, rounds: int) -> dict[str, Any]:
-    """SAC on sparse Hopper (64x64 nets, one env): plain vs + callback with a frozen RP (fitted on random windows)."""
+    """SAC on sparse Hopper (64x64 nets, one env): plain vs + callback with a frozen, untrained-weight RP."""
     import gymnasium as gym
     from stable_baselines3 import SAC
 
@@ -128,11 +135,7 @@ def sac_hopper_overhead(steps: int, rounds: int) -> dict[str, Any]:
         algo.learn(steps, callback=cb)
         return steps / (time.perf_counter() - t0)
 
-    rates: dict[str, list[float]] = {"plain": [], "frozen": []}
-    for _ in range(rounds):
-        rates["plain"].append(learn(False))
-        rates["frozen"].append(learn(True))
-    med = {k: float(np.median(v)) for k, v in rates.items()}
+    med = alternate({"plain": lambda _: learn(False), "frozen": lambda _: learn(True)}, rounds)
     return {
         "steps_per_run": steps,
         "rounds": rounds,

@@ -18,6 +18,7 @@ import json
 import os
 import shutil
 import time
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -274,18 +275,16 @@ def _write_csv(path: Path, rows: list[dict[str, float]]) -> None:
 def parse_args(argv: list[str] | None = None, cls: type = Args) -> Any:
     """Builds an argparse parser from a dataclass of arguments (``--field-name value``)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    hints = typing.get_type_hints(cls)  # real types, not the strings postponed annotations leave
     for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
+        flag, kind = "--" + f.name.replace("_", "-"), hints[f.name]
+        if kind is bool:
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        elif typing.get_origin(kind) is Literal:
+            choices = list(typing.get_args(kind))
+            p.add_argument(flag, type=type(choices[0]), default=f.default, choices=choices)
         else:
-            caster = {"int": int, "float": float}.get(str(f.type), str)
-            choices = list(getattr(f.type, "__args__", [])) or None
-            if str(f.type).startswith("Literal"):
-                choices = [c.strip(" '\"") for c in str(f.type)[8:-1].split(",")]
-            if f.type is Truth or str(f.type) == "Truth":
-                choices = ["progress", "dijkstra"]
-            p.add_argument(flag, type=caster, default=f.default, choices=choices)
+            p.add_argument(flag, type=kind, default=f.default)
     return cls(**vars(p.parse_args(argv)))
 
 

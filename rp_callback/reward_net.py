@@ -234,8 +234,6 @@ class RewardModel(nn.Module):
             fn = self.feat.obs(next_obs)
             return self.f(fn) - self.f(fo)
         fa = self.feat.act(actions, tuple(obs.shape[:-1]))
-        if fa.dim() < fo.dim():
-            fa = fa.expand(*fo.shape[:-1], -1)
         if self.config.form == "free":
             return self.f(torch.cat([fo, fa], dim=-1))
         return self.f(torch.cat([fo, fa, self.feat.obs(next_obs)], dim=-1))

@@ -8,18 +8,22 @@ import pytest
 from experiments import core_study, four_rooms
 
 
-def test_four_rooms_headless_run_writes_its_run_directory(tmp_path):
-    args = four_rooms.Args(
-        steps=2048,
+def _tiny(tmp_path, name, **kw):
+    """A four-rooms run of a few rollouts (settings only for speed)."""
+    base = dict(
         n_steps=128,
         n_epochs=1,
-        budget=20,
-        eval_every=1024,
-        eval_episodes=3,
+        eval_every=0,
+        eval_episodes=2,
         runs=str(tmp_path),
-        name="t",
+        name=name,
         progress_bar=False,
     )
+    return four_rooms.Args(**{**base, **kw})
+
+
+def test_four_rooms_headless_run_writes_its_run_directory(tmp_path):
+    args = _tiny(tmp_path, "t", steps=2048, budget=20, eval_every=1024, eval_episodes=3)
     summary = four_rooms.main(args)
     out = tmp_path / "t"
     for name in ("feedback.sqlite", "rp.pt", "metrics.csv", "eval.csv", "summary.json"):
@@ -33,29 +37,8 @@ def test_four_rooms_headless_run_writes_its_run_directory(tmp_path):
 
 
 def test_offline_mode_trains_on_a_frozen_reward_model(tmp_path):
-    first = four_rooms.Args(
-        steps=1024,
-        n_steps=128,
-        n_epochs=1,
-        budget=10,
-        eval_every=0,
-        eval_episodes=2,
-        runs=str(tmp_path),
-        name="collect",
-        progress_bar=False,
-    )
-    four_rooms.main(first)
-    offline = four_rooms.Args(
-        steps=1024,
-        n_steps=128,
-        n_epochs=1,
-        eval_every=0,
-        eval_episodes=2,
-        runs=str(tmp_path),
-        name="offline",
-        reward_model=str(tmp_path / "collect" / "rp.pt"),
-        progress_bar=False,
-    )
+    four_rooms.main(_tiny(tmp_path, "collect", steps=1024, budget=10))
+    offline = _tiny(tmp_path, "offline", steps=1024, reward_model=str(tmp_path / "collect" / "rp.pt"))
     summary = four_rooms.main(offline)
     assert summary["labels_used"] == 0 and not (tmp_path / "offline" / "feedback.sqlite").exists()
 
@@ -82,24 +65,13 @@ def test_unknown_condition_is_refused(tmp_path):
 
 
 def test_a_run_resumes_with_its_agent_labels_and_spent_budget(tmp_path):
-    common = dict(
-        n_steps=128,
-        n_epochs=1,
-        budget=30,
-        eval_every=0,
-        eval_episodes=2,
-        runs=str(tmp_path),
-        name="r",
-        progress_bar=False,
-        checkpoint_every=1024,
-    )
-    four_rooms.main(four_rooms.Args(steps=2048, **common))
+    four_rooms.main(_tiny(tmp_path, "r", steps=2048, budget=30, checkpoint_every=1024))
     from labeller.queue import FeedbackQueue
 
     queue = FeedbackQueue(tmp_path / "r" / "feedback.sqlite", create=False)
     before = queue.counts()["labels"]
     assert before > 0 and (tmp_path / "r" / "ppo.zip").exists()
-    summary = four_rooms.main(four_rooms.Args(steps=4096, resume=True, **common))
+    summary = four_rooms.main(_tiny(tmp_path, "r", steps=4096, budget=30, checkpoint_every=1024, resume=True))
     assert 4096 <= summary["transitions"] < 4096 + 2048  # continued from the checkpoint, not from 0
     after = queue.counts()
     assert after["labels"] >= before and summary["labels_used"] == after["labels"]

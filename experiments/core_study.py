@@ -23,6 +23,8 @@ from experiments.four_rooms import Args, main, parse_args
 # condition name -> overrides of four_rooms.Args. Feedback conditions pin optimism to the value they were
 # measured with (the sweeps behind the default ran before the default became 0.5).
 FEEDBACK: dict[str, Any] = {"reward": "feedback", "scorer": "discrete", "budget": 100, "optimism": 0.0}
+# The product's defaults (optimism 0.5) with the discrete scorer: the base of the later studies.
+FEEDBACK_NOW: dict[str, Any] = {"reward": "feedback", "scorer": "discrete", "budget": 200}
 CONDITIONS: dict[str, dict[str, Any]] = {
     "sparse": {"reward": "sparse"},
     "dense-progress": {"reward": "dense", "truth": "progress"},
@@ -75,23 +77,34 @@ class StudyArgs:
 
 def _one(job: tuple[str, int, dict[str, Any]]) -> dict[str, Any]:
     name, seed, overrides = job
+    # A string setting may name its seed's file, e.g. an offline study's "runs/rp-s{seed}.pt".
+    overrides = {k: v.format(seed=seed) if isinstance(v, str) else v for k, v in overrides.items()}
     summary = main(Args(**overrides, seed=seed, progress_bar=False, fresh=True, name=f"{name}-s{seed}"))
     return {"condition": name, "seed": seed, **{k: v for k, v in summary.items() if k != "args"}}
 
 
-def run(a: StudyArgs) -> dict[str, Any]:
-    """Runs every condition x seed and writes the outputs; returns the results dict."""
+def run(
+    a: StudyArgs,
+    conditions: dict[str, dict[str, Any]] | None = None,
+    title: str = "Four rooms, PPO: success vs transitions",
+) -> dict[str, Any]:
+    """Runs every condition x seed and writes the outputs; returns the results dict.
+
+    ``conditions`` (name -> overrides of ``four_rooms.Args``) defaults to this module's ``CONDITIONS``; the
+    other studies pass their own.
+    """
+    table = CONDITIONS if conditions is None else conditions
     if a.quick:
         a = dataclasses.replace(a, seeds=1, steps=2048, eval_every=1024, workers=1)
     names = [c.strip() for c in a.conditions.split(",") if c.strip()]
-    unknown = [n for n in names if n not in CONDITIONS]
+    unknown = [n for n in names if n not in table]
     if unknown:
-        raise SystemExit(f"unknown condition(s) {unknown}; choose from {list(CONDITIONS)}")
+        raise SystemExit(f"unknown condition(s) {unknown}; choose from {list(table)}")
     common = {"steps": a.steps, "eval_every": a.eval_every, "runs": a.runs}
     if a.quick:
         common.update(n_steps=128, n_epochs=1, eval_episodes=4)
     seeds = range(a.first_seed, a.first_seed + a.seeds)
-    jobs = [(n, s, {**common, **CONDITIONS[n]}) for n in names for s in seeds]
+    jobs = [(n, s, {**common, **table[n]}) for n in names for s in seeds]
     if a.workers > 1:
         with mp.get_context("spawn").Pool(a.workers) as pool:
             rows = pool.map(_one, jobs, chunksize=1)
@@ -107,10 +120,25 @@ def run(a: StudyArgs) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     write_csv(out / "results.csv", rows)
-    plot_curves(out / "curves.png", rows, "Four rooms, PPO: success vs transitions")
+    plot_curves(out / "curves.png", rows, title)
+    if any(r["labels_used"] for r in rows):
+        plot_curves(out / "curves_vs_labels.png", rows, "Success vs labels used", x="labels")
     (out / "table.md").write_text(format_table(results["aggregate"]) + "\n")
     print(format_table(results["aggregate"]))
     return results
+
+
+def study_main(
+    conditions: dict[str, dict[str, Any]],
+    out: str,
+    title: str,
+    doc: str,
+    argv: list[str] | None = None,
+) -> dict[str, Any]:
+    """The command line of a study over its own condition table: all of them, results under ``out``."""
+    name = Path(out).name
+    defaults = {"conditions": ",".join(conditions), "out": out, "runs": f"runs/{name}"}
+    return run(parse_args(argv, cls=StudyArgs, defaults=defaults, doc=doc), conditions, title)
 
 
 def _ppo_settings(common: dict[str, Any]) -> dict[str, Any]:
@@ -134,22 +162,35 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
             "labels_mean": float(np.mean([r["labels_used"] for r in rs])),
             "final_distance_mean": float(np.mean([r["final_distance"] for r in rs])),
             "transitions": float(np.mean([r["transitions"] for r in rs])),
+            "rp_val_loss_mean": _nanmean([r.get("rp_val_loss", np.nan) for r in rs]),
+            "rp_truth_corr_mean": _nanmean([r.get("rp_truth_corr", np.nan) for r in rs]),
         }
     return out
+
+
+def _nanmean(xs: list[float]) -> float:
+    a = np.asarray(xs, dtype=float)
+    return float(np.nanmean(a)) if np.isfinite(a).any() else float("nan")
 
 
 def format_table(agg: dict[str, dict[str, float]]) -> str:
     """A markdown table of the aggregate."""
     lines = [
-        "| condition | seeds | success mean (min-max) | solved seeds | labels | final distance |",
-        "|---|---|---|---|---|---|",
+        "| condition | seeds | success mean (min-max) | solved seeds | labels | final distance | RP val loss "
+        "| RP-truth corr |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, g in agg.items():
         lines.append(
             f"| {name} | {g['seeds']:.0f} | {g['success_mean']:.2f} ({g['success_min']:.2f}-{g['success_max']:.2f}) | "
-            f"{g['solved_seeds']:.0f}/{g['seeds']:.0f} | {g['labels_mean']:.0f} | {g['final_distance_mean']:.1f} |"
+            f"{g['solved_seeds']:.0f}/{g['seeds']:.0f} | {g['labels_mean']:.0f} | {g['final_distance_mean']:.1f} | "
+            f"{_fmt(g.get('rp_val_loss_mean'), '.4f')} | {_fmt(g.get('rp_truth_corr_mean'), '.2f')} |"
         )
     return "\n".join(lines)
+
+
+def _fmt(x: float | None, spec: str) -> str:
+    return "-" if x is None or not np.isfinite(x) else format(x, spec)
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -164,13 +205,17 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         "final_distance",
         "transitions",
         "seconds",
+        "rp_val_loss",
+        "rp_truth_corr",
     ]
-    lines = [",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]
+    lines = [",".join(keys)] + [",".join(str(r.get(k, "")) for k in keys) for r in rows]
     path.write_text("\n".join(lines) + "\n")
 
 
-def plot_curves(path: Path, rows: list[dict[str, Any]], title: str, key: str = "success") -> None:
-    """Mean (line) and range over seeds (band) of ``key`` vs transitions, one line per condition."""
+def plot_curves(
+    path: Path, rows: list[dict[str, Any]], title: str, key: str = "success", x: str = "transitions"
+) -> None:
+    """Mean (line) and range over seeds (band) of ``key`` vs ``x`` (transitions or labels), per condition."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -179,12 +224,14 @@ def plot_curves(path: Path, rows: list[dict[str, Any]], title: str, key: str = "
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for name in dict.fromkeys(r["condition"] for r in rows):
         curves = [r["curve"] for r in rows if r["condition"] == name and r["curve"]]
+        if not curves or x != "transitions" and not any(c[-1].get(x) for c in curves):
+            continue  # e.g. a baseline with no labels on a plot vs labels
         n = min(len(c) for c in curves)
-        x = np.array([c[i]["transitions"] for i in range(n) for c in curves[:1]])
+        xs = np.array([[c[i].get(x, 0.0) for i in range(n)] for c in curves]).mean(0)
         y = np.array([[c[i][key] for i in range(n)] for c in curves])
-        ax.plot(x, y.mean(0), label=f"{name} ({len(curves)} seeds)")
-        ax.fill_between(x, y.min(0), y.max(0), alpha=0.15)
-    ax.set_xlabel("environment transitions")
+        ax.plot(xs, y.mean(0), label=f"{name} ({len(curves)} seeds)")
+        ax.fill_between(xs, y.min(0), y.max(0), alpha=0.15)
+    ax.set_xlabel({"transitions": "environment transitions", "labels": "labels used (mean over seeds)"}[x])
     ax.set_ylabel(key)
     ax.set_title(title)
     ax.grid(alpha=0.3)

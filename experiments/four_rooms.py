@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import shutil
 import time
 import typing
@@ -33,13 +32,15 @@ from stable_baselines3.common.logger import configure
 
 from experiments.envs import DenseShaping, FourRoomsEnv, Truth
 from labeller.scorer import SimulatedScorer
-from rp_callback import TrajectoryFeedbackCallback
+from rp_callback import TrajectoryFeedbackCallback, Window
+from rp_callback.checkpoint import AgentCheckpoint, load_agent
 
 
 @dataclass
 class Args:
     reward: Literal["feedback", "sparse", "dense"] = "feedback"  # what the agent is paid
-    scorer: Literal["discrete", "continuous", "noisy", "human"] = "discrete"  # who scores windows (feedback)
+    # who scores windows (feedback); "report-mean" copies the report's discrete user (see ReportMeanScorer)
+    scorer: Literal["discrete", "continuous", "noisy", "human", "report-mean"] = "discrete"
     truth: Truth = "progress"  # the per-step truth the scorer sums and the dense baseline adds
     seed: int = 0
     steps: int = 300_000  # environment transitions (all sub-envs together)
@@ -73,16 +74,51 @@ class Args:
     progress_bar: bool = True
     fresh: bool = False  # delete an existing run directory first
     resume: bool = False  # continue runs/<name>/: its PPO checkpoint, label queue and reward model
-    checkpoint_every: int = 50_000  # transitions between PPO checkpoints (ppo.zip, written atomically)
+    checkpoint_every: int = (
+        50_000  # transitions between agent checkpoints (agent-<step>/, written atomically)
+    )
+
+
+class ReportMeanScorer(SimulatedScorer):
+    """The report's "discrete" simulated user, on the 1..10 scale: the window's *mean* per-step truth, rounded
+    to steps of 0.2 of the truth's per-step range, while the "perfect" user gave the sum.
+
+    Put on the 1..10 scale the way the continuous scorer puts the sum (``low..high`` onto 1..10), the mean
+    spans a W-times narrower band around the middle, so its targets are ~W x smaller and the ensemble's
+    variance ~W^2 x smaller: under a fixed variance threshold such a user is asked far fewer windows. This
+    scorer exists to test that reading of the report's unexplained drop in windows asked; the product's
+    scorers all share one scale.
+    """
+
+    def __init__(self, low: float, high: float) -> None:
+        super().__init__("continuous", low, high)
+        self.name = "sim:report-mean"
+
+    def score(self, window: Window) -> float | None:
+        r = window.true_return
+        if r is None:
+            return super().score(window)  # the clear error
+        half = (self.high - self.low) / 2 / window.mask.size  # per-step half range (1 for progress)
+        mid = (self.high + self.low) / 2 / window.mask.size
+        mean = (r / max(window.length, 1) - mid) / half  # in [-1, 1]
+        level = round(mean / 0.2) * 0.2  # the report's rounding
+        return 5.5 + 4.5 * level / window.mask.size
+
+
+FIT_FIGURES = ("rp_val_loss", "rp_train_loss", "rp_truth_corr", "candidate_var_mean")
 
 
 class EvalCallback(BaseCallback):
-    """Success rate of the stochastic policy every ``every`` transitions, kept in ``rows``."""
+    """Success rate of the stochastic policy every ``every`` transitions, kept in ``rows``.
+
+    ``labels`` (set once the feedback callback exists) counts the labels used so far, for curves vs labels.
+    """
 
     def __init__(self, truth: Truth, every: int, episodes: int, seed: int) -> None:
         super().__init__()
         self.truth, self.every, self.episodes, self.seed = truth, every, episodes, seed
         self.rows: list[dict[str, float]] = []
+        self.labels: typing.Callable[[], int] = lambda: 0
         self._next = every
 
     def _on_step(self) -> bool:
@@ -91,6 +127,7 @@ class EvalCallback(BaseCallback):
             row = {
                 "transitions": float(self.num_timesteps),
                 **evaluate(self.model, self.truth, self.episodes, self.seed),
+                "labels": float(self.labels()),
             }
             self.rows.append(row)
             for k, v in row.items():
@@ -134,8 +171,11 @@ def run_name(a: Args) -> str:
     return f"{a.scorer}-{a.form}-b{a.budget}-w{a.window_len}-{a.truth}-s{a.seed}"
 
 
-def main(a: Args) -> dict[str, Any]:
-    """Trains one agent and writes the run directory; returns the summary."""
+def main(a: Args, extra_callbacks: typing.Sequence[BaseCallback] = ()) -> dict[str, Any]:
+    """Trains one agent and writes the run directory; returns the summary.
+
+    ``extra_callbacks`` run beside the run's own (an offline study's window collector, say).
+    """
     out = Path(a.runs) / (a.name or run_name(a))
     if a.fresh and out.exists():
         shutil.rmtree(out)
@@ -159,13 +199,14 @@ def main(a: Args) -> dict[str, Any]:
         seed=a.seed,
         verbose=0,
     )
-    checkpoint = out / "ppo.zip"
-    resumed = a.resume and checkpoint.exists()
-    if resumed:
-        model = PPO.load(checkpoint, env=env, device="cpu")
+    resumed = False
+    if a.resume:
+        loaded = load_agent(PPO, out, env, device="cpu")
+        if loaded is not None:
+            model, resumed = loaded, True
     model.set_logger(configure(str(out), ["csv"]))
     evaluator = EvalCallback(a.truth, a.eval_every, a.eval_episodes, seed=10_000 + a.seed)
-    callbacks: list[BaseCallback] = [evaluator, Checkpoint(checkpoint, a.checkpoint_every)]
+    callbacks: list[BaseCallback] = [evaluator, *extra_callbacks]
     feedback: TrajectoryFeedbackCallback | None = None
     if a.reward_model:
         feedback = TrajectoryFeedbackCallback(
@@ -177,17 +218,15 @@ def main(a: Args) -> dict[str, Any]:
         if a.score_range > 0:
             low, high = (-a.score_range, a.score_range) if a.truth == "progress" else (-a.score_range, 0.0)
         noise = a.noise_std if a.scorer == "noisy" else 0.0
-        scorer = (
-            None
-            if a.scorer == "human"
-            else SimulatedScorer(a.scorer, low=low, high=high, noise_std=noise, seed=a.seed)
-        )
-        rp_path = out / "rp.pt"
+        scorer: SimulatedScorer | None = None
+        if a.scorer == "report-mean":
+            scorer = ReportMeanScorer(low=low, high=high)
+        elif a.scorer != "human":
+            scorer = SimulatedScorer(a.scorer, low=low, high=high, noise_std=noise, seed=a.seed)
         feedback = TrajectoryFeedbackCallback(
             db=out / "feedback.sqlite",
             scorer=scorer,
-            reward_model=rp_path if resumed and rp_path.exists() else None,
-            train_reward_model=True,
+            resume=a.resume,
             window_len=a.window_len,
             ensemble_size=a.ensemble_size,
             label_budget=a.budget,
@@ -205,6 +244,9 @@ def main(a: Args) -> dict[str, Any]:
         )
     if feedback is not None:
         callbacks.append(feedback)
+        if feedback.train_reward_model:
+            evaluator.labels = lambda: len(feedback.labels)  # type: ignore[union-attr]
+    callbacks.append(AgentCheckpoint(out, a.checkpoint_every, feedback))  # last: sees the step complete
     t0 = time.perf_counter()
     remaining = max(0, a.steps - model.num_timesteps) if resumed else a.steps
     model.learn(
@@ -213,12 +255,13 @@ def main(a: Args) -> dict[str, Any]:
         progress_bar=a.progress_bar,
         reset_num_timesteps=not resumed,
     )
-    save_atomically(model, checkpoint)
     seconds = time.perf_counter() - t0
     final = evaluate(model, a.truth, max(a.eval_episodes, 20), seed=20_000 + a.seed)
     final_det = evaluate(model, a.truth, 1, seed=0, deterministic=True)
     if evaluator.rows and evaluator.rows[-1]["transitions"] < model.num_timesteps or not evaluator.rows:
-        evaluator.rows.append({"transitions": float(model.num_timesteps), **final})
+        evaluator.rows.append(
+            {"transitions": float(model.num_timesteps), **final, "labels": evaluator.labels()}
+        )
     _write_csv(out / "eval.csv", evaluator.rows)
     progress = out / "progress.csv"
     if progress.exists():
@@ -236,32 +279,12 @@ def main(a: Args) -> dict[str, Any]:
         if feedback is not None and feedback.train_reward_model
         else 0,
         "seconds": seconds,
+        # The reward model's last fit: held-out loss (label units^2) and per-step correlation with the truth.
+        **{k: feedback.figures.get(k, float("nan")) for k in FIT_FIGURES if feedback is not None},
         "curve": evaluator.rows,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def save_atomically(model: PPO, path: Path) -> None:
-    """Saves the agent to a temporary file and renames it, so a crash never leaves half a checkpoint."""
-    tmp = path.with_name(path.name + ".tmp.zip")
-    model.save(tmp)
-    os.replace(tmp, path)
-
-
-class Checkpoint(BaseCallback):
-    """Saves the agent every ``every`` transitions (0: never; the run saves once more at its end)."""
-
-    def __init__(self, path: Path, every: int) -> None:
-        super().__init__()
-        self.path, self.every = path, every
-        self._next = every
-
-    def _on_step(self) -> bool:
-        if self.every and self.num_timesteps >= self._next:
-            self._next = self.num_timesteps + self.every
-            save_atomically(self.model, self.path)  # type: ignore[arg-type]
-        return True
 
 
 def _write_csv(path: Path, rows: list[dict[str, float]]) -> None:
@@ -272,19 +295,31 @@ def _write_csv(path: Path, rows: list[dict[str, float]]) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def parse_args(argv: list[str] | None = None, cls: type = Args) -> Any:
-    """Builds an argparse parser from a dataclass of arguments (``--field-name value``)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def parse_args(
+    argv: list[str] | None = None,
+    cls: type = Args,
+    defaults: dict[str, Any] | None = None,
+    doc: str | None = None,
+) -> Any:
+    """Builds an argparse parser from a dataclass of arguments (``--field-name value``).
+
+    ``defaults`` overrides field defaults (a study's own output folder, say); ``doc`` is the ``--help`` text.
+    """
+    p = argparse.ArgumentParser(
+        description=doc or __doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     hints = typing.get_type_hints(cls)  # real types, not the strings postponed annotations leave
+    defaults = defaults or {}
     for f in dataclasses.fields(cls):
         flag, kind = "--" + f.name.replace("_", "-"), hints[f.name]
+        default = defaults.get(f.name, f.default)
         if kind is bool:
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
         elif typing.get_origin(kind) is Literal:
             choices = list(typing.get_args(kind))
-            p.add_argument(flag, type=type(choices[0]), default=f.default, choices=choices)
+            p.add_argument(flag, type=type(choices[0]), default=default, choices=choices)
         else:
-            p.add_argument(flag, type=kind, default=f.default)
+            p.add_argument(flag, type=kind, default=default)
     return cls(**vars(p.parse_args(argv)))
 
 

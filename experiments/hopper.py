@@ -527,6 +527,7 @@ def main(argv: list[str] | None = None) -> None:
                 + (f", {r['labels']} labels" if "labels" in r else ""),
                 flush=True,
             )
+            write_outputs(args, runs, summarize(runs))  # after every run, so a stopped study keeps its seeds
     summary = summarize(runs)
     out = write_outputs(args, runs, summary)
     print(json.dumps(summary, indent=2))

@@ -24,6 +24,7 @@ from sqlmodel import Session, col, select
 from labeller.db import make_engine
 from labeller.models import LabelRow, MetricRow, RunRow, SkipRow, WindowRow
 from rp_callback.config import SCORE_HIGH, SCORE_LOW
+from rp_callback.faults import crash_point
 from rp_callback.window import Window
 
 
@@ -148,6 +149,7 @@ class FeedbackQueue:
             conn.execute(insert(WindowRow), rows)
             # The batch holds the write lock from its first row on, so its rowids are consecutive.
             last = int(conn.execute(text("SELECT last_insert_rowid()")).scalar_one())
+            crash_point("enqueue")  # inside the transaction: a crash here must leave no half batch
         return list(range(last - len(rows) + 1, last + 1))
 
     def window(self, window_id: int) -> Window:

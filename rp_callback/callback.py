@@ -9,6 +9,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
+from rp_callback.checkpoint import load_env_rewards
 from rp_callback.config import FeedbackConfig
 from rp_callback.relabel import relabel_replay_buffer
 from rp_callback.reward_net import RewardModel, check_spaces
@@ -73,6 +74,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
         train_reward_model: whether to collect windows and retrain (default: True unless a model is given).
         run_name: the run's name in the queue (a resumed run with the same name continues its labels).
         checkpoint_path: where the model is saved after each fit (default: ``rp.pt`` beside the db file).
+        resume: continue a killed run from its run directory (the db's folder, ``rp_callback.checkpoint``):
+            the reward model from ``checkpoint_path`` when it exists, every stored label, the spent budget,
+            and for off-policy agents the env's own rewards saved with the latest agent checkpoint (load the
+            agent itself with ``rp_callback.checkpoint.load_agent``).
         config: a full ``FeedbackConfig``; keyword ``options`` override its fields (and ``RewardNetConfig``'s).
     """
 
@@ -89,6 +94,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         run_name: str = "run",
         checkpoint_path: str | Path | None = None,
         config: FeedbackConfig | None = None,
+        resume: bool = False,
         verbose: int = 0,
         **options: Any,
     ) -> None:
@@ -114,6 +120,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if checkpoint_path is None and self.queue is not None:
             checkpoint_path = self.queue.path.parent / "rp.pt"
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
+        self.resume = resume
+        if resume and self.reward_model is None and self.checkpoint_path and self.checkpoint_path.is_file():
+            self.reward_model = RewardModel.load(self.checkpoint_path)  # refit once the labels are read
         self.rng = np.random.default_rng(self.config.seed)
         self.labels = LabelSet()
         self.stats: dict[str, float] = {
@@ -122,6 +131,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             "nonfinite_dropped": 0,
             "fits": 0,
         }
+        self.figures: dict[str, float] = {}  # the latest value of every figure a sync logged (feedback/*)
         self._candidates: list[Window] = []
         self._last_label_id = 0
         self._labels_at_fit = 0
@@ -141,6 +151,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
             return FeedbackQueue(db)
         return db
 
+    @property
+    def env_rewards(self) -> np.ndarray:
+        """Off-policy: the env's own reward of every replay-buffer slot (what relabelling adds r_hat to)."""
+        return self._env_rewards
+
     # --- SB3 hooks -----------------------------------------------------------------------------------------
     def _init_callback(self) -> None:
         check_spaces(self.model.observation_space, self.model.action_space)
@@ -158,7 +173,14 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self.off_policy:
             rb = self.model.replay_buffer  # type: ignore[attr-defined]
             # Kept across learn() calls; transitions stored before the callback count as env reward.
-            if self._env_rewards.shape != rb.rewards.shape:
+            saved = (
+                load_env_rewards(self.checkpoint_path.parent)
+                if self.resume and self.checkpoint_path
+                else None
+            )
+            if saved is not None and saved.shape == rb.rewards.shape and not self._env_rewards.size:
+                self._env_rewards = saved.astype(np.float32)
+            elif self._env_rewards.shape != rb.rewards.shape:
                 self._env_rewards = rb.rewards.copy()
             self._unshaped_from, self._steps_since_flush = rb.pos, 0
         else:
@@ -307,6 +329,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             figures["ep_rew_mean"] = float(np.mean([ep["r"] for ep in self.model.ep_info_buffer]))
         if self.model.ep_success_buffer:
             figures["success"] = float(np.mean(self.model.ep_success_buffer))
+        self.figures.update(figures)
         for k, v in figures.items():
             self.logger.record(f"feedback/{k}", v)
         self.queue.record_metrics(self.run_id, self.num_timesteps, figures)

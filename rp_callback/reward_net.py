@@ -18,6 +18,7 @@ from gymnasium import spaces
 from torch import nn
 
 from rp_callback.config import RewardNetConfig
+from rp_callback.faults import crash_point
 
 Tensor = torch.Tensor
 
@@ -341,6 +342,7 @@ class RewardModel(nn.Module):
                 torch.save(payload, f)
                 f.flush()
                 os.fsync(f.fileno())
+            crash_point("rp_save")
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

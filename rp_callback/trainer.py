@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from rp_callback.config import score_to_target
+from rp_callback.faults import crash_point
 from rp_callback.reward_net import RewardModel, _to_tensors, window_endpoints
 from rp_callback.window import Window, stack_windows
 
@@ -81,6 +82,7 @@ def fit_reward_model(
             loss.backward()
             opt.step()
             losses.append(loss.item() / k)
+        crash_point("fit")
         train_loss = float(np.mean(losses))
         monitor = _mse(model, t, y, val_idx) if n_val else train_loss
         if monitor < best_loss * (1.0 - cfg.min_rel_improvement):

@@ -70,7 +70,7 @@ def test_a_run_resumes_with_its_agent_labels_and_spent_budget(tmp_path):
 
     queue = FeedbackQueue(tmp_path / "r" / "feedback.sqlite", create=False)
     before = queue.counts()["labels"]
-    assert before > 0 and (tmp_path / "r" / "ppo.zip").exists()
+    assert before > 0 and (tmp_path / "r" / "agent.json").exists()
     summary = four_rooms.main(_tiny(tmp_path, "r", steps=4096, budget=30, checkpoint_every=1024, resume=True))
     assert 4096 <= summary["transitions"] < 4096 + 2048  # continued from the checkpoint, not from 0
     after = queue.counts()

@@ -1,0 +1,166 @@
+"""Offline training (the report's fig. 16): windows collected by an agent trained on the dense reward are
+scored once, an RP is fit on them, and a fresh PPO agent trains on sparse reward + that frozen RP.
+
+    python -m experiments.study_offline           # 50/100/200/300 windows x 3 seeds (~15 min)
+    python -m experiments.study_offline --quick   # a smoke run
+
+Per seed: PPO trains on dense `progress` shaping for ``collect_steps`` transitions while a collector keeps a
+uniform sample (reservoir) of ``pool`` of the 10-step windows it produced, early exploration and later
+competent behaviour alike, as the report's data-collection run did. The first n windows of one shuffled
+order (so the sets are nested) are scored by the discrete simulated scorer, the potential-form RP is fit on
+them, and PPO trains for ``steps`` transitions on sparse reward + the frozen RP (no labels asked).
+
+``optimism`` is 0 by default: the ensemble's disagreement cannot shrink offline, so paying for it would keep
+drawing the agent to states nobody will ever score; ``--optimism 0.5`` measures that choice.
+
+Writes ``results/offline/``: ``results.json`` (the agent runs, ``collection``: each RP's correlation with the
+true potential), ``results.csv``, ``curves.png``, ``table.md``; RPs and runs under ``runs/offline/``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+
+from experiments import four_rooms
+from experiments.core_study import StudyArgs, run
+from experiments.envs import FourRoomsEnv
+from experiments.reward_maps import potential_map
+from labeller.scorer import SimulatedScorer
+from rp_callback import RewardModel, RewardNetConfig, Window
+from rp_callback.trainer import LabelSet, fit_reward_model
+from rp_callback.window import WindowBuffer
+
+
+@dataclass
+class OfflineArgs:
+    counts: str = "50,100,200,300"  # comma-separated numbers of scored windows
+    seeds: int = 3
+    steps: int = 300_000  # the sparse + frozen-RP agent's transitions
+    collect_steps: int = 300_000  # the dense agent's training run that the windows come from
+    pool: int = 5000  # windows kept from the dense run
+    optimism: float = 0.0
+    workers: int = 2
+    eval_every: int = 20_000
+    out: str = "results/offline"
+    runs: str = "runs/offline"
+    quick: bool = False
+
+
+class WindowCollector(BaseCallback):
+    """Keeps a uniform sample of ``size`` of the training run's windows (reservoir sampling)."""
+
+    def __init__(self, size: int, window_len: int, seed: int) -> None:
+        super().__init__()
+        self.size, self.window_len = size, window_len
+        self.rng = np.random.default_rng(seed)
+        self.windows: list[Window] = []
+        self.seen = 0
+
+    def _init_callback(self) -> None:
+        self.buffer = WindowBuffer(self.training_env.num_envs, self.window_len, min_len=2)
+
+    def _on_step(self) -> bool:
+        loc = self.locals
+        obs = self.model._last_obs  # the pre-step observation (SB3 replaces it after this hook)
+        for w in self.buffer.add(
+            obs, loc["actions"], loc["new_obs"], loc["dones"], loc["infos"], "dense_reward"
+        ):
+            self.seen += 1
+            if len(self.windows) < self.size:
+                self.windows.append(w)
+            elif (j := int(self.rng.integers(self.seen))) < self.size:
+                self.windows[j] = w
+        return True
+
+
+def collect_and_fit(
+    a: OfflineArgs, seed: int, counts: list[int], common: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """Trains the dense agent for one seed, fits one RP per count; returns each RP's figures."""
+    collector = WindowCollector(a.pool, 10, seed)
+    dense = four_rooms.Args(
+        reward="dense",
+        seed=seed,
+        steps=a.collect_steps,
+        name=f"dense-s{seed}",
+        fresh=True,
+        progress_bar=False,
+        **{k: v for k, v in common.items() if k != "steps"},
+    )
+    summary = four_rooms.main(dense, extra_callbacks=[collector])
+    order = np.random.default_rng(seed).permutation(len(collector.windows))
+    scorer = SimulatedScorer("discrete", -10, 10)
+    env = FourRoomsEnv()
+    free = ~env.walls
+    rows = []
+    for n in counts:
+        labels = LabelSet()
+        for i in order[:n]:
+            labels.add(collector.windows[i], scorer.score(collector.windows[i]))  # type: ignore[arg-type]
+        torch.manual_seed(seed)
+        model = RewardModel(env.observation_space, env.action_space, RewardNetConfig(), seed=seed)
+        fit = fit_reward_model(model, *labels.batch(), np.random.default_rng(seed))
+        path = Path(a.runs) / f"rp-n{n}-s{seed}.pt"
+        model.save(path)
+        phi = potential_map(model, env)
+        rows.append(
+            {
+                "seed": seed,
+                "windows": n,
+                "dense_agent_success": summary["success"],
+                "windows_seen": collector.seen,
+                "val_loss": float(fit["val_loss"]),
+                "potential_corr": float(np.corrcoef(phi[free], -env.dist[free].astype(float))[0, 1]),
+            }
+        )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    a: OfflineArgs = four_rooms.parse_args(argv, cls=OfflineArgs, doc=__doc__)
+    if a.quick:
+        a = dataclasses.replace(
+            a, counts="20", seeds=1, steps=2048, collect_steps=2048, pool=100, eval_every=1024
+        )
+    counts = [int(c) for c in a.counts.split(",")]
+    common: dict[str, Any] = {"runs": a.runs, "eval_every": a.eval_every, "steps": a.steps}
+    if a.quick:
+        common.update(n_steps=128, n_epochs=1, eval_episodes=4)
+    Path(a.runs).mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)
+    collection = [row for s in range(a.seeds) for row in collect_and_fit(a, s, counts, common)]
+    conditions = {
+        f"offline-n{n}": {**common, "reward_model": f"{a.runs}/rp-n{n}-s{{seed}}.pt", "optimism": a.optimism}
+        for n in counts
+    }
+    study = StudyArgs(
+        conditions=",".join(conditions),
+        seeds=a.seeds,
+        steps=a.steps,
+        workers=a.workers,
+        eval_every=a.eval_every,
+        out=a.out,
+        runs=a.runs,
+        quick=False,
+    )
+    results = run(study, conditions, "Offline: sparse + frozen RP from n scored windows of a dense agent")
+    results["collection"] = collection
+    results["offline_settings"] = dataclasses.asdict(a)
+    (Path(a.out) / "results.json").write_text(json.dumps(results, indent=2))
+    for n in counts:
+        rs = [r for r in collection if r["windows"] == n]
+        print(f"{n} windows: RP potential corr {np.mean([r['potential_corr'] for r in rs]):.2f}")
+    return results
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

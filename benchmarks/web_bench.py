@@ -95,6 +95,30 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def start_server(
+    db: Path, port: int | None = None, timeout: float = 60.0
+) -> tuple[subprocess.Popen[bytes], str]:
+    """Starts ``python -m webui`` on loopback over ``db`` and waits until it answers; returns it and its URL."""
+    port = port or _free_port()
+    url = f"http://127.0.0.1:{port}"
+    server = subprocess.Popen(
+        [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + timeout
+    with httpx.Client(base_url=url, timeout=10) as c:
+        while True:
+            try:
+                if c.get("/api/stats").status_code == 200:
+                    return server, url
+            except httpx.TransportError:
+                if time.monotonic() > deadline or server.poll() is not None:
+                    server.kill()
+                    raise
+                time.sleep(0.1)
+
+
 async def _labeller(
     client: httpx.AsyncClient,
     name: str,
@@ -148,22 +172,9 @@ def bench_latency(
         windows,
         list(np.linspace(1, 0, len(windows))),
     )
-    port = _free_port()
-    url = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen(
-        [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port)], stdout=subprocess.DEVNULL
-    )
+    server, url = start_server(db)
     try:
         with httpx.Client(base_url=url, timeout=10) as c:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if c.get("/api/stats").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    if time.monotonic() > deadline or server.poll() is not None:
-                        raise
-                    time.sleep(0.2)
             for i in ids:  # cached from here on
                 c.get(f"/api/windows/{i}/gif").raise_for_status()
         cpu0, t0 = _cpu_seconds(server.pid), time.perf_counter()

@@ -273,6 +273,11 @@ class FeedbackQueue:
             raise AlreadyLabelledError(f"a window in {[i for i, _ in checked]} is already labelled") from e
         return out
 
+    def label_of(self, window_id: int) -> LabelRow | None:
+        """The window's stored label, or None."""
+        with Session(self.engine) as s:
+            return s.exec(select(LabelRow).where(LabelRow.window_id == int(window_id))).first()
+
     def skip(self, window_id: int, labeller: str) -> None:
         """Records "can't tell": the window is set aside (status ``skipped``) and not shown again."""
         with self.engine.begin() as conn:

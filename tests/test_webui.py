@@ -58,12 +58,17 @@ def test_next_gives_the_highest_priority_window_and_no_truth(client, queue):
     assert _next(client)["id"] == 4  # a reload gets the same lease back
 
 
-@pytest.mark.parametrize("score", [5.5, "7", True, False, 0, 11, -3, None, 7.0, [7], {"v": 7}])
+@pytest.mark.parametrize("score", [5.5, "7", True, False, 0, 11, -3, None, 10.5, [7], {"v": 7}])
 def test_scores_must_be_integers_from_1_to_10(client, score):
     res = _label(client, 4, score=score)
     assert res.status_code == 422
     assert "score" in res.json()["detail"]
     assert res.json()["errors"][0]["loc"] == ["score"]
+
+
+def test_a_whole_json_number_is_a_score(client, queue):
+    res = _label(client, 4, score=7.0)  # JSON has one number type: 7.0 is 7, while 7.5 is refused
+    assert res.status_code == 201 and res.json()["score"] == 7
 
 
 @pytest.mark.parametrize("score", [1, 10])
@@ -75,6 +80,7 @@ def test_the_ends_of_the_scale_are_accepted(client, queue, score):
         "window_id": 4,
         "score": score,
         "labeller": "ada",
+        "repeated": False,
     }
 
 
@@ -119,6 +125,15 @@ def test_second_score_is_409(client):
     res = _label(client, 3, 6, who="bo")
     assert res.status_code == 409 and "already" in res.json()["detail"]
     assert client.post("/api/windows/3/skip", json={"labeller": "bo"}).status_code == 409
+    assert _label(client, 3, 6).status_code == 409  # the same labeller, another score: still a conflict
+
+
+def test_a_retried_label_is_acknowledged_once_and_stored_once(client, queue):
+    first = _label(client, 4, 7)
+    again = _label(client, 4, 7)  # the client lost the first response and retries
+    assert first.status_code == 201 and again.status_code == 200 and again.json()["repeated"] is True
+    assert again.json()["label_id"] == first.json()["label_id"]
+    assert sum(1 for lab in queue.labels_since(0) if lab.window_id == 4) == 1
 
 
 def test_skip_sets_the_window_aside(client, queue):

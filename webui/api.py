@@ -21,12 +21,16 @@ from webui.schemas import (
     SkipOut,
     StatsOut,
     ValidationErrorOut,
+    WindowId,
     WindowOut,
 )
 from webui.stats import page_stats
 
 router = APIRouter(prefix="/api", tags=["labelling"])
-MALFORMED: dict[int | str, dict[str, Any]] = {422: {"model": ValidationErrorOut}}
+MALFORMED: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorOut, "description": "the body could not be parsed (not JSON, not UTF-8)"},
+    422: {"model": ValidationErrorOut},
+}
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut, "description": "no such window"}}
 TOKEN: dict[int | str, dict[str, Any]] = {401: {"model": ErrorOut, "description": "labeller token missing"}}
 GIF_CACHE = "private, max-age=86400"  # a window's GIF never changes once built
@@ -60,10 +64,10 @@ def next_window(
 @router.get(
     "/windows/{window_id}/gif",
     response_class=Response,
-    responses={200: {"content": {"image/gif": {}}, "description": "a looping GIF"}, **NOT_FOUND},
+    responses={200: {"content": {"image/gif": {}}, "description": "a looping GIF"}, **NOT_FOUND, **MALFORMED},
     summary="A window's GIF",
 )
-async def window_gif(window_id: int, gifs: GifsDep) -> Response:
+async def window_gif(window_id: WindowId, gifs: GifsDep) -> Response:
     """The window replayed from its render states: one frame per step, looping; built once, then cached."""
     try:
         data = gifs.in_memory(window_id) or await run_in_threadpool(gifs.gif, window_id)
@@ -80,20 +84,38 @@ async def window_gif(window_id: int, gifs: GifsDep) -> Response:
     dependencies=[Depends(require_token)],
     responses={
         **NOT_FOUND,
-        409: {"model": ErrorOut, "description": "already labelled"},
+        200: {"model": LabelOut, "description": "a retry of a label already stored; nothing changed"},
+        409: {"model": ErrorOut, "description": "already labelled (by someone else, or another score)"},
         **MALFORMED,
         **TOKEN,
     },
     summary="Score a window",
 )
-def label_window(window_id: int, body: LabelIn, queue: QueueDep, writes: WriteLockDep) -> LabelOut:
-    """Stores an integer score 1..10 for the window, with the labeller and the seconds they took."""
+def label_window(
+    window_id: WindowId, body: LabelIn, queue: QueueDep, writes: WriteLockDep, response: Response
+) -> LabelOut:
+    """Stores an integer score 1..10 for the window, with the labeller and the seconds they took.
+
+    Safe to retry: when a response was lost (the server died after storing the label), sending the same
+    score again from the same labeller answers 200 with ``repeated: true`` and stores nothing new.
+    """
     try:
         with writes:
             label_id = queue.label(window_id, body.score, body.labeller, body.seconds)
     except UnknownWindowError as e:
         raise _unknown(window_id) from e
     except AlreadyLabelledError as e:
+        stored = queue.label_of(window_id)
+        if stored is not None and stored.labeller == body.labeller and stored.score == body.score:
+            response.status_code = 200
+            assert stored.id is not None
+            return LabelOut(
+                label_id=stored.id,
+                window_id=window_id,
+                score=body.score,
+                labeller=body.labeller,
+                repeated=True,
+            )
         raise _labelled(window_id) from e
     except InvalidScoreError as e:
         raise HTTPException(422, str(e)) from e
@@ -111,7 +133,7 @@ def label_window(window_id: int, body: LabelIn, queue: QueueDep, writes: WriteLo
     },
     summary="Skip a window",
 )
-def skip_window(window_id: int, body: SkipIn, queue: QueueDep, writes: WriteLockDep) -> SkipOut:
+def skip_window(window_id: WindowId, body: SkipIn, queue: QueueDep, writes: WriteLockDep) -> SkipOut:
     """ "Can't tell": sets the window aside; it is not shown again."""
     try:
         with writes:

@@ -4,7 +4,43 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, StringConstraints
+from fastapi import Path
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    WithJsonSchema,
+)
+
+
+def _whole_score(v: object) -> int:
+    """A JSON number that is a whole 1..10 (7, or 7.0: JSON has one number type); 5.5, NaN, booleans and
+    strings ("7") are refused."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"score must be a number from 1 to 10, got {type(v).__name__}")
+    if isinstance(v, float) and not v.is_integer():
+        raise ValueError(f"score must be a whole number from 1 to 10, got {v}")
+    if not 1 <= v <= 10:
+        raise ValueError(f"score must be from 1 to 10, got {v:g}")
+    return int(v)
+
+
+Score = Annotated[
+    int,
+    BeforeValidator(_whole_score),
+    WithJsonSchema(
+        {
+            "type": "integer",
+            "minimum": 1,
+            "maximum": 10,
+            "description": "an integer from 1 (worst) to 10 (best)",
+        }
+    ),
+]
+# Window ids are SQLite rowids (64-bit): anything larger is a 422, never an overflow inside the database.
+WindowId = Annotated[int, Path(ge=0, le=2**63 - 1, description="a window id from POST /api/next")]
 
 LabellerName = Annotated[
     str,
@@ -28,7 +64,7 @@ class NextIn(Body):
 class LabelIn(Body):
     """A score for one window."""
 
-    score: Annotated[StrictInt, Field(ge=1, le=10, description="an integer from 1 (worst) to 10 (best)")]
+    score: Score
     labeller: LabellerName
     seconds: (
         Annotated[
@@ -72,6 +108,7 @@ class LabelOut(BaseModel):
     window_id: int
     score: int
     labeller: str
+    repeated: bool = False  # a retry of a label already stored (same labeller, same score): nothing changed
 
 
 class SkipOut(BaseModel):

@@ -1,0 +1,413 @@
+"""Crash and load checks: kill the trainer and the web server with SIGKILL, load the page with 16 labellers.
+
+    python -m benchmarks.reliability                   # all three, the figures the README quotes (~4 min)
+    python -m benchmarks.reliability --kills 4 --load-seconds 10    # shorter
+
+1. **Trainer kills** (``kill_trainer``): four-rooms PPO in human mode (``experiments.four_rooms --resume``)
+   while a labeller in this process scores every pending window straight into the queue. The trainer is
+   killed with SIGKILL at random moments, and at each crash point of ``rp_callback.faults`` (inside the
+   enqueue transaction, mid-fit, between a checkpoint's temp file and its rename), then resumed. After each
+   kill: the stored labels equal the labels submitted, no window has two, the database passes
+   ``PRAGMA integrity_check``, and the reward model and agent checkpoints load. A last resumed run to its end
+   must report every submitted label used.
+2. **Server kills** (``kill_server``): ``python -m webui`` is killed with SIGKILL in the middle of a burst of
+   POSTed labels, then restarted; every request that got no answer is retried (a retry of a stored label
+   answers 200 ``repeated``). Every acknowledged label must be stored exactly once, and nothing else.
+3. **Load** (``load``): 16 labellers for ``--load-seconds`` (next window -> GIF -> score or skip, a short
+   pause between) while a trainer enqueues windows and writes figures into the same file: no lost or
+   duplicated labels, no 5xx, no "database is locked" reaching a labeller, latency p50/p99 per request.
+
+Writes ``benchmarks/results/reliability.json``. ``tests/test_reliability.py`` runs the same functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from benchmarks.web_bench import start_server, summary
+from experiments.envs import random_walk_windows
+from labeller.queue import AlreadyLabelledError, FeedbackQueue
+from labeller.scorer import SimulatedScorer
+from rp_callback.checkpoint import latest_checkpoint
+from rp_callback.faults import ENV_VAR
+
+RESULTS = Path(__file__).parent / "results" / "reliability.json"
+CRASH_POINTS = ("enqueue", "fit", "rp_save", "agent_save")
+
+
+# --- 1. the trainer ----------------------------------------------------------------------------------------
+def trainer_command(run_dir: Path, steps: int) -> list[str]:
+    """A small four-rooms run in human mode that resumes ``run_dir`` (checkpoints every 1,024 transitions)."""
+    return [
+        sys.executable, "-m", "experiments.four_rooms",
+        "--scorer", "human", "--resume", "--no-progress-bar",
+        "--runs", str(run_dir.parent), "--name", run_dir.name,
+        "--steps", str(steps), "--budget", "100000", "--n-steps", "64", "--n-epochs", "1",
+        "--eval-every", "0", "--eval-episodes", "2", "--checkpoint-every", "1024",
+    ]  # fmt: skip
+
+
+class Labeller(threading.Thread):
+    """Scores every pending window of the queue with the discrete simulated scorer, as a person would."""
+
+    def __init__(self, db: Path) -> None:
+        super().__init__(daemon=True)
+        self.db = db
+        self.submitted: dict[int, float] = {}  # window id -> score, for every label the queue acknowledged
+        self.conflicts = 0  # attempts on a window already labelled (must stay 0: labelled is never pending)
+        self.errors: list[str] = []
+        self.halt = threading.Event()
+        self.lock = threading.Lock()
+
+    def run(self) -> None:
+        scorer = SimulatedScorer("discrete", -10, 10)
+        queue: FeedbackQueue | None = None
+        while not self.halt.is_set():
+            try:
+                if queue is None:
+                    if not self.db.exists():
+                        time.sleep(0.1)
+                        continue
+                    queue = FeedbackQueue(self.db, create=False)
+                for wid, window in queue.pending(limit=20):
+                    score = scorer.score(window)
+                    with self.lock:
+                        try:
+                            queue.label(wid, score, "kill-test")
+                            self.submitted[wid] = float(score)  # type: ignore[arg-type]
+                        except AlreadyLabelledError:
+                            self.conflicts += 1
+            except Exception as e:  # noqa: BLE001 - a table not created yet, a locked file: try again
+                self.errors.append(repr(e))
+            time.sleep(0.05)
+
+
+def check_run_dir(run_dir: Path, submitted: dict[int, float]) -> dict[str, Any]:
+    """The invariants after a kill; raises AssertionError with what broke."""
+    db = run_dir / "feedback.sqlite"
+    with sqlite3.connect(db) as con:
+        assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok", "database integrity check failed"
+        stored = dict(con.execute("SELECT window_id, score FROM labels").fetchall())
+        per_window = con.execute("SELECT max(c) FROM (SELECT count(*) c FROM labels GROUP BY window_id)")
+        statuses = {s for (s,) in con.execute("SELECT DISTINCT status FROM windows")}
+    assert stored == submitted, f"{len(stored)} labels stored, {len(submitted)} submitted"
+    assert (per_window.fetchone()[0] or 0) <= 1, "a window has two labels"
+    assert statuses <= {"pending", "leased", "labelled", "skipped", "expired"}, statuses
+    loaded = {"rp": False, "agent": False}
+    if (run_dir / "rp.pt").exists():
+        from rp_callback import RewardModel
+
+        RewardModel.load(run_dir / "rp.pt")
+        loaded["rp"] = True
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is not None:
+        from stable_baselines3 import PPO
+
+        PPO.load(ckpt / "model.zip", device="cpu")
+        loaded["agent"] = True
+    return {"labels": len(stored), **loaded}
+
+
+def _progress(db: Path) -> int:
+    """Rows the trainer has written (windows + figures): grows while it runs."""
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as con:
+            return int(
+                con.execute(
+                    "SELECT (SELECT count(*) FROM windows) + (SELECT count(*) FROM metrics)"
+                ).fetchone()[0]
+            )
+    except sqlite3.Error:
+        return 0
+
+
+def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[str, Any]:
+    """SIGKILLs the trainer ``random_kills`` times at random moments and once at each crash point."""
+    rng = random.Random(seed)
+    db = run_dir / "feedback.sqlite"
+    labeller = Labeller(db)
+    labeller.start()
+    plan: list[str | None] = [None] * random_kills + [f"{p}:{rng.randint(1, 2)}" for p in CRASH_POINTS]
+    rng.shuffle(plan)
+    kills: list[dict[str, Any]] = []
+    try:
+        for crash_at in plan:
+            env = {k: v for k, v in os.environ.items() if k != ENV_VAR}
+            if crash_at:
+                env[ENV_VAR] = crash_at
+            before = _progress(db)
+            t0 = time.monotonic()
+            proc = subprocess.Popen(
+                trainer_command(run_dir, 10_000_000),
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+            )
+            if crash_at is None:  # let it get going, then kill it at a random moment
+                while _progress(db) <= before and proc.poll() is None and time.monotonic() - t0 < 120:
+                    time.sleep(0.05)
+                time.sleep(rng.uniform(0.0, 2.0))
+                proc.send_signal(signal.SIGKILL)
+            try:
+                _, err = proc.communicate(timeout=180)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                _, err = proc.communicate()
+                raise AssertionError(f"the trainer never reached crash point {crash_at}") from None
+            assert proc.returncode == -signal.SIGKILL, (
+                f"trainer exited {proc.returncode}: {err.decode()[-2000:]}"
+            )
+            with labeller.lock:  # no label in flight while the invariants are read
+                state = check_run_dir(run_dir, dict(labeller.submitted))
+            kills.append(
+                {"crash_point": crash_at or "random", "seconds": round(time.monotonic() - t0, 2), **state}
+            )
+        # A last resumed run to a short end: it must read back every label submitted so far.
+        labeller.halt.set()
+        labeller.join(10)
+        ckpt = latest_checkpoint(run_dir)
+        done_steps = json.loads((run_dir / "agent.json").read_text())["num_timesteps"] if ckpt else 0
+        final = subprocess.run(trainer_command(run_dir, done_steps + 1024), capture_output=True, timeout=300)
+        assert final.returncode == 0, final.stderr.decode()[-2000:]
+        summary_ = json.loads((run_dir / "summary.json").read_text())
+        state = check_run_dir(run_dir, dict(labeller.submitted))
+    finally:
+        labeller.halt.set()
+    assert summary_["labels_used"] == len(labeller.submitted), (
+        summary_["labels_used"],
+        len(labeller.submitted),
+    )
+    assert labeller.conflicts == 0, f"{labeller.conflicts} labelled windows were offered again"
+    return {
+        "kills": len(kills),
+        "crash_points": sorted({k["crash_point"] for k in kills}),
+        "labels_submitted": len(labeller.submitted),
+        "labels_lost": len(labeller.submitted) - state["labels"],
+        "labels_used_after_resume": summary_["labels_used"],
+        "labelled_windows_offered_again": labeller.conflicts,
+        "checkpoints_loaded": sum(k["rp"] + k["agent"] for k in kills),
+        "per_kill": kills,
+    }
+
+
+# --- 2. the web server -------------------------------------------------------------------------------------
+def _seed_queue(db: Path, n: int, seed: int = 0) -> list[int]:
+    queue = FeedbackQueue(db)
+    run = queue.ensure_run("reliability", label_budget=n)
+    return queue.enqueue(run, random_walk_windows(n, seed=seed), list(np.linspace(1, 0, n)))
+
+
+def kill_server(db: Path, kills: int = 5, per_burst: int = 40, seed: int = 0) -> dict[str, Any]:
+    """SIGKILLs ``python -m webui`` mid-burst ``kills`` times; every unanswered label is retried."""
+    rng = random.Random(seed)
+    ids = _seed_queue(db, kills * per_burst)
+    acked: dict[int, int] = {}
+    unanswered_total, repeated_total, statuses = 0, 0, set()
+    for k in range(kills):
+        burst = ids[k * per_burst : (k + 1) * per_burst]
+        server, url = start_server(db)
+        results: dict[int, int | None] = {}
+
+        def post(wid: int, url: str = url, results: dict[int, int | None] = results) -> None:
+            try:
+                r = httpx.post(
+                    f"{url}/api/windows/{wid}/label",
+                    json={"score": 1 + wid % 10, "labeller": "burst"},
+                    timeout=10,
+                )
+                results[wid] = r.status_code
+            except httpx.TransportError:
+                results[wid] = None  # no answer: the client does not know, and must retry
+
+        threads = [threading.Thread(target=post, args=(w,)) for w in burst]
+        for t in threads:
+            t.start()
+            time.sleep(0.002)
+        time.sleep(rng.uniform(0.0, 0.05))
+        server.send_signal(signal.SIGKILL)
+        server.wait(10)
+        for t in threads:
+            t.join(15)
+        statuses |= {s for s in results.values() if s is not None}
+        acked.update({w: 1 + w % 10 for w, s in results.items() if s in (200, 201)})
+        with sqlite3.connect(db) as con:
+            assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+            stored = dict(con.execute("SELECT window_id, score FROM labels").fetchall())
+        assert all(stored.get(w) == s for w, s in acked.items()), "an acknowledged label is missing"
+        retry = [w for w, s in results.items() if s is None]
+        unanswered_total += len(retry)
+        server, url = start_server(db)
+        try:
+            for w in retry:
+                r = httpx.post(
+                    f"{url}/api/windows/{w}/label",
+                    json={"score": 1 + w % 10, "labeller": "burst"},
+                    timeout=10,
+                )
+                assert r.status_code in (200, 201), r.text
+                repeated_total += bool(r.json().get("repeated"))
+                acked[w] = 1 + w % 10
+        finally:
+            server.terminate()
+            server.wait(15)
+    with sqlite3.connect(db) as con:
+        stored = dict(con.execute("SELECT window_id, score FROM labels").fetchall())
+        dup = con.execute("SELECT count(*) FROM labels GROUP BY window_id HAVING count(*) > 1").fetchall()
+    assert stored == acked, f"stored {len(stored)} labels, acknowledged {len(acked)}"
+    assert not dup and not any(s >= 500 for s in statuses), statuses
+    return {
+        "kills": kills,
+        "labels_posted": kills * per_burst,
+        "unanswered_then_retried": unanswered_total,
+        "retries_already_stored": repeated_total,
+        "labels_stored": len(stored),
+        "labels_lost": len(acked) - len(stored),
+        "statuses": sorted(statuses),
+    }
+
+
+# --- 3. load -----------------------------------------------------------------------------------------------
+async def _client(
+    http: httpx.AsyncClient,
+    name: str,
+    stop_at: float,
+    rng: random.Random,
+    log: Callable[[str, float, httpx.Response], None],
+) -> list[int]:
+    mine: list[int] = []
+    while time.monotonic() < stop_at:
+        await asyncio.sleep(rng.uniform(0.2, 0.8))  # still several times faster than a person
+        t0 = time.perf_counter()
+        res = await http.post("/api/next", json={"labeller": name})
+        log("next", t0, res)
+        window = res.json().get("window") if res.status_code == 200 else None
+        if window is None:
+            continue
+        t0 = time.perf_counter()
+        log("gif", t0, await http.get(window["gif_url"]))
+        t0 = time.perf_counter()
+        if rng.random() < 0.1:
+            log("skip", t0, await http.post(f"/api/windows/{window['id']}/skip", json={"labeller": name}))
+            continue
+        res = await http.post(
+            f"/api/windows/{window['id']}/label", json={"score": rng.randint(1, 10), "labeller": name}
+        )
+        log("label", t0, res)
+        if res.status_code in (200, 201):
+            mine.append(window["id"])
+    return mine
+
+
+def load(db: Path, seconds: float = 60.0, clients: int = 16, seed: int = 0) -> dict[str, Any]:
+    """``clients`` labellers for ``seconds`` against a real server while a real trainer writes the same file."""
+    run_dir = db.parent / "load-trainer"
+    trainer = subprocess.Popen(
+        trainer_command(run_dir, 10_000_000), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    trainer_db = run_dir / "feedback.sqlite"
+    deadline = time.monotonic() + 120
+    while _progress(trainer_db) < 20 and time.monotonic() < deadline:  # windows to label, figures to show
+        time.sleep(0.2)
+    server, url = start_server(trainer_db)
+    lat: dict[str, list[float]] = {}
+    codes: dict[str, int] = {}
+    locked = 0
+
+    def log(kind: str, t0: float, res: httpx.Response) -> None:
+        nonlocal locked
+        lat.setdefault(kind, []).append(1000 * (time.perf_counter() - t0))
+        codes[str(res.status_code)] = codes.get(str(res.status_code), 0) + 1
+        locked += (
+            "locked" in res.text.lower()
+            if res.headers.get("content-type", "").startswith("application/json")
+            else 0
+        )
+
+    async def run_all() -> list[list[int]]:
+        limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+        async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as http:
+            stop_at = time.monotonic() + seconds
+            return await asyncio.gather(
+                *(
+                    _client(http, f"load-{i}", stop_at, random.Random(seed * 100 + i), log)
+                    for i in range(clients)
+                )
+            )
+
+    try:
+        t0 = time.monotonic()
+        per_client = asyncio.run(run_all())
+        elapsed = time.monotonic() - t0
+        trainer_alive = trainer.poll() is None
+    finally:
+        server.terminate()
+        trainer.send_signal(signal.SIGINT)
+        for p in (server, trainer):
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    acked = [w for ids in per_client for w in ids]
+    with sqlite3.connect(trainer_db) as con:
+        stored = [w for (w,) in con.execute("SELECT window_id FROM labels WHERE labeller LIKE 'load-%'")]
+        windows = con.execute("SELECT count(*) FROM windows").fetchone()[0]
+    assert sorted(acked) == sorted(stored), f"acknowledged {len(acked)} labels, stored {len(stored)}"
+    assert len(set(stored)) == len(stored), "a window was labelled twice"
+    assert not any(c.startswith("5") for c in codes), codes
+    assert locked == 0, f"{locked} responses mention a locked database"
+    return {
+        "clients": clients,
+        "seconds": round(elapsed, 1),
+        "trainer_running_throughout": trainer_alive,
+        "windows_in_queue_at_end": windows,
+        "labels_acknowledged": len(acked),
+        "labels_stored": len(stored),
+        "labels_lost": len(acked) - len(set(stored) & set(acked)),
+        "labels_duplicated": len(stored) - len(set(stored)),
+        "status_codes": codes,
+        "locked_errors": locked,
+        "latency_ms": {k: summary(v) for k, v in lat.items()},
+    }
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.reliability", description=__doc__)
+    p.add_argument("--kills", type=int, default=10, help="random trainer kills (plus one per crash point)")
+    p.add_argument("--server-kills", type=int, default=5)
+    p.add_argument("--load-seconds", type=float, default=60.0)
+    p.add_argument("--clients", type=int, default=16)
+    p.add_argument("--out", type=Path, default=RESULTS)
+    a = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        result = {
+            "trainer_kills": kill_trainer(Path(tmp) / "killed" / "run", a.kills),
+            "server_kills": kill_server(Path(tmp) / "server.sqlite", a.server_kills),
+            "load": load(Path(tmp) / "load" / "x.sqlite", a.load_seconds, a.clients),
+            "machine": {"cpus": os.cpu_count()},
+            "when": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()

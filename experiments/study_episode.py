@@ -15,6 +15,7 @@ Both use the discrete scorer, the potential-form RP and the label-budget gate. W
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 from experiments.core_study import FEEDBACK_NOW, study_main
 
@@ -27,5 +28,10 @@ CONDITIONS = {
     },
 }
 
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    return study_main(CONDITIONS, "results/episode", "Window vs whole-episode labels", __doc__, argv)
+
+
 if __name__ == "__main__":
-    study_main(CONDITIONS, "results/episode", "Window vs whole-episode labels", __doc__, sys.argv[1:])
+    main(sys.argv[1:])

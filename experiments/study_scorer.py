@@ -22,6 +22,7 @@ Writes ``results/scorer/`` (``results.json``, ``results.csv``, ``curves.png``, `
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 from experiments.core_study import FEEDBACK_NOW, study_main
 
@@ -36,5 +37,10 @@ CONDITIONS = {
     "thr-report-mean": {**FEEDBACK_NOW, **THRESHOLD, "scorer": "report-mean"},
 }
 
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    return study_main(CONDITIONS, "results/scorer", "Scorer type: success vs transitions", __doc__, argv)
+
+
 if __name__ == "__main__":
-    study_main(CONDITIONS, "results/scorer", "Scorer type: success vs transitions", __doc__, sys.argv[1:])
+    main(sys.argv[1:])

@@ -3,6 +3,7 @@
 import csv
 import json
 
+import numpy as np
 import pytest
 
 from experiments import core_study, four_rooms
@@ -86,3 +87,64 @@ def test_reward_maps_quick_writes_a_figure_and_summary(tmp_path):
     assert (tmp_path / "maps.png").read_bytes()[:4] == b"\x89PNG"
     assert json.loads((tmp_path / "summary.json").read_text())["mean_corr"] == summary["mean_corr"]
     assert -1.0 <= summary["mean_corr"]["10"] <= 1.0
+
+
+def _study_outputs_ok(out, conditions):
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["aggregate"]) == set(conditions)
+    for name in ("results.csv", "curves.png", "table.md"):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    return results
+
+
+@pytest.mark.parametrize(
+    "module, conditions",
+    [
+        ("study_window", ["w1", "w10"]),
+        ("study_gate", ["random-b200", "threshold-0.03"]),
+        ("study_scorer", ["noisy-1", "thr-report-mean"]),
+        ("study_episode", ["episodes-b100"]),
+    ],
+)
+def test_study_quick_runs_write_their_outputs(tmp_path, module, conditions):
+    import importlib
+
+    study = importlib.import_module(f"experiments.{module}")
+    argv = [
+        "--quick",
+        "--conditions",
+        ",".join(conditions),
+        "--out",
+        str(tmp_path / "o"),
+        "--runs",
+        str(tmp_path / "r"),
+    ]
+    study.main(argv)
+    results = _study_outputs_ok(tmp_path / "o", conditions)
+    assert all(r["labels_used"] > 0 for r in results["runs"])
+    assert (tmp_path / "o" / "curves_vs_labels.png").exists()
+    if module == "study_window":
+        acc = json.loads((tmp_path / "o" / "accuracy.json").read_text())
+        assert set(acc["mean"]) == {"1", "3", "5", "10", "20"}
+
+
+def test_report_mean_scorer_has_a_ten_times_narrower_scale():
+    from experiments.envs import random_walk_windows
+    from experiments.four_rooms import ReportMeanScorer
+    from labeller.scorer import SimulatedScorer
+
+    windows = [w for w in random_walk_windows(300, seed=3) if w.length == 10]
+    report = np.array([ReportMeanScorer(-10, 10).score(w) for w in windows]) - 5.5
+    ours = np.array([SimulatedScorer("continuous", -10, 10).score(w) for w in windows]) - 5.5
+    assert 0.08 < report.std() / ours.std() < 0.12  # the report's discrete user: a 10x smaller label scale
+    assert np.abs(report).max() <= 0.45 + 1e-9
+
+
+def test_offline_study_quick_collects_fits_and_trains(tmp_path):
+    from experiments import study_offline
+
+    results = study_offline.main(["--quick", "--out", str(tmp_path / "o"), "--runs", str(tmp_path / "r")])
+    _study_outputs_ok(tmp_path / "o", ["offline-n20"])
+    assert results["collection"][0]["windows"] == 20 and (tmp_path / "r" / "rp-n20-s0.pt").exists()
+    assert results["runs"][0]["labels_used"] == 0  # the RP was frozen: no label asked

@@ -6,9 +6,11 @@
    GIF store (database read, build, cache write).
 2. Latency: a real uvicorn (``python -m webui``) on loopback over a temporary queue; ``--clients`` labellers
    at once, each looping next window -> cached GIF -> score; p50/p99 per request kind (goal: cached GIF and
-   next window p99 <= 50 ms). Twice: "burst", each client asking again the moment it has scored (the server
-   saturated: latency is mostly queueing), and "paced", each pausing ``--think-ms`` first (still several
-   times faster than a person). Bounded by ``--rounds`` per client and ``--max-seconds`` per run.
+   next window p99 <= 50 ms). Three runs: "burst", each client asking again the moment it has scored (the
+   server saturated: latency is mostly queueing); "paced", each pausing exactly ``--think-ms`` first, which
+   keeps all clients in lockstep (16 requests arrive together every round); and "paced_jittered", each
+   pause drawn uniformly from 0.5x-1.5x ``--think-ms`` (the same mean; people do not score in lockstep).
+   All are several times faster than a person. Bounded by ``--rounds`` per client and ``--max-seconds``.
 
 The load generator shares the machine with the server; ``machine.loadavg`` says how busy it was.
 
@@ -126,9 +128,11 @@ async def _labeller(
     stop_at: float,
     lat: dict[str, list[float]],
     think_s: float,
+    jitter: np.random.Generator | None = None,
 ) -> None:
     for r in range(rounds):
-        await asyncio.sleep(think_s)
+        # A fixed pause keeps the labellers in lockstep (all 16 ask at once, every round); people are not.
+        await asyncio.sleep(think_s * (jitter.uniform(0.5, 1.5) if jitter is not None else 1.0))
         if time.monotonic() > stop_at:
             return
         t0 = time.perf_counter()
@@ -150,20 +154,37 @@ async def _labeller(
 
 
 async def _load(
-    url: str, clients: int, rounds: int, max_seconds: float, think_s: float
+    url: str, clients: int, rounds: int, max_seconds: float, think_s: float, jitter: bool = False
 ) -> dict[str, list[float]]:
     lat: dict[str, list[float]] = {"next": [], "gif": [], "label": []}
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as client:
         stop_at = time.monotonic() + max_seconds
         await asyncio.gather(
-            *(_labeller(client, f"bench-{i}", rounds, stop_at, lat, think_s) for i in range(clients))
+            *(
+                _labeller(
+                    client,
+                    f"bench-{i}",
+                    rounds,
+                    stop_at,
+                    lat,
+                    think_s,
+                    np.random.default_rng(i) if jitter else None,
+                )
+                for i in range(clients)
+            )
         )
     return lat
 
 
 def bench_latency(
-    windows: list[Window], db: Path, clients: int, rounds: int, max_seconds: float, think_s: float = 0.0
+    windows: list[Window],
+    db: Path,
+    clients: int,
+    rounds: int,
+    max_seconds: float,
+    think_s: float = 0.0,
+    jitter: bool = False,
 ) -> dict[str, Any]:
     """Starts ``python -m webui`` on loopback, warms every GIF, then runs the labellers."""
     queue = FeedbackQueue(db)
@@ -178,7 +199,7 @@ def bench_latency(
             for i in ids:  # cached from here on
                 c.get(f"/api/windows/{i}/gif").raise_for_status()
         cpu0, t0 = _cpu_seconds(server.pid), time.perf_counter()
-        lat = asyncio.run(_load(url, clients, rounds, max_seconds, think_s))
+        lat = asyncio.run(_load(url, clients, rounds, max_seconds, think_s, jitter))
         seconds, cpu = time.perf_counter() - t0, _cpu_seconds(server.pid) - cpu0
     finally:
         server.terminate()
@@ -218,16 +239,26 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             a.max_seconds,
             think_s=a.think_ms / 1000,
         )
+    jittered = bench_latency(
+        four_rooms_windows(n, seed=3),
+        Path(tmp) / "jittered.sqlite",
+        a.clients,
+        a.rounds // 2,
+        a.max_seconds,
+        think_s=a.think_ms / 1000,
+        jitter=True,
+    )
     paced["think_ms"] = a.think_ms
+    jittered["think_ms"] = f"{a.think_ms / 2:g}-{1.5 * a.think_ms:g}, uniform per pause"
     result = {
         "gif_build": gif,
-        "latency_ms": {"burst": burst, "paced": paced},
+        "latency_ms": {"burst": burst, "paced": paced, "paced_jittered": jittered},
         "goals_ms": GOALS_MS,
         "met": {
             "gif_build_median": gif["render_encode_ms"]["median"] <= GOALS_MS["gif_build_median"],
             **{
                 f"{kind}_{run}": r[kind]["p99"] <= GOALS_MS[f"{kind}_p99"]
-                for run, r in (("burst", burst), ("paced", paced))
+                for run, r in (("burst", burst), ("paced", paced), ("paced_jittered", jittered))
                 for kind in ("gif", "next")
             },
         },

@@ -9,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks import core_bench, hopper_render, web_bench
+from benchmarks import core_bench, hopper_render, reliability, web_bench
 
 
 def main(argv: list[str]) -> None:
@@ -24,6 +24,11 @@ def main(argv: list[str]) -> None:
     )
     print("\n## Hopper rendering")
     hopper_render.main((["--repeats", "2"] if quick else []) + out("hopper_render.json"))
+    print("\n## Reliability: kills and load")
+    reliability.main(
+        (["--kills", "1", "--server-kills", "1", "--load-seconds", "5"] if quick else [])
+        + out("reliability.json")
+    )
 
 
 if __name__ == "__main__":

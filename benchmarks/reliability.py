@@ -8,7 +8,8 @@
    killed with SIGKILL at random moments, and at each crash point of ``rp_callback.faults`` (inside the
    enqueue transaction, mid-fit, between a checkpoint's temp file and its rename), then resumed. After each
    kill: the stored labels equal the labels submitted, no window has two, the database passes
-   ``PRAGMA integrity_check``, and the reward model and agent checkpoints load. A last resumed run to its end
+   ``PRAGMA integrity_check``, every window queued before is still there, and the reward model and agent
+   checkpoints load. A last resumed run to its end
    must report every submitted label used.
 2. **Server kills** (``kill_server``): ``python -m webui`` is killed with SIGKILL in the middle of a burst of
    POSTed labels, then restarted; every request that got no answer is retried (a retry of a stored label
@@ -107,6 +108,7 @@ def check_run_dir(run_dir: Path, submitted: dict[int, float]) -> dict[str, Any]:
         stored = dict(con.execute("SELECT window_id, score FROM labels").fetchall())
         per_window = con.execute("SELECT max(c) FROM (SELECT count(*) c FROM labels GROUP BY window_id)")
         statuses = {s for (s,) in con.execute("SELECT DISTINCT status FROM windows")}
+        windows = {i for (i,) in con.execute("SELECT id FROM windows")}
     assert stored == submitted, f"{len(stored)} labels stored, {len(submitted)} submitted"
     assert (per_window.fetchone()[0] or 0) <= 1, "a window has two labels"
     assert statuses <= {"pending", "leased", "labelled", "skipped", "expired"}, statuses
@@ -122,7 +124,8 @@ def check_run_dir(run_dir: Path, submitted: dict[int, float]) -> dict[str, Any]:
 
         PPO.load(ckpt / "model.zip", device="cpu")
         loaded["agent"] = True
-    return {"labels": len(stored), **loaded}
+    assert set(stored) <= windows, "a label points at a window that is gone"
+    return {"labels": len(stored), "windows": len(windows), "window_ids": windows, **loaded}
 
 
 def _progress(db: Path) -> int:
@@ -147,6 +150,7 @@ def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[s
     plan: list[str | None] = [None] * random_kills + [f"{p}:{rng.randint(1, 2)}" for p in CRASH_POINTS]
     rng.shuffle(plan)
     kills: list[dict[str, Any]] = []
+    known: set[int] = set()
     try:
         for crash_at in plan:
             env = {k: v for k, v in os.environ.items() if k != ENV_VAR}
@@ -176,6 +180,9 @@ def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[s
             )
             with labeller.lock:  # no label in flight while the invariants are read
                 state = check_run_dir(run_dir, dict(labeller.submitted))
+            # Nothing queued before is ever lost: pending windows stay pending (or get labelled) across kills.
+            assert state["window_ids"] >= known, f"{len(known - state['window_ids'])} queued windows vanished"
+            known = state.pop("window_ids")
             kills.append(
                 {"crash_point": crash_at or "random", "seconds": round(time.monotonic() - t0, 2), **state}
             )
@@ -188,6 +195,7 @@ def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[s
         assert final.returncode == 0, final.stderr.decode()[-2000:]
         summary_ = json.loads((run_dir / "summary.json").read_text())
         state = check_run_dir(run_dir, dict(labeller.submitted))
+        assert state.pop("window_ids") >= known
     finally:
         labeller.halt.set()
     assert summary_["labels_used"] == len(labeller.submitted), (

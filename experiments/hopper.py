@@ -35,6 +35,8 @@ Usage::
     python -m experiments.hopper --quick            # a few thousand steps, one seed, one budget: a smoke run
     python -m experiments.hopper --measure-windows  # the window-length measurement in hopper_env's docstring
     python -m experiments.hopper --check-forms      # the reward-model comparison above (about a minute)
+    python -m experiments.hopper --first-seed 2 --seeds 1 --out-dir results/hopper_s2   # seeds apart, then
+    python -m experiments.hopper --merge results/hopper results/hopper_s2              # one summary
 """
 
 from __future__ import annotations
@@ -91,6 +93,7 @@ class Args:
     window_lens: tuple[int, ...] = (10, 25, 50)
     measure_steps: int = 15_000  # dense SAC steps whose training windows the measurement uses
     check_forms: bool = False  # fit reward-model variants offline on scored windows and compare them instead
+    merge: tuple[str, ...] = ()  # combine the runs of these output folders (seeds run apart) into out_dir
 
     def __post_init__(self) -> None:
         if self.quick:
@@ -514,6 +517,13 @@ def main(argv: list[str] | None = None) -> None:
         name = "window_len.json" if args.measure_windows else "reward_forms.json"
         (out / name).write_text(json.dumps(result, indent=2))
         print(json.dumps(result, indent=2))
+        return
+    if args.merge:
+        runs = [r for d in args.merge for r in json.loads((Path(d) / "results.json").read_text())["runs"]]
+        keep = {(r["condition"], r["seed"]): r for r in runs}  # a run found twice: the later folder's
+        out = write_outputs(args, list(keep.values()), summarize(list(keep.values())))
+        print(json.dumps(summarize(list(keep.values())), indent=2))
+        print(f"merged {len(keep)} runs from {', '.join(args.merge)} into {out}/")
         return
     conditions = list(args.conditions) or ["dense", "sparse", *(f"rp-{b}" for b in args.budgets)]
     runs = []

@@ -88,19 +88,24 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
                 label_budget=budget,
                 run_name=f"f{i}",
             )
-        elif variant == "retraining":
+        elif variant in ("retraining", "retraining_background"):
             cb = TrajectoryFeedbackCallback(
-                db=tmp / f"r{i}.sqlite",
+                db=tmp / f"{variant}{i}.sqlite",
                 scorer=SimulatedScorer("discrete", -10, 10),
                 label_budget=budget,
                 run_name=f"r{i}",
+                background_fit=variant == "retraining_background",
             )
         t0 = time.perf_counter()
         algo.learn(steps, callback=cb)
         return steps / (time.perf_counter() - t0)
 
     med = alternate(
-        {v: (lambda i, v=v: learn(v, i)) for v in ("plain", "frozen_gating", "retraining")}, rounds
+        {
+            v: (lambda i, v=v: learn(v, i))
+            for v in ("plain", "frozen_gating", "retraining", "retraining_background")
+        },
+        rounds,
     )
     return {
         "steps_per_run": steps,
@@ -108,6 +113,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
         "steps_per_s": med,
         "ratio_frozen_gating": med["frozen_gating"] / med["plain"],
         "ratio_retraining": med["retraining"] / med["plain"],
+        "ratio_retraining_background": med["retraining_background"] / med["plain"],
         "label_budget": budget,
         "goal": {"ratio_frozen_gating": 0.95, "ratio_retraining": 0.90},
     }
@@ -294,6 +300,9 @@ def format_report(r: dict[str, Any]) -> str:
     )
     lines.append(
         f"| PPO four rooms + callback, retraining (ratio of steps/s) | {ppo['ratio_retraining']:.3f} | >= 0.90 |"
+    )
+    lines.append(
+        f"| the same, `background_fit=True` (ratio of steps/s) | {ppo['ratio_retraining_background']:.3f} | >= 0.90 |"
     )
     if "sac_hopper_overhead" in r:
         lines.append(

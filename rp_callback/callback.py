@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -139,6 +141,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._truth_checked = False
         self._corr_due = True
         self._env_rewards = np.zeros(0, dtype=np.float32)  # off-policy: the env's own reward per buffer slot
+        self._executor: ThreadPoolExecutor | None = None  # background_fit: one worker thread
+        self._fit: tuple[Future[dict[str, float]], RewardModel, dict[str, np.ndarray]] | None = None
+        self._fit_figures: dict[str, float] = {}
 
     def _open_queue(self, db: str | Path | FeedbackQueue | None) -> FeedbackQueue | None:
         if db is None:
@@ -233,16 +238,24 @@ class TrajectoryFeedbackCallback(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
+        if self._fit is not None:
+            self._finish_fit()  # before shaping: the rollout is shaped by the same model as without a thread
         if not self.off_policy:
             self._shape_rollout()
         if self.train_reward_model and self.num_timesteps - self._last_sync >= self.sync_every:
             self.sync()
 
     def _on_training_end(self) -> None:
+        if self._fit is not None:
+            self._finish_fit()
         if self.off_policy:
             self._shape_new_transitions()
         if self.train_reward_model:
             self.sync()
+            if self._fit is not None:
+                self._finish_fit()  # the run's last model is complete, saved and used for relabelling
+                self.figures.update(self._fit_figures)
+                self._fit_figures = {}
 
     # --- shaping the learner's reward ----------------------------------------------------------------------
     def _shaped(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
@@ -319,8 +332,13 @@ class TrajectoryFeedbackCallback(BaseCallback):
         for scored in self.queue.labels_since(self._last_label_id, self.run_id):
             self._last_label_id = scored.label_id
             self.labels.add(scored.window, scored.score)
+        figures.update(self._fit_figures)  # a background fit joined since the last sync
+        self._fit_figures = {}
         if self._refit_due():
-            figures.update(self.update_reward_model())
+            if self.config.background_fit:
+                self._start_fit()
+            else:
+                figures.update(self.update_reward_model())
         figures.update({k: float(v) for k, v in self.stats.items()})
         figures["labels_used"] = float(len(self.labels))
         figures["labels_dropped"] = float(self.labels.dropped)
@@ -371,6 +389,30 @@ class TrajectoryFeedbackCallback(BaseCallback):
         batch, targets = self.labels.batch()
         metrics = fit_reward_model(self.reward_model, batch, targets, self.rng)
         self._labels_at_fit = len(self.labels)
+        return self._after_fit(metrics, batch)
+
+    def _start_fit(self) -> None:
+        """``background_fit``: fits a copy of the model on every label so far in the worker thread."""
+        assert self.reward_model is not None
+        batch, targets = self.labels.batch()
+        model = copy.deepcopy(self.reward_model)
+        rng = np.random.default_rng(int(self.rng.integers(2**63)))  # drawn here: the run stays reproducible
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="reward-fit")
+        self._labels_at_fit = len(self.labels)
+        self._fit = (self._executor.submit(fit_reward_model, model, batch, targets, rng), model, batch)
+
+    def _finish_fit(self) -> None:
+        """Waits for the worker's fit (usually long done), swaps the new model in and does what follows a fit."""
+        assert self._fit is not None
+        future, model, batch = self._fit
+        self._fit = None
+        metrics = future.result()
+        self.reward_model = model
+        self._fit_figures = self._after_fit(metrics, batch)
+
+    def _after_fit(self, metrics: dict[str, float], batch: dict[str, np.ndarray]) -> dict[str, float]:
+        assert self.reward_model is not None and self.queue is not None
         self.stats["fits"] += 1
         self._corr_due = True
         _, var = self.reward_model.predict_windows(batch)

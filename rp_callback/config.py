@@ -73,6 +73,7 @@ class FeedbackConfig:
     retrain_growth: float = (
         0.0  # ... and the label set has grown by this share since the last fit (0.2: fewer fits)
     )
+    background_fit: bool = False  # fit in a worker thread while the agent trains (joined at the next sync)
     sync_every: int | None = (
         None  # env transitions between gate/label syncs; None: every rollout (PPO) or 1000
     )

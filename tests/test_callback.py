@@ -197,6 +197,20 @@ def test_same_seed_same_labels_and_reward_model(tmp_path):
     assert [s.score for s in other.queue.labels_since(0)] != [s for s, *_ in labels[0]]
 
 
+def test_background_fit_is_reproducible_and_shapes_like_the_inline_fit(tmp_path):
+    runs = [_ppo_run(tmp_path / f"bg{i}.sqlite", background_fit=True) for i in range(2)]
+    fits = [fb.stats["fits"] for _, fb in runs]
+    assert fits[0] == fits[1] >= 2 and all(fb._fit is None for _, fb in runs)  # joined by the end
+    sd = [fb.reward_model.state_dict() for _, fb in runs]
+    for k in sd[0]:
+        torch.testing.assert_close(sd[0][k], sd[1][k])
+    # the same windows are asked as with the fit inline: only the fits' random draws differ
+    inline = _ppo_run(tmp_path / "inline.sqlite")[1]
+    assert inline.stats["fits"] == fits[0]
+    assert len(runs[0][1].labels) == len(inline.labels) and "rp_val_loss" in runs[0][1].figures
+    assert RewardModel.load(tmp_path / "rp.pt").trained
+
+
 def test_budget_is_never_exceeded_and_figures_are_logged(tmp_path):
     model, fb = _ppo_run(tmp_path / "q.sqlite", steps=8192, budget_horizon=0.3)
     counts = fb.queue.counts(fb.run_id)

@@ -42,7 +42,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from benchmarks.web_bench import start_server, summary
+from benchmarks.web_bench import save, start_server, summary
 from experiments.envs import random_walk_windows
 from labeller.queue import AlreadyLabelledError, FeedbackQueue
 from labeller.scorer import SimulatedScorer
@@ -411,10 +411,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "machine": {"cpus": os.cpu_count()},
             "when": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps(result, indent=2))
-    return result
+    return save(a.out, result)
 
 
 if __name__ == "__main__":

@@ -228,45 +228,45 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     n = a.clients * a.rounds + a.clients
     with tempfile.TemporaryDirectory() as tmp:
         gif = bench_gif_build(four_rooms_windows(a.windows, seed=0), Path(tmp) / "gif.sqlite")
-        burst = bench_latency(
-            four_rooms_windows(n, seed=1), Path(tmp) / "burst.sqlite", a.clients, a.rounds, a.max_seconds
-        )
-        paced = bench_latency(
-            four_rooms_windows(n, seed=2),
-            Path(tmp) / "paced.sqlite",
-            a.clients,
-            a.rounds // 2,
-            a.max_seconds,
-            think_s=a.think_ms / 1000,
-        )
-    jittered = bench_latency(
-        four_rooms_windows(n, seed=3),
-        Path(tmp) / "jittered.sqlite",
-        a.clients,
-        a.rounds // 2,
-        a.max_seconds,
-        think_s=a.think_ms / 1000,
-        jitter=True,
-    )
-    paced["think_ms"] = a.think_ms
-    jittered["think_ms"] = f"{a.think_ms / 2:g}-{1.5 * a.think_ms:g}, uniform per pause"
+        # burst: no pause; paced: every client pauses think_ms (lockstep); jittered: 0.5-1.5 x think_ms
+        runs = {"burst": (a.rounds, 0.0, False), "paced": (a.rounds // 2, a.think_ms, False)}
+        runs["paced_jittered"] = (a.rounds // 2, a.think_ms, True)
+        latency = {
+            name: bench_latency(
+                four_rooms_windows(n, seed=1 + k),
+                Path(tmp) / f"{name}.sqlite",
+                a.clients,
+                rounds,
+                a.max_seconds,
+                think_s=think / 1000,
+                jitter=jitter,
+            )
+            for k, (name, (rounds, think, jitter)) in enumerate(runs.items())
+        }
+    latency["paced"]["think_ms"] = a.think_ms
+    latency["paced_jittered"]["think_ms"] = f"{a.think_ms / 2:g}-{1.5 * a.think_ms:g}, uniform per pause"
     result = {
         "gif_build": gif,
-        "latency_ms": {"burst": burst, "paced": paced, "paced_jittered": jittered},
+        "latency_ms": latency,
         "goals_ms": GOALS_MS,
         "met": {
             "gif_build_median": gif["render_encode_ms"]["median"] <= GOALS_MS["gif_build_median"],
             **{
                 f"{kind}_{run}": r[kind]["p99"] <= GOALS_MS[f"{kind}_p99"]
-                for run, r in (("burst", burst), ("paced", paced), ("paced_jittered", jittered))
+                for run, r in latency.items()
                 for kind in ("gif", "next")
             },
         },
         "machine": {"cpus": os.cpu_count(), "loadavg_1m_at_end": round(os.getloadavg()[0], 2)},
         "when": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(result, indent=2) + "\n")
+    return save(a.out, result)
+
+
+def save(path: Path, result: dict[str, Any]) -> dict[str, Any]:
+    """Writes a benchmark's figures as JSON, prints them and returns them."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
     return result
 

@@ -14,9 +14,7 @@ pytestmark = pytest.mark.slow
 def test_trainer_survives_sigkill_at_random_moments_and_every_crash_point(tmp_path):
     r = reliability.kill_trainer(tmp_path / "run", random_kills=10)
     assert r["kills"] >= 10 + len(reliability.CRASH_POINTS)
-    assert (
-        set(r["crash_points"]) >= {f.split(":")[0] for f in r["crash_points"]} and r["labels_submitted"] > 0
-    )
+    assert r["labels_submitted"] > 0
     assert r["labels_lost"] == 0 and r["labelled_windows_offered_again"] == 0
     assert r["labels_used_after_resume"] == r["labels_submitted"]
     points = {k["crash_point"].split(":")[0] for k in r["per_kill"]}

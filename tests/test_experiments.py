@@ -148,3 +148,16 @@ def test_offline_study_quick_collects_fits_and_trains(tmp_path):
     _study_outputs_ok(tmp_path / "o", ["offline-n20"])
     assert results["collection"][0]["windows"] == 20 and (tmp_path / "r" / "rp-n20-s0.pt").exists()
     assert results["runs"][0]["labels_used"] == 0  # the RP was frozen: no label asked
+
+
+def test_results_page_renders_tables_from_output_files_and_flags_missing_ones(tmp_path):
+    from experiments import results_md
+
+    (tmp_path / "results" / "x").mkdir(parents=True)
+    (tmp_path / "results" / "x" / "table.md").write_text("| a |\n|---|\n| 1 |\n")
+    page = results_md.render(
+        "<!-- table: results/x/table.md -->\n<!-- table: results/none/table.md -->", root=tmp_path
+    )
+    assert "| 1 |" in page and "results/none/table.md` is missing" in page
+    with pytest.raises(ValueError, match="unknown marker"):
+        results_md.render("<!-- bogus: results/x/table.md -->", root=tmp_path)

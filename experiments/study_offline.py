@@ -3,6 +3,7 @@ scored once, an RP is fit on them, and a fresh PPO agent trains on sparse reward
 
     python -m experiments.study_offline           # 50/100/200/300 windows x 3 seeds (~15 min)
     python -m experiments.study_offline --quick   # a smoke run
+    python -m experiments.study_offline --traps   # afterwards: where each saved RP's potential has a local max
 
 Per seed: PPO trains on dense `progress` shaping for ``collect_steps`` transitions while a collector keeps a
 uniform sample (reservoir) of ``pool`` of the 10-step windows it produced, early exploration and later
@@ -32,7 +33,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from experiments import four_rooms
 from experiments.core_study import StudyArgs, run
-from experiments.envs import FourRoomsEnv
+from experiments.envs import GOAL, FourRoomsEnv
 from experiments.reward_maps import potential_map
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, Window
@@ -53,6 +54,9 @@ class OfflineArgs:
     out: str = "results/offline"
     runs: str = "runs/offline"
     quick: bool = False
+    traps: bool = (
+        False  # instead: list the local maxima of the saved RPs' potentials (results/offline/traps.json)
+    )
 
 
 class WindowCollector(BaseCallback):
@@ -125,8 +129,45 @@ def collect_and_fit(
     return rows
 
 
+def local_maxima(model: RewardModel, optimism: float = 0.0) -> list[dict[str, int]]:
+    """Free cells whose paid potential (mean + optimism * std over members) beats all their neighbours'.
+
+    Apart from the goal, each is a trap: an agent paid this potential gains by going there and staying.
+    """
+    env = FourRoomsEnv()
+    free = np.argwhere(~env.walls)
+    obs = torch.as_tensor(np.array([[r, c, *GOAL] for r, c in free], dtype=np.float32) / 30)
+    with torch.no_grad():
+        values = model._phi(model.feat.obs(obs), optimism).numpy()
+    phi = np.full(env.walls.shape, -np.inf)
+    phi[tuple(free.T)] = values
+    out = []
+    for r, c in free:
+        around = [phi[r + dr, c + dc] for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1))]
+        if all(v < phi[r, c] for v in around):  # walls are -inf
+            out.append({"row": int(r), "col": int(c), "distance": int(env.dist[r, c])})
+    return out
+
+
+def traps(a: OfflineArgs, optimisms: tuple[float, ...] = (0.0, -0.5, -1.0, -2.0)) -> dict[str, Any]:
+    """The local maxima of every saved RP, as paid with several optimism values (negative: pessimism)."""
+    rows = []
+    for path in sorted(Path(a.runs).glob("rp-n*-s*.pt")):
+        model = RewardModel.load(path)
+        for o in optimisms:
+            rows.append({"rp": path.name, "optimism": o, "maxima": local_maxima(model, o)})
+    return {"runs": rows}
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     a: OfflineArgs = four_rooms.parse_args(argv, cls=OfflineArgs, doc=__doc__)
+    if a.traps:
+        result = traps(a)
+        Path(a.out).mkdir(parents=True, exist_ok=True)
+        (Path(a.out) / "traps.json").write_text(json.dumps(result, indent=2))
+        for r in result["runs"]:
+            print(r["rp"], r["optimism"], [(m["row"], m["col"], m["distance"]) for m in r["maxima"]])
+        return result
     if a.quick:
         a = dataclasses.replace(
             a, counts="20", seeds=1, steps=2048, collect_steps=2048, pool=100, eval_every=1024

@@ -73,13 +73,25 @@ class StudyArgs:
     out: str = "results/core"  # committed figures and numbers
     runs: str = "runs/core"  # per-run directories (not committed)
     quick: bool = False  # a tiny smoke run
+    reuse: bool = (
+        False  # take a run whose runs/<name>/summary.json has the same settings instead of rerunning it
+    )
 
 
-def _one(job: tuple[str, int, dict[str, Any]]) -> dict[str, Any]:
-    name, seed, overrides = job
+def _one(job: tuple[str, int, dict[str, Any], bool]) -> dict[str, Any]:
+    name, seed, overrides, reuse = job
     # A string setting may name its seed's file, e.g. an offline study's "runs/rp-s{seed}.pt".
     overrides = {k: v.format(seed=seed) if isinstance(v, str) else v for k, v in overrides.items()}
-    summary = main(Args(**overrides, seed=seed, progress_bar=False, fresh=True, name=f"{name}-s{seed}"))
+    args = Args(**overrides, seed=seed, progress_bar=False, fresh=True, name=f"{name}-s{seed}")
+    done = Path(args.runs) / args.name / "summary.json"
+    if (
+        reuse
+        and done.is_file()
+        and json.loads(done.read_text())["args"] == json.loads(json.dumps(dataclasses.asdict(args)))
+    ):
+        summary = json.loads(done.read_text())  # the same run, finished earlier (a study resumed)
+    else:
+        summary = main(args)
     return {"condition": name, "seed": seed, **{k: v for k, v in summary.items() if k != "args"}}
 
 
@@ -104,7 +116,7 @@ def run(
     if a.quick:
         common.update(n_steps=128, n_epochs=1, eval_episodes=4)
     seeds = range(a.first_seed, a.first_seed + a.seeds)
-    jobs = [(n, s, {**common, **table[n]}) for n in names for s in seeds]
+    jobs = [(n, s, {**common, **table[n]}, a.reuse) for n in names for s in seeds]
     if a.workers > 1:
         with mp.get_context("spawn").Pool(a.workers) as pool:
             rows = pool.map(_one, jobs, chunksize=1)

@@ -9,7 +9,8 @@ of these markers, so a rerun of a study and of this script updates the page:
 - ``<!-- accuracy: results/window_len/accuracy.md -->``: likewise, any markdown file under results/;
 - ``<!-- offline: results/offline/results.json -->``: the offline RPs' fit figures per window count;
 - ``<!-- hopper: results/hopper/results.json -->``: the Hopper summary table;
-- ``<!-- maps: results/reward_maps/summary.json -->``: the reward maps' correlations.
+- ``<!-- maps: results/reward_maps/summary.json -->``: the reward maps' correlations;
+- ``<!-- headline: results/core_optimism/results.json -->``: the studies' two targets, met or not.
 
 A marker whose file is missing renders as a visible "not run yet" line.
 """
@@ -71,6 +72,29 @@ def _maps(path: Path) -> str:
     return "\n".join(lines)
 
 
+def _headline(root: Path) -> str:
+    """The two targets of the studies, checked against the output files."""
+    online = json.loads((root / "results/core_optimism/results.json").read_text())["aggregate"]
+    lines = ["| target | result | met? |", "|---|---|---|"]
+    for name, budget in (("feedback-potential-b100-opt05", 100), ("feedback-potential-b200-opt05", 200)):
+        g = online[name]
+        lines.append(
+            f"| online, discrete scorer, >= 0.9 success within 300K transitions, {budget} labels "
+            f"(`results/core_optimism`) | mean success {g['success_mean']:.2f} over {g['seeds']:.0f} seeds "
+            f"({g['solved_seeds']:.0f} solved) | {'yes' if g['success_mean'] >= 0.9 else 'no'}"
+            f"{'' if budget <= 100 else ' (but the target asks for <= 100 labels)'} |"
+        )
+    offline_path = root / "results/offline/results.json"
+    if offline_path.is_file():
+        g = json.loads(offline_path.read_text())["aggregate"].get("offline-n200")
+        if g:
+            lines.append(
+                f"| offline, 200 simulated-discrete windows, >= 0.8 success (`results/offline`) | mean success "
+                f"{g['success_mean']:.2f} over {g['seeds']:.0f} seeds | {'yes' if g['success_mean'] >= 0.8 else 'no'} |"
+            )
+    return "\n".join(lines)
+
+
 def render(template: str, root: Path = ROOT) -> str:
     """The template with every marker replaced by its file's table."""
 
@@ -85,6 +109,8 @@ def render(template: str, root: Path = ROOT) -> str:
             return _offline(path)
         if kind == "hopper":
             return _hopper(path)
+        if kind == "headline":
+            return _headline(root)
         if kind == "maps":
             return _maps(path)
         raise ValueError(f"unknown marker kind {kind!r} in {m.group(0)}")

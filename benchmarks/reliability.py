@@ -211,6 +211,7 @@ def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[s
         "labels_used_after_resume": summary_["labels_used"],
         "labelled_windows_offered_again": labeller.conflicts,
         "checkpoints_loaded": sum(k["rp"] + k["agent"] for k in kills),
+        "final_checkpoints_loaded": bool(state["rp"] and state["agent"]),
         "per_kill": kills,
     }
 

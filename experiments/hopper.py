@@ -519,7 +519,11 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(result, indent=2))
         return
     if args.merge:
-        runs = [r for d in args.merge for r in json.loads((Path(d) / "results.json").read_text())["runs"]]
+        found = [Path(d) / "results.json" for d in args.merge if (Path(d) / "results.json").is_file()]
+        for d in args.merge:
+            if not (Path(d) / "results.json").is_file():
+                print(f"skipping {d}: no results.json (its run has not finished)")
+        runs = [r for f in found for r in json.loads(f.read_text())["runs"]]
         keep = {(r["condition"], r["seed"]): r for r in runs}  # a run found twice: the later folder's
         out = write_outputs(args, list(keep.values()), summarize(list(keep.values())))
         print(json.dumps(summarize(list(keep.values())), indent=2))

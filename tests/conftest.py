@@ -75,6 +75,24 @@ class ImageEnv(gym.Env[np.ndarray, np.int64]):
         return np.zeros((8, 8, 3), dtype=np.uint8), 0.0, False, False, {"dense_reward": 0.0}
 
 
+def sac_feedback(db: Any, **kw: Any) -> Any:
+    """The feedback callback the off-policy tests attach to SAC on PointEnv: small, fast, often refit."""
+    from labeller.scorer import SimulatedScorer
+    from rp_callback import TrajectoryFeedbackCallback
+
+    settings: dict[str, Any] = dict(
+        scorer=SimulatedScorer("continuous", -10, 0),
+        window_len=5,
+        ensemble_size=3,
+        label_budget=40,
+        retrain_every=5,
+        sync_every=100,
+        reward_scale=0.3,
+        max_epochs=20,
+    )
+    return TrajectoryFeedbackCallback(db=db, **{**settings, **kw})
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)

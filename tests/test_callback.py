@@ -3,7 +3,7 @@ import copy
 import numpy as np
 import pytest
 import torch
-from conftest import ImageEnv, NoTruthEnv, PointEnv, random_four_rooms_windows
+from conftest import ImageEnv, NoTruthEnv, PointEnv, random_four_rooms_windows, sac_feedback
 from stable_baselines3 import DQN, PPO, SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
@@ -122,18 +122,7 @@ def _sac(env, **kw):
 def test_off_policy_replay_buffer_is_relabelled_after_each_update(tmp_path):
     env = make_vec_env(PointEnv, n_envs=2, seed=0)
     model = _sac(env)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite",
-        scorer=SimulatedScorer("continuous", -10, 0),
-        window_len=5,
-        ensemble_size=3,
-        label_budget=40,
-        retrain_every=5,
-        sync_every=100,
-        initial_fraction=0.3,
-        reward_scale=0.3,
-        max_epochs=20,
-    )
+    fb = sac_feedback(tmp_path / "q.sqlite", initial_fraction=0.3)
     model.learn(600, callback=fb)
     assert fb.stats["fits"] >= 2
     rb = model.replay_buffer

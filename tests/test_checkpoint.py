@@ -5,14 +5,12 @@ import json
 
 import numpy as np
 import pytest
-from conftest import PointEnv
+from conftest import PointEnv, sac_feedback
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 
 import rp_callback.checkpoint as ckpt
 from labeller.queue import FeedbackQueue
-from labeller.scorer import SimulatedScorer
-from rp_callback import TrajectoryFeedbackCallback
 from rp_callback.checkpoint import AgentCheckpoint, latest_checkpoint, load_agent, save_agent
 
 
@@ -28,25 +26,10 @@ def _sac(env):
     return SAC("MlpPolicy", env, learning_starts=50, batch_size=32, policy_kwargs={"net_arch": [16]}, seed=0)
 
 
-def _feedback(db, **kw):
-    return TrajectoryFeedbackCallback(
-        db=db,
-        scorer=SimulatedScorer("continuous", -10, 0),
-        window_len=5,
-        ensemble_size=3,
-        label_budget=40,
-        retrain_every=5,
-        sync_every=100,
-        reward_scale=0.3,
-        max_epochs=20,
-        **kw,
-    )
-
-
 def test_a_resumed_sac_run_keeps_labels_model_replay_buffer_and_env_rewards(tmp_path):
     env = make_vec_env(PaidPointEnv, n_envs=2, seed=0)
     model = _sac(env)
-    fb = _feedback(tmp_path / "feedback.sqlite")
+    fb = sac_feedback(tmp_path / "feedback.sqlite")
     model.learn(600, callback=[fb, AgentCheckpoint(tmp_path, every=200, feedback=fb)])
     labels_before = len(fb.labels)
     assert labels_before > 0 and latest_checkpoint(tmp_path).name == "agent-600"
@@ -54,7 +37,7 @@ def test_a_resumed_sac_run_keeps_labels_model_replay_buffer_and_env_rewards(tmp_
     # A fresh process would do exactly this: load the agent, resume the callback from the run directory.
     resumed = load_agent(SAC, tmp_path, make_vec_env(PaidPointEnv, n_envs=2, seed=1))
     assert resumed.num_timesteps == 600 and resumed.replay_buffer.pos == model.replay_buffer.pos
-    fb2 = _feedback(tmp_path / "feedback.sqlite", resume=True)
+    fb2 = sac_feedback(tmp_path / "feedback.sqlite", resume=True)
     assert fb2.reward_model is not None and fb2.reward_model.trained
     ckpt_cb = AgentCheckpoint(tmp_path, every=200, feedback=fb2)
     resumed.learn(300, callback=[fb2, ckpt_cb], reset_num_timesteps=False)

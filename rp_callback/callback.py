@@ -17,7 +17,7 @@ from rp_callback.relabel import relabel_replay_buffer
 from rp_callback.reward_net import RewardModel, check_spaces
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.uncertainty import UncertaintyGate
-from rp_callback.window import Window, WindowBuffer, stack_windows
+from rp_callback.window import Window, WindowBuffer, real_next_obs, stack_windows
 
 if TYPE_CHECKING:
     from labeller.queue import FeedbackQueue
@@ -220,6 +220,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
         obs: np.ndarray = self.model._last_obs  # type: ignore[assignment]  # pre-step obs: SB3 replaces it after this hook
         actions = np.asarray(loc.get("clipped_actions", loc["actions"]))
         dones, infos, rewards = loc["dones"], loc["infos"], loc["rewards"]
+        next_obs = (
+            real_next_obs(loc["new_obs"], dones, infos)
+            if self.train_reward_model or not self.off_policy
+            else None
+        )
         if self.off_policy:
             rb = self.model.replay_buffer  # type: ignore[attr-defined]
             self._env_rewards[rb.pos] = rewards  # this step's env reward, where the buffer will store it
@@ -228,13 +233,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 self._shape_new_transitions()
         else:
             # Kept until rollout end, where the whole rollout is shaped in one batch (see _shape_rollout).
-            next_obs = np.array(loc["new_obs"], copy=True)
-            for i, done in enumerate(dones):
-                if done and "terminal_observation" in infos[i]:
-                    next_obs[i] = infos[i]["terminal_observation"]
+            assert next_obs is not None
             self._rollout.record(self.model.rollout_buffer.pos, obs, actions, next_obs)  # type: ignore[attr-defined]
         if self.train_reward_model:
-            self._collect(obs, actions, dones, infos)
+            self._collect(obs, actions, next_obs, dones, infos)
         return True
 
     def _on_rollout_end(self) -> None:
@@ -298,8 +300,14 @@ class TrajectoryFeedbackCallback(BaseCallback):
 
     # --- the work, handed to the parts ---------------------------------------------------------------------
     def _collect(
-        self, obs: np.ndarray, actions: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        next_obs: np.ndarray | None,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
     ) -> None:
+        """Keeps the step for the window buffer, which cuts its windows in one batch at the next sync."""
         key = self.config.truth_key
         if not self._truth_checked:
             self._truth_checked = True
@@ -308,11 +316,15 @@ class TrajectoryFeedbackCallback(BaseCallback):
                     f"the env's info has no {key!r} key, which the simulated scorer needs: put the per-step truth "
                     f"there or pass truth_key=<your key> (info keys seen: {sorted(infos[0])})"
                 )
-        windows = self.buffer.add(
-            obs, np.asarray(actions), self.locals["new_obs"], dones, infos, truth_key=key
-        )
-        for w in windows:
-            if w.is_finite():
+        if next_obs is None:
+            next_obs = real_next_obs(self.locals["new_obs"], dones, infos)
+        self.buffer.record(obs, actions, next_obs, dones, infos, truth_key=key)
+
+    def _take_windows(self) -> None:
+        """Moves the windows completed since the last sync to the candidates; NaN/inf ones are dropped."""
+        windows, finite = self.buffer.cut()
+        for w, ok in zip(windows, finite, strict=True):
+            if ok:
                 self._candidates.append(w)
             elif self.config.nonfinite == "raise":
                 raise ValueError(f"NaN or inf in a window from sub-env {w.env_index} at step {w.start_step}")
@@ -325,6 +337,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         assert self.queue is not None and self.reward_model is not None
         self._last_sync = self.num_timesteps
         figures: dict[str, float] = {}
+        self._take_windows()
         if self._candidates:
             figures.update(self._gate_candidates())
         if self.scorer is not None and hasattr(self.scorer, "label_pending"):

@@ -11,8 +11,6 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from rp_callback.config import FeedbackConfig
 from rp_callback.reward_net import RewardModel
 
-CHUNK = 4096  # rows per forward: small enough that the activations stay in cache
-
 
 def relabel_replay_buffer(
     model: OffPolicyAlgorithm,
@@ -48,12 +46,10 @@ def relabel_replay_buffer(
     n, flat = len(positions), len(positions) * rb.n_envs
     # Env-major order, so each env's transitions are consecutive and the model can reuse next_obs[i] = obs[i+1].
     obs, next_obs, actions = (x.swapaxes(0, 1).reshape(flat, -1) for x in (obs, next_obs, actions))
-    r_hat = np.empty(flat, dtype=np.float32)
-    for s in range(0, flat, CHUNK):
-        e = min(s + CHUNK, flat)
-        r_hat[s:e] = reward_model.agent_reward(
-            obs[s:e], actions[s:e], next_obs[s:e], normalize=config.normalize_reward, optimism=config.optimism
-        )
+    # One call: the model evaluates in cache-sized chunks itself (reward_net.EVAL_CHUNK).
+    r_hat = reward_model.agent_reward(
+        obs, actions, next_obs, normalize=config.normalize_reward, optimism=config.optimism
+    )
     r_hat[~np.isfinite(r_hat)] = 0.0
     by_position = r_hat.reshape(rb.n_envs, n).T
     rb.rewards[positions] = env_rewards[positions] + config.reward_scale * by_position

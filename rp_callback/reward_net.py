@@ -22,6 +22,14 @@ from rp_callback.faults import crash_point
 
 Tensor = torch.Tensor
 
+# Most rows per forward when no gradient is needed. A member's activations for 256 rows (64 KB) stay in cache
+# and come from memory the allocator reuses; a 100K-row forward needs fresh pages every call, and their faults
+# cost more than the arithmetic. Chunks are balanced, never under half this size: below about 8 rows the
+# matmul takes another kernel whose rounding differs, and a row's value should not depend on its batch.
+EVAL_CHUNK = 256
+# Distinct rows needed before Phi is evaluated once per distinct state instead of once per row (see _distinct).
+MIN_DISTINCT = 32
+
 
 def check_spaces(observation_space: spaces.Space[Any], action_space: spaces.Space[Any]) -> None:
     """Raises a ValueError that says what to change when the MLP reward model cannot take these spaces."""
@@ -216,7 +224,17 @@ class RewardModel(nn.Module):
         self.register_buffer("n_labels", torch.zeros((), dtype=torch.long))
 
     def f(self, x: Tensor) -> Tensor:
-        """The members' scalar function (Phi, or r): trained net plus scaled fixed prior; (K?, N, in) -> (K, N)."""
+        """The members' scalar function (Phi, or r): trained net plus scaled fixed prior; (K?, N, in) -> (K, N).
+
+        Without autograd, large batches run in chunks of ``EVAL_CHUNK`` rows (same values, see there).
+        """
+        n = x.shape[-2]
+        if n > EVAL_CHUNK and not torch.is_grad_enabled():
+            parts = torch.tensor_split(x, -(-n // EVAL_CHUNK), dim=-2)  # balanced: no chunk below half
+            return torch.cat([self._f(part) for part in parts], dim=-1)
+        return self._f(x)
+
+    def _f(self, x: Tensor) -> Tensor:
         out = self.net(x)
         if self.config.prior_scale != 0:
             out = out + self.prior_scale * self.prior(x)
@@ -300,7 +318,7 @@ class RewardModel(nn.Module):
             return np.zeros(len(obs), dtype=np.float32)
         o, a, n = _as_tensors(obs, actions, next_obs)
         if self.config.form == "potential":
-            phi_o = self._phi(self.feat.obs(o), optimism)
+            phi_o = self._phi_of(o, optimism)
             # Rows of one trajectory in order (a replay buffer, env by env) share states: next_obs[i] is
             # obs[i + 1], whose Phi is already known. Only the other next states are evaluated.
             chained = torch.zeros(len(o), dtype=torch.bool)
@@ -317,8 +335,24 @@ class RewardModel(nn.Module):
             r = (r - self.r_mean) / self.r_std
         return r.numpy().astype(np.float32)
 
+    def _phi_of(self, raw: Tensor, optimism: float) -> Tensor:
+        """``_phi`` of raw observations (N, obs_dim); the members run once per distinct row when rows repeat.
+
+        The members' values are spread back to every row before the ensemble statistics, so the result is the
+        same, bit for bit, as evaluating every row.
+        """
+        distinct = _distinct(raw)
+        if distinct is None:
+            return self._phi(self.feat.obs(raw), optimism)
+        first, inverse = distinct
+        return self._phi_stats(self.f(self.feat.obs(raw[first]))[:, inverse], optimism)
+
     def _phi(self, feats: Tensor, optimism: float) -> Tensor:
-        phi = self.f(feats) - self.phi_center[:, None]
+        """The potential paid to the agent, ensemble mean (+ optimism * std) of Phi; (N, in) -> (N,)."""
+        return self._phi_stats(self.f(feats), optimism)
+
+    def _phi_stats(self, f: Tensor, optimism: float) -> Tensor:
+        phi = f - self.phi_center[:, None]
         out = phi.mean(0)
         if optimism:
             out = out + optimism * phi.std(0, unbiased=False)
@@ -366,6 +400,26 @@ class RewardModel(nn.Module):
         )
         model.load_state_dict(payload["state_dict"])
         return model
+
+
+def _distinct(x: Tensor) -> tuple[Tensor, Tensor] | None:
+    """(first, inverse) with ``x[first][inverse] == x`` when x's rows repeat enough to pay, else None.
+
+    Gridworld rollouts revisit a few hundred cells thousands of times; continuous states almost never repeat,
+    and there this costs one sort of N keys. Rows are keyed by a fixed random projection and the result is
+    checked, so two rows that share a key only cost the shortcut, never a wrong value.
+    """
+    n = len(x)
+    if n < 2 * MIN_DISTINCT or x.dim() != 2:
+        return None
+    key = x.double().numpy() @ np.random.default_rng(0).standard_normal(x.shape[1])
+    _, first_np, inverse_np = np.unique(key, return_index=True, return_inverse=True)
+    if not MIN_DISTINCT <= len(first_np) <= n // 2:
+        return None
+    first, inverse = torch.as_tensor(first_np), torch.as_tensor(inverse_np.reshape(-1))
+    if not torch.equal(x[first][inverse], x):
+        return None
+    return first, inverse
 
 
 def window_endpoints(obs: Tensor, next_obs: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:

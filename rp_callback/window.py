@@ -68,11 +68,29 @@ def stack_windows(windows: Sequence[Window]) -> dict[str, np.ndarray]:
     }
 
 
-class WindowBuffer:
-    """One ring per sub-env; emits a window when it is full or when its episode ends.
+def real_next_obs(new_obs: np.ndarray, dones: np.ndarray, infos: Sequence[dict[str, Any]]) -> np.ndarray:
+    """The observation each sub-env's step led to, as a copy.
 
-    Windows never cross an episode boundary: on ``dones[i]`` the sub-env's ring is flushed with the real last
-    observation (``infos[i]["terminal_observation"]``) as the final ``next_obs``.
+    That is ``terminal_observation`` where the episode ended (a VecEnv returns the reset observation there),
+    else ``new_obs``.
+    """
+    out = np.array(new_obs, copy=True)
+    for i in np.flatnonzero(dones).tolist():
+        if "terminal_observation" in infos[i]:
+            out[i] = infos[i]["terminal_observation"]
+    return out
+
+
+class WindowBuffer:
+    """Cuts the windows out of a vectorised rollout: per sub-env, a window ends when it is full or when its
+    episode ends.
+
+    Windows never cross an episode boundary: on ``dones[i]`` the sub-env's window is closed with the real last
+    observation (``infos[i]["terminal_observation"]``) as its final ``next_obs``.
+
+    ``record`` keeps a step (a few list appends, so it costs almost nothing inside a training loop) and
+    ``windows`` cuts every window completed so far in one vectorised pass; ``add`` does both, one step at a
+    time. Steps of windows still open are carried to the next cut.
 
     Args:
         n_envs: number of sub-envs.
@@ -88,9 +106,37 @@ class WindowBuffer:
         self.window_len = window_len
         self.short_windows = short_windows
         self.min_len = min(min_len, window_len)
-        self._steps: list[list[tuple[Any, ...]]] = [[] for _ in range(n_envs)]
-        self._start: list[int] = [0] * n_envs
-        self.n_steps = 0
+        self.n_steps = 0  # transitions recorded so far, all sub-envs together
+        self._steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[Any], list[Any]]] = []
+        self._carry: dict[str, np.ndarray] | None = (
+            None  # the open windows' steps, as arrays (rows, n_envs, ...)
+        )
+        self._base = 0  # vectorised-step index of the first carried (or recorded) row
+        self._open = np.zeros(n_envs, dtype=np.int64)  # row where each sub-env's open window starts
+
+    def record(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        next_obs: np.ndarray,
+        dones: np.ndarray,
+        infos: Sequence[dict[str, Any]],
+        truth_key: str | None = None,
+    ) -> None:
+        """Keeps one vectorised step; ``next_obs`` is the real one (``real_next_obs``), not the reset obs."""
+        truth = [info.get(truth_key) for info in infos] if truth_key is not None else [None] * self.n_envs
+        states = [info.get("render_state") for info in infos]
+        self._steps.append(
+            (
+                np.array(obs),
+                np.array(actions),
+                np.asarray(next_obs),
+                np.array(dones, dtype=bool),
+                truth,
+                states,
+            )
+        )
+        self.n_steps += self.n_envs
 
     def add(
         self,
@@ -111,55 +157,116 @@ class WindowBuffer:
             infos: per-sub-env info dicts (``terminal_observation``, ``render_state``, the truth).
             truth_key: info key holding the per-step truth, or None.
         """
-        out: list[Window] = []
-        for i in range(self.n_envs):
-            info = infos[i]
-            done = bool(dones[i])
-            nxt = info["terminal_observation"] if done and "terminal_observation" in info else new_obs[i]
-            truth = float(info[truth_key]) if truth_key is not None and truth_key in info else None
-            ring = self._steps[i]
-            if not ring:
-                self._start[i] = self.n_steps
-            ring.append((obs[i], actions[i], nxt, info.get("render_state"), truth))
-            if len(ring) >= self.window_len or done:
-                window = self._emit(i, episode_end=done)
-                if window is not None:
-                    out.append(window)
-        self.n_steps += self.n_envs
+        self.record(obs, actions, real_next_obs(new_obs, dones, infos), dones, infos, truth_key)
+        return self.windows()
+
+    def windows(self) -> list[Window]:
+        """Every window completed since the last call, in the order their last steps happened."""
+        return self.cut()[0]
+
+    def cut(self) -> tuple[list[Window], np.ndarray]:
+        """``windows()``, and for each whether its real steps are free of NaN/inf (``Window.is_finite``)."""
+        if not self._steps:
+            return [], np.zeros(0, dtype=bool)
+        arrays = self._stack_recorded()
+        if self._carry is not None:
+            carry = self._carry
+            for have, lack in ((arrays, carry), (carry, arrays)):  # render states in one part only: zeros
+                if "render_states" in have and "render_states" not in lack:
+                    x = have["render_states"]
+                    lack["render_states"] = np.zeros((len(lack["dones"]), *x.shape[1:]), dtype=x.dtype)
+            arrays = {k: np.concatenate([carry[k], v]) for k, v in arrays.items()}
+        n_rows, w = len(arrays["dones"]), self.window_len
+        rows = np.arange(n_rows)
+        ends, lengths, envs = [], [], []
+        for e in range(self.n_envs):
+            done = arrays["dones"][:, e]
+            first = int(self._open[e])
+            starts = np.zeros(n_rows, dtype=bool)  # rows where a window may start: the open one, after a done
+            starts[first:] = True
+            starts[first + 1 :] = done[first:-1]
+            segment = np.maximum.accumulate(np.where(starts, rows, -1))
+            k = rows - segment  # steps since the segment began
+            end = (rows >= first) & (((k + 1) % w == 0) | done)
+            t_end = np.flatnonzero(end)
+            ends.append(t_end)
+            lengths.append(k[t_end] % w + 1)
+            envs.append(np.full(len(t_end), e))
+            last = n_rows - 1
+            self._open[e] = n_rows if end[last] or first > last else last - k[last] % w
+        t_end, n, env = np.concatenate(ends), np.concatenate(lengths), np.concatenate(envs)
+        order = np.lexsort((env, t_end))
+        t_end, n, env = t_end[order], n[order], env[order]
+        out = self._cut(arrays, t_end, n, env)
+        keep_from = int(self._open.min())
+        self._carry = {k: v[keep_from:] for k, v in arrays.items()}
+        self._open -= keep_from
+        self._base += keep_from
         return out
 
-    def _emit(self, i: int, episode_end: bool) -> Window | None:
-        ring = self._steps[i]
-        self._steps[i] = []
-        n = len(ring)
-        if n < self.min_len or (n < self.window_len and self.short_windows == "drop"):
-            return None
-        obs, actions, nxt, states, truths = zip(*ring, strict=True)
-        mask = np.zeros(self.window_len, dtype=bool)
-        mask[:n] = True
-        render_states = None if any(s is None for s in states) else _pad(np.asarray(states), self.window_len)
-        truth = (
-            None
-            if any(t is None for t in truths)
-            else _pad(np.asarray(truths, dtype=np.float64), self.window_len)
-        )
-        act = np.asarray(actions)
+    def _stack_recorded(self) -> dict[str, np.ndarray]:
+        obs, actions, nxt, dones, truth, states = zip(*self._steps, strict=True)
+        self._steps = []
+        act = np.stack(actions)
         act = act.astype(np.int64) if np.issubdtype(act.dtype, np.integer) else act.astype(np.float32)
-        return Window(
-            obs=_pad(np.asarray(obs, dtype=np.float32), self.window_len),
-            actions=_pad(act, self.window_len),
-            next_obs=_pad(np.asarray(nxt, dtype=np.float32), self.window_len),
-            mask=mask,
-            render_states=render_states,
-            truth=truth,
-            env_index=i,
-            start_step=self._start[i],
-            episode_end=episode_end,
-        )
+        has_truth = np.array([[t is not None for t in row] for row in truth], dtype=bool)
+        truth_arr = np.array([[np.nan if t is None else float(t) for t in row] for row in truth])
+        out = {
+            "obs": np.stack(obs).astype(np.float32, copy=False),
+            "actions": act,
+            "next_obs": np.stack(nxt).astype(np.float32, copy=False),
+            "dones": np.stack(dones),
+            "truth": truth_arr,
+            "has_truth": has_truth,
+            "has_state": np.array([[s is not None for s in row] for row in states], dtype=bool),
+        }
+        present = [s for row in states for s in row if s is not None]
+        if present:
+            zero = np.zeros_like(np.asarray(present[0]))
+            out["render_states"] = np.array([[zero if s is None else s for s in row] for row in states])
+        return out
 
+    def _cut(
+        self, a: dict[str, np.ndarray], t_end: np.ndarray, n: np.ndarray, env: np.ndarray
+    ) -> tuple[list[Window], np.ndarray]:
+        w = self.window_len
+        keep = (n >= self.min_len) & ((n == w) | (self.short_windows != "drop"))
+        t_end, n, env = t_end[keep], n[keep], env[keep]
+        if not len(t_end):
+            return [], np.zeros(0, dtype=bool)
+        t_start = t_end - n + 1
+        mask = np.arange(w)[None, :] < n[:, None]
+        t_idx = np.minimum(t_start[:, None] + np.arange(w)[None, :], len(a["dones"]) - 1)
+        e_idx = env[:, None]
 
-def _pad(x: np.ndarray, length: int) -> np.ndarray:
-    if len(x) == length:
-        return x
-    pad = np.zeros((length - len(x), *x.shape[1:]), dtype=x.dtype)
-    return np.concatenate([x, pad])
+        def take(key: str) -> np.ndarray:
+            x = a[key][t_idx, e_idx]
+            x[~mask] = 0
+            return x
+
+        obs, act, nxt = take("obs"), take("actions"), take("next_obs")
+        truth = take("truth")
+        has_truth = (a["has_truth"][t_idx, e_idx] | ~mask).all(1)
+        states = take("render_states") if "render_states" in a else None
+        has_state = (a["has_state"][t_idx, e_idx] | ~mask).all(1)
+        flat = (len(n), w, -1)
+        bad = ~np.isfinite(obs.reshape(flat)).all(2) | ~np.isfinite(nxt.reshape(flat)).all(2)
+        if np.issubdtype(act.dtype, np.floating):
+            bad |= ~np.isfinite(act.reshape(flat)).all(2)
+        finite = ~(bad & mask).any(1) & ~(has_truth & (~np.isfinite(truth) & mask).any(1))
+        episode_end = a["dones"][t_end, env]
+        windows = [
+            Window(
+                obs=obs[j],
+                actions=act[j],
+                next_obs=nxt[j],
+                mask=mask[j],
+                render_states=states[j] if states is not None and has_state[j] else None,
+                truth=truth[j] if has_truth[j] else None,
+                env_index=int(env[j]),
+                start_step=int((self._base + t_start[j]) * self.n_envs),
+                episode_end=bool(episode_end[j]),
+            )
+            for j in range(len(n))
+        ]
+        return windows, finite

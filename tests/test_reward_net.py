@@ -149,3 +149,38 @@ def test_potential_shaping_pays_nothing_for_dawdling_and_reaching_the_goal_wins(
     stall = [(11, c) for c in range(20, 27)] + [(11, 26)] * 100
     assert to_goal[0] == start and stall[0] == start
     assert shaped_return(to_goal, True) > shaped_return(stall, False) + 0.5
+
+
+def test_batched_inference_does_not_change_a_rows_value(monkeypatch):
+    """Chunked evaluation and the once-per-distinct-state shortcut give the same bits as one plain forward."""
+    import rp_callback.reward_net as rn
+
+    m = _model()
+    fit_reward_model(m, *_labelled(100).batch(), np.random.default_rng(0))
+    batch = stack_windows(random_four_rooms_windows(300, seed=3))
+    real = batch["mask"]
+    obs, act, nxt = batch["obs"][real], batch["actions"][real], batch["next_obs"][real]
+    assert len(np.unique(obs, axis=0)) < len(obs) // 2  # gridworld states repeat: the shortcut is taken
+    fast = m.agent_reward(obs, act, nxt, optimism=0.5)
+    mean_fast, var_fast = m.predict_windows(batch)
+    monkeypatch.setattr(rn, "EVAL_CHUNK", 10**9)
+    monkeypatch.setattr(rn, "MIN_DISTINCT", 10**9)
+    np.testing.assert_array_equal(fast, m.agent_reward(obs, act, nxt, optimism=0.5))
+    mean_slow, var_slow = m.predict_windows(batch)
+    np.testing.assert_array_equal(mean_fast, mean_slow)
+    np.testing.assert_array_equal(var_fast, var_slow)
+
+
+def test_distinct_rows_shortcut_is_checked():
+    from rp_callback.reward_net import MIN_DISTINCT, _distinct
+
+    rng = np.random.default_rng(0)
+    cells = torch.as_tensor(rng.integers(0, 30, (MIN_DISTINCT * 2, 2)).astype(np.float32))
+    x = cells[torch.as_tensor(rng.integers(len(cells), size=5000))]
+    first, inverse = _distinct(x)
+    assert torch.equal(x[first][inverse], x) and len(first) <= len(cells)
+    assert _distinct(torch.randn(5000, 4)) is None  # continuous states: nothing to share
+    assert _distinct(torch.zeros(5000, 4)) is None  # one state: too few to be worth it
+    nan = x.clone()
+    nan[::2] = float("nan")
+    assert _distinct(nan) is None  # NaN never equals itself: the check refuses the shortcut

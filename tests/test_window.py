@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from stable_baselines3.common.env_util import make_vec_env
 
 from rp_callback.window import WindowBuffer
@@ -59,3 +60,54 @@ def test_every_sub_env_emits_its_windows():
     windows = _run(buf, 4, 9, max_steps=180)
     assert sorted(w.env_index for w in windows) == [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
     assert all(w.truth is not None and w.render_states.shape == (3, 2) for w in windows)
+
+
+def _steps(n_envs, steps, max_steps, seed=0):
+    from rp_callback.window import real_next_obs
+
+    env = make_vec_env("FourRooms-v0", n_envs=n_envs, seed=seed, env_kwargs={"max_steps": max_steps})
+    obs, rng, out = env.reset(), np.random.default_rng(seed), []
+    for t in range(steps):
+        actions = rng.integers(4, size=n_envs)
+        new_obs, _, dones, infos = env.step(actions)
+        if t == 40:
+            obs = obs.copy()
+            obs[0, 1] = np.nan
+        if t % 37 == 5:
+            infos[0].pop("dense_reward")  # a step without the truth: its windows carry none
+        if t % 53 == 7:
+            infos[-1].pop("render_state")
+        out.append((obs, actions, new_obs, dones, infos, real_next_obs(new_obs, dones, infos)))
+        obs = new_obs
+    return out
+
+
+@pytest.mark.parametrize(
+    "n_envs,window_len,max_steps,mode",
+    [(3, 5, 7, "mask"), (2, 5, 7, "drop"), (8, 10, 23, "mask"), (1, 1, 20, "mask")],
+)
+def test_cutting_in_batches_gives_the_same_windows_as_step_by_step(n_envs, window_len, max_steps, mode):
+    steps = _steps(n_envs, 300, max_steps)
+    one = WindowBuffer(n_envs, window_len, mode, min_len=2)
+    reference = []
+    for obs, actions, new_obs, dones, infos, _ in steps:
+        reference += one.add(obs, actions, new_obs, dones, infos, truth_key="dense_reward")
+    for every in (7, 37, 1000):
+        buf, got, finite = WindowBuffer(n_envs, window_len, mode, min_len=2), [], []
+        for t, (obs, actions, _, dones, infos, nxt) in enumerate(steps):
+            buf.record(obs, actions, nxt, dones, infos, truth_key="dense_reward")
+            if t % every == every - 1 or t == len(steps) - 1:
+                windows, ok = buf.cut()
+                got += windows
+                finite += list(ok)
+        assert len(got) == len(reference)
+        for a, b, ok in zip(reference, got, finite, strict=True):
+            for field in ("obs", "actions", "next_obs", "mask", "render_states", "truth"):
+                x, y = getattr(a, field), getattr(b, field)
+                assert (x is None and y is None) or (
+                    x.dtype == y.dtype and np.array_equal(x, y, equal_nan=True)
+                )
+            assert (a.env_index, a.start_step, a.episode_end) == (b.env_index, b.start_step, b.episode_end)
+            assert a.is_finite() == bool(ok)
+    if mode == "mask":  # the cases the test is for did occur
+        assert any(not w.is_finite() for w in reference) and any(w.truth is None for w in reference)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from collections.abc import Callable
@@ -29,6 +30,7 @@ from labeller.queue import FeedbackQueue
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
 from rp_callback.config import FeedbackConfig
+from rp_callback.fit_worker import FitWorker
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.uncertainty import UncertaintyGate
 from rp_callback.window import stack_windows
@@ -88,22 +90,29 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
                 label_budget=budget,
                 run_name=f"f{i}",
             )
-        elif variant in ("retraining", "retraining_background"):
+        elif variant in ("retraining", "retraining_inline"):
             cb = TrajectoryFeedbackCallback(
                 db=tmp / f"{variant}{i}.sqlite",
                 scorer=SimulatedScorer("discrete", -10, 10),
                 label_budget=budget,
                 run_name=f"r{i}",
-                background_fit=variant == "retraining_background",
+                background_fit=False if variant == "retraining_inline" else None,  # None: the default
             )
         t0 = time.perf_counter()
         algo.learn(steps, callback=cb)
         return steps / (time.perf_counter() - t0)
 
+    # The default fits in the process's fit worker; it starts once per process (seconds, on another core)
+    # and is started here, so the rounds measure the steady state. Until it is ready, fits run inline.
+    t0 = time.perf_counter()
+    worker = FitWorker.shared()
+    while not worker.ready and time.perf_counter() - t0 < 60:
+        time.sleep(0.01)
+    start_s = time.perf_counter() - t0
     med = alternate(
         {
             v: (lambda i, v=v: learn(v, i))
-            for v in ("plain", "frozen_gating", "retraining", "retraining_background")
+            for v in ("plain", "frozen_gating", "retraining", "retraining_inline")
         },
         rounds,
     )
@@ -113,7 +122,9 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
         "steps_per_s": med,
         "ratio_frozen_gating": med["frozen_gating"] / med["plain"],
         "ratio_retraining": med["retraining"] / med["plain"],
-        "ratio_retraining_background": med["retraining_background"] / med["plain"],
+        "ratio_retraining_inline": med["retraining_inline"] / med["plain"],
+        "background_fit_default": (os.cpu_count() or 1) >= 2,
+        "fit_worker_start_s": start_s,
         "label_budget": budget,
         "goal": {"ratio_frozen_gating": 0.95, "ratio_retraining": 0.90},
     }
@@ -152,7 +163,7 @@ def sac_hopper_overhead(steps: int, rounds: int) -> dict[str, Any]:
 
 
 # --- 2. reward-model costs ---------------------------------------------------------------------------------
-def rp_costs(quick: bool) -> dict[str, Any]:
+def rp_costs(quick: bool, hopper: bool = True) -> dict[str, Any]:
     out: dict[str, Any] = {}
     torch.optim.Adam(
         [torch.zeros(1, requires_grad=True)]
@@ -176,7 +187,13 @@ def rp_costs(quick: bool) -> dict[str, Any]:
         gate.select(var, 0, 1)
 
     out["gate_5000_windows_ms"] = 1000 * float(np.median(timed(gate_5000, 5)))
-    out["relabel_100k_transitions_ms"] = float(np.median([relabel_100k(m) for _ in range(5)]))
+    # Four rooms has 733 cells, so its Phi is evaluated once per distinct state; a continuous buffer (Hopper's
+    # 11-D states, every one new) is the case that costs, and the goal is judged on it.
+    out["relabel_100k_four_rooms_ms"] = float(np.median([relabel_100k(m) for _ in range(5)]))
+    if hopper:
+        for form in ("sas", "potential"):
+            out[f"relabel_100k_hopper_{form}_ms"] = relabel_100k_hopper(form)
+        out["relabel_100k_transitions_ms"] = out["relabel_100k_hopper_sas_ms"]
     obs = np.random.default_rng(0).uniform(0, 1, (8, 4)).astype(np.float32)
     acts = np.random.default_rng(1).integers(4, size=8)
     for n_envs in (1, 8):
@@ -189,6 +206,35 @@ def rp_costs(quick: bool) -> dict[str, Any]:
         "relabel_100k_transitions_ms": 150,
     }
     return out
+
+
+def relabel_100k_hopper(form: str, repeat: int = 5) -> float:
+    """Median milliseconds to relabel a full 100K-transition SAC buffer of Hopper-shaped continuous states."""
+    import gymnasium as gym
+    from stable_baselines3 import SAC
+
+    from rp_callback.relabel import relabel_replay_buffer
+
+    env = gym.make("SparseHopper-v0")
+    algo = SAC("MlpPolicy", env, buffer_size=100_000, policy_kwargs={"net_arch": [8]}, seed=0)
+    rb = algo.replay_buffer
+    assert rb is not None
+    gen = np.random.default_rng(0)
+    steps = gen.normal(0, 0.05, (rb.buffer_size + 1, env.observation_space.shape[0])).astype(np.float32)  # type: ignore[index]
+    walk = np.cumsum(steps, axis=0)  # a random walk: states chain like a trajectory's, none repeats
+    rb.observations[:, 0], rb.next_observations[:, 0] = walk[:-1], walk[1:]
+    rb.actions[:, 0] = gen.uniform(-1, 1, rb.actions[:, 0].shape)
+    rb.full, rb.pos = True, 0
+    rm = RewardModel(env.observation_space, env.action_space, RewardNetConfig(form=form), window_len=25)  # type: ignore[arg-type]
+    rm.n_labels.fill_(1)  # pays a reward; the weights need not be fitted for timing
+    return float(
+        np.median(
+            [
+                relabel_replay_buffer(algo, np.zeros_like(rb.rewards), rm, FeedbackConfig())
+                for _ in range(repeat)
+            ]
+        )
+    )
 
 
 def relabel_100k(m: RewardModel) -> float:
@@ -276,7 +322,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         tmp = Path(d)
         results = {
             "machine": {"torch_threads": torch.get_num_threads(), "cpu_count": __import__("os").cpu_count()},
-            "rp": rp_costs(a.quick),
+            "rp": rp_costs(a.quick, hopper=not a.no_hopper),
             "queue": queue_costs(tmp, a.quick),
             "scaling": scaling(a.quick),
             "ppo_overhead": ppo_overhead(4096 if a.quick else 61_440, 1 if a.quick else 3, tmp),
@@ -302,12 +348,13 @@ def format_report(r: dict[str, Any]) -> str:
         f"| PPO four rooms + callback, retraining (ratio of steps/s) | {ppo['ratio_retraining']:.3f} | >= 0.90 |"
     )
     lines.append(
-        f"| the same, `background_fit=True` (ratio of steps/s) | {ppo['ratio_retraining_background']:.3f} | >= 0.90 |"
+        f"| the same, fitting inline (`background_fit=False`) (ratio of steps/s) | {ppo['ratio_retraining_inline']:.3f} | |"
     )
     if "sac_hopper_overhead" in r:
         lines.append(
             f"| SAC sparse Hopper + callback, frozen RP (ratio of steps/s) | {r['sac_hopper_overhead']['ratio_frozen']:.3f} | >= 0.97 |"
         )
+    lines.append(f"| fit worker start, once per process (s) | {ppo['fit_worker_start_s']:.1f} | |")
     for k, v in rp.items():
         if k != "goal":
             goal = rp["goal"].get(k, "")

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import copy
-from concurrent.futures import Future, ThreadPoolExecutor
+import os
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -13,6 +13,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from rp_callback.checkpoint import load_env_rewards
 from rp_callback.config import FeedbackConfig
+from rp_callback.fit_worker import FitWorker
 from rp_callback.relabel import relabel_replay_buffer
 from rp_callback.reward_net import RewardModel, check_spaces
 from rp_callback.trainer import LabelSet, fit_reward_model
@@ -141,8 +142,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._truth_checked = False
         self._corr_due = True
         self._env_rewards = np.zeros(0, dtype=np.float32)  # off-policy: the env's own reward per buffer slot
-        self._executor: ThreadPoolExecutor | None = None  # background_fit: one worker thread
-        self._fit: tuple[Future[dict[str, float]], RewardModel, dict[str, np.ndarray]] | None = None
+        self.background_fit = False  # resolved from config.background_fit when training starts
+        self._worker: FitWorker | None = None  # background_fit: the child process that fits
+        self._fit: dict[str, np.ndarray] | None = None  # the labelled batch of the fit in progress
         self._fit_figures: dict[str, float] = {}
 
     def _open_queue(self, db: str | Path | FeedbackQueue | None) -> FeedbackQueue | None:
@@ -196,6 +198,17 @@ class TrajectoryFeedbackCallback(BaseCallback):
             n_envs, self.config.window_len, self.config.short_windows, self.config.min_window_len
         )
         self.gate = UncertaintyGate(self.config, self.rng)
+        self.background_fit = (
+            self.config.background_fit
+            if self.config.background_fit is not None
+            else not self.off_policy and (os.cpu_count() or 1) >= 2
+        )
+        if self.background_fit:
+            try:
+                self._worker = FitWorker.shared()  # started now: its imports overlap the first rollouts
+            except OSError as e:
+                warnings.warn(f"no fit process ({e}); the reward model is fit inline", stacklevel=2)
+                self.background_fit = False
         assert self.queue is not None
         self.env_id = env_id = _env_id(self.training_env)
         self.run_id = self.queue.ensure_run(
@@ -258,6 +271,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 self._finish_fit()  # the run's last model is complete, saved and used for relabelling
                 self.figures.update(self._fit_figures)
                 self._fit_figures = {}
+        self._worker = None  # the process's worker stays up for later runs
 
     # --- shaping the learner's reward ----------------------------------------------------------------------
     def _shaped(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
@@ -348,10 +362,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         figures.update(self._fit_figures)  # a background fit joined since the last sync
         self._fit_figures = {}
         if self._refit_due():
-            if self.config.background_fit:
-                self._start_fit()
-            else:
-                figures.update(self.update_reward_model())
+            figures.update(self._start_fit() if self.background_fit else self.update_reward_model())
         figures.update({k: float(v) for k, v in self.stats.items()})
         figures["labels_used"] = float(len(self.labels))
         figures["labels_dropped"] = float(self.labels.dropped)
@@ -404,23 +415,29 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._labels_at_fit = len(self.labels)
         return self._after_fit(metrics, batch)
 
-    def _start_fit(self) -> None:
-        """``background_fit``: fits a copy of the model on every label so far in the worker thread."""
+    def _start_fit(self) -> dict[str, float]:
+        """``background_fit``: the worker process fits a copy of the model on every label so far.
+
+        Returns the figures of an inline fit when the worker is not ready yet, else nothing (yet).
+        """
         assert self.reward_model is not None
         batch, targets = self.labels.batch()
-        model = copy.deepcopy(self.reward_model)
-        rng = np.random.default_rng(int(self.rng.integers(2**63)))  # drawn here: the run stays reproducible
-        if self._executor is None:
-            self._executor = ThreadPoolExecutor(1, thread_name_prefix="reward-fit")
+        if self._worker is None:
+            self._worker = FitWorker.shared()
+        # The generator goes with the fit and its state comes back at the join; nothing draws from it in
+        # between (the next gate runs after the join), so the run is the inline run, bit for bit.
+        if not self._worker.submit(self.reward_model, batch, targets, self.rng):
+            return self.update_reward_model()  # the child is still starting: fit here
         self._labels_at_fit = len(self.labels)
-        self._fit = (self._executor.submit(fit_reward_model, model, batch, targets, rng), model, batch)
+        self._fit = batch
+        return {}
 
     def _finish_fit(self) -> None:
         """Waits for the worker's fit (usually long done), swaps the new model in and does what follows a fit."""
-        assert self._fit is not None
-        future, model, batch = self._fit
-        self._fit = None
-        metrics = future.result()
+        assert self._fit is not None and self._worker is not None
+        batch, self._fit = self._fit, None
+        model, metrics, rng = self._worker.result()
+        self.rng.bit_generator.state = rng.bit_generator.state  # in place: the gate holds this generator
         self.reward_model = model
         self._fit_figures = self._after_fit(metrics, batch)
 

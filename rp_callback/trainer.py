@@ -61,8 +61,12 @@ def fit_reward_model(
             for _ in range(k)
         ]
     )
+    # foreach: one kernel per step for all parameters instead of a loop over them; the same numbers.
     opt = torch.optim.Adam(
-        [p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
+        [p for p in model.parameters() if p.requires_grad],
+        lr=cfg.lr,
+        weight_decay=cfg.weight_decay,
+        foreach=True,
     )
     best_loss, best_state, bad, epochs, train_loss = float("inf"), None, 0, 0, float("nan")
     bs = min(cfg.batch_size, n_tr)

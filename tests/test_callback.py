@@ -1,4 +1,6 @@
 import copy
+import os
+import time
 
 import numpy as np
 import pytest
@@ -186,18 +188,53 @@ def test_same_seed_same_labels_and_reward_model(tmp_path):
     assert [s.score for s in other.queue.labels_since(0)] != [s for s, *_ in labels[0]]
 
 
-def test_background_fit_is_reproducible_and_shapes_like_the_inline_fit(tmp_path):
-    runs = [_ppo_run(tmp_path / f"bg{i}.sqlite", background_fit=True) for i in range(2)]
-    fits = [fb.stats["fits"] for _, fb in runs]
-    assert fits[0] == fits[1] >= 2 and all(fb._fit is None for _, fb in runs)  # joined by the end
-    sd = [fb.reward_model.state_dict() for _, fb in runs]
-    for k in sd[0]:
-        torch.testing.assert_close(sd[0][k], sd[1][k])
-    # the same windows are asked as with the fit inline: only the fits' random draws differ
-    inline = _ppo_run(tmp_path / "inline.sqlite")[1]
-    assert inline.stats["fits"] == fits[0]
-    assert len(runs[0][1].labels) == len(inline.labels) and "rp_val_loss" in runs[0][1].figures
-    assert RewardModel.load(tmp_path / "rp.pt").trained
+def test_background_fit_is_the_inline_run_bit_for_bit(tmp_path):
+    inline_model, inline = _ppo_run(tmp_path / "inline" / "q.sqlite")
+    bg_model, bg = _ppo_run(tmp_path / "bg" / "q.sqlite", background_fit=True)
+    assert bg.stats["fits"] == inline.stats["fits"] >= 2 and bg._fit is None and bg._worker is None
+    for k, v in inline.reward_model.state_dict().items():
+        assert torch.equal(v, bg.reward_model.state_dict()[k]), k
+    assert [w.start_step for w in inline.labels.windows] == [w.start_step for w in bg.labels.windows]
+    for k, v in inline_model.policy.state_dict().items():
+        assert torch.equal(v, bg_model.policy.state_dict()[k]), k  # the agent saw the same rewards
+    assert "rp_val_loss" in bg.figures and RewardModel.load(tmp_path / "bg" / "rp.pt").trained
+
+
+def _labelled_batch(n):
+    scorer, labels = SimulatedScorer("discrete", -10, 10), LabelSet()
+    for w in random_four_rooms_windows(n):
+        labels.add(w, scorer.score(w))
+    return labels.batch()
+
+
+def test_background_fit_default_is_on_for_on_policy_agents_only(tmp_path):
+    _, ppo = _ppo_run(tmp_path / "ppo" / "q.sqlite", steps=512)
+    assert ppo.background_fit == ((os.cpu_count() or 1) >= 2)
+    sac = sac_feedback(tmp_path / "sac" / "q.sqlite")
+    SAC("MlpPolicy", make_vec_env(lambda: PointEnv(), n_envs=1), seed=0).learn(50, callback=sac)
+    assert not sac.background_fit
+
+
+def test_background_fit_survives_a_dead_worker():
+    from rp_callback.fit_worker import FitWorker
+
+    m = RewardModel(FourRoomsEnv().observation_space, FourRoomsEnv().action_space)
+    batch, targets = _labelled_batch(40)
+    worker = FitWorker()
+    assert not worker.submit(m, batch, targets, np.random.default_rng(0))  # still starting: declined
+    for _ in range(600):
+        if worker.ready:
+            break
+        time.sleep(0.05)
+    assert worker.submit(m, batch, targets, np.random.default_rng(0))
+    worker._proc.kill()  # mid-fit
+    with pytest.warns(UserWarning, match="fitting in this process"):
+        fitted, metrics, rng = worker.result()
+    reference = RewardModel(FourRoomsEnv().observation_space, FourRoomsEnv().action_space)
+    fit_reward_model(reference, batch, targets, np.random.default_rng(0))
+    for k, v in reference.state_dict().items():
+        assert torch.equal(v, fitted.state_dict()[k]), k
+    assert metrics["epochs"] >= 1 and not m.trained  # the caller's model is untouched
 
 
 def test_budget_is_never_exceeded_and_figures_are_logged(tmp_path):

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import tempfile
 import time
 from collections.abc import Callable
@@ -90,19 +89,19 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
                 label_budget=budget,
                 run_name=f"f{i}",
             )
-        elif variant in ("retraining", "retraining_inline"):
+        elif variant in ("retraining", "retraining_background"):
             cb = TrajectoryFeedbackCallback(
                 db=tmp / f"{variant}{i}.sqlite",
                 scorer=SimulatedScorer("discrete", -10, 10),
                 label_budget=budget,
                 run_name=f"r{i}",
-                background_fit=False if variant == "retraining_inline" else None,  # None: the default
+                background_fit=variant == "retraining_background",
             )
         t0 = time.perf_counter()
         algo.learn(steps, callback=cb)
         return steps / (time.perf_counter() - t0)
 
-    # The default fits in the process's fit worker; it starts once per process (seconds, on another core)
+    # background_fit uses the process's fit worker; it starts once per process (seconds, on another core)
     # and is started here, so the rounds measure the steady state. Until it is ready, fits run inline.
     t0 = time.perf_counter()
     worker = FitWorker.shared()
@@ -112,7 +111,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
     med = alternate(
         {
             v: (lambda i, v=v: learn(v, i))
-            for v in ("plain", "frozen_gating", "retraining", "retraining_inline")
+            for v in ("plain", "frozen_gating", "retraining", "retraining_background")
         },
         rounds,
     )
@@ -122,8 +121,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
         "steps_per_s": med,
         "ratio_frozen_gating": med["frozen_gating"] / med["plain"],
         "ratio_retraining": med["retraining"] / med["plain"],
-        "ratio_retraining_inline": med["retraining_inline"] / med["plain"],
-        "background_fit_default": (os.cpu_count() or 1) >= 2,
+        "ratio_retraining_background": med["retraining_background"] / med["plain"],
         "fit_worker_start_s": start_s,
         "label_budget": budget,
         "goal": {"ratio_frozen_gating": 0.95, "ratio_retraining": 0.90},
@@ -348,7 +346,7 @@ def format_report(r: dict[str, Any]) -> str:
         f"| PPO four rooms + callback, retraining (ratio of steps/s) | {ppo['ratio_retraining']:.3f} | >= 0.90 |"
     )
     lines.append(
-        f"| the same, fitting inline (`background_fit=False`) (ratio of steps/s) | {ppo['ratio_retraining_inline']:.3f} | |"
+        f"| the same, `background_fit=True` (ratio of steps/s) | {ppo['ratio_retraining_background']:.3f} | |"
     )
     if "sac_hopper_overhead" in r:
         lines.append(

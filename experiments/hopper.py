@@ -59,7 +59,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import set_random_seed
 
-from experiments.hopper_env import WINDOW_LEN, RewardMode, SparseHopperEnv, score_range
+from experiments.hopper_env import MILESTONE, WINDOW_LEN, RewardMode, SparseHopperEnv, score_range
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback, Window
 from rp_callback.trainer import LabelSet, fit_reward_model
@@ -83,6 +83,9 @@ class Args:
     net_arch: tuple[int, ...] = (256, 256)  # SAC's actor and critic widths (SB3 default)
     learning_starts: int = 100  # SB3 default
     max_episode_steps: int = 1000
+    milestone: float = MILESTONE  # metres of new progress per sparse +1 (the report's 0.23; larger: sparser)
+    dense_from: str = ""  # results.json whose dense runs stand in for running dense SAC (same steps, nets,
+    # horizon: the dense reward does not depend on the milestone)
     eval_every: int = 10_000
     eval_episodes: int = 5
     threads: int = 1  # torch threads per run (run seeds in parallel processes to use more cores)
@@ -198,7 +201,9 @@ def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
         shutil.rmtree(run_dir)  # a rerun starts fresh (the label queue would otherwise resume)
     run_dir.mkdir(parents=True)
     reward: RewardMode = "dense" if condition == "dense" else "sparse"
-    env = Monitor(SparseHopperEnv(max_episode_steps=args.max_episode_steps, reward=reward))
+    env = Monitor(
+        SparseHopperEnv(max_episode_steps=args.max_episode_steps, reward=reward, milestone=args.milestone)
+    )
     model = SAC(
         "MlpPolicy",
         env,
@@ -272,10 +277,31 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     return out
 
 
-def write_outputs(args: Args, runs: list[dict[str, Any]], summary: dict[str, Any]) -> Path:
+# The settings every run of one study shares; merged studies must agree on them.
+RUN_SETTINGS = (
+    "steps", "net_arch", "max_episode_steps", "learning_starts", "eval_every", "eval_episodes", "window_len",
+    "scorer", "noise_std", "form", "reward_scale", "prior_scale", "ensemble_size", "milestone",
+)  # fmt: skip
+
+
+def merged_settings(args: Args, studies: list[dict[str, Any]]) -> dict[str, Any]:
+    """The run settings of the studies being merged (not the merge command's defaults), checked to agree."""
+    ran = [d["args"] for d in studies if not d["args"].get("merge")] or [d["args"] for d in studies]
+    for d in ran[1:]:
+        for key in RUN_SETTINGS:
+            a, b = ran[0].get(key, getattr(Args, key, None)), d.get(key, getattr(Args, key, None))
+            if a != b:
+                raise ValueError(f"the merged studies differ in {key}: {a} vs {b}")
+    return {**ran[0], "merge": list(args.merge), "out_dir": args.out_dir}
+
+
+def write_outputs(
+    args: Args, runs: list[dict[str, Any]], summary: dict[str, Any], settings: dict[str, Any] | None = None
+) -> Path:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    settings = {k: v for k, v in dataclasses.asdict(args).items() if k != "extra"}
+    if settings is None:
+        settings = {k: v for k, v in dataclasses.asdict(args).items() if k != "extra"}
     (out / "results.json").write_text(
         json.dumps({"args": settings, "summary": summary, "runs": runs}, indent=2)
     )
@@ -508,6 +534,24 @@ def check_forms(args: Args, n_train: int = 1000, n_test: int = 600) -> dict[str,
     }
 
 
+def dense_runs_from(args: Args) -> list[dict[str, Any]]:
+    """The dense SAC runs of an earlier study, checked to have been run with this study's settings."""
+    path = Path(args.dense_from)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"--dense-from {path}: no such results.json (a finished hopper study writes one)"
+        )
+    done = json.loads(path.read_text())
+    for key in ("steps", "net_arch", "max_episode_steps", "learning_starts", "eval_episodes"):
+        mine, theirs = getattr(args, key), done["args"][key]
+        if (list(mine) if isinstance(mine, tuple) else mine) != theirs:
+            raise ValueError(f"--dense-from {path} was run with {key}={theirs}, this study has {mine}")
+    runs = [dict(r, dense_from=str(path)) for r in done["runs"] if r["condition"] == "dense"]
+    if not runs:
+        raise ValueError(f"--dense-from {path} has no dense runs")
+    return runs
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if args.measure_windows or args.check_forms:
@@ -523,14 +567,19 @@ def main(argv: list[str] | None = None) -> None:
         for d in args.merge:
             if not (Path(d) / "results.json").is_file():
                 print(f"skipping {d}: no results.json (its run has not finished)")
-        runs = [r for f in found for r in json.loads(f.read_text())["runs"]]
+        studies = [json.loads(f.read_text()) for f in found]
+        runs = [r for d in studies for r in d["runs"]]
         keep = {(r["condition"], r["seed"]): r for r in runs}  # a run found twice: the later folder's
-        out = write_outputs(args, list(keep.values()), summarize(list(keep.values())))
+        out = write_outputs(
+            args, list(keep.values()), summarize(list(keep.values())), merged_settings(args, studies)
+        )
         print(json.dumps(summarize(list(keep.values())), indent=2))
         print(f"merged {len(keep)} runs from {', '.join(args.merge)} into {out}/")
         return
     conditions = list(args.conditions) or ["dense", "sparse", *(f"rp-{b}" for b in args.budgets)]
-    runs = []
+    runs = dense_runs_from(args) if args.dense_from else []
+    if args.dense_from:
+        conditions = [c for c in conditions if c != "dense"]
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         for cond in conditions:
             r = run_one(args, cond, seed)

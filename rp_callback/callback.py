@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -142,7 +141,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._truth_checked = False
         self._corr_due = True
         self._env_rewards = np.zeros(0, dtype=np.float32)  # off-policy: the env's own reward per buffer slot
-        self.background_fit = False  # resolved from config.background_fit when training starts
+        self.background_fit = False  # config.background_fit, once a fit process is up
         self._worker: FitWorker | None = None  # background_fit: the child process that fits
         self._fit: dict[str, np.ndarray] | None = None  # the labelled batch of the fit in progress
         self._fit_figures: dict[str, float] = {}
@@ -198,11 +197,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             n_envs, self.config.window_len, self.config.short_windows, self.config.min_window_len
         )
         self.gate = UncertaintyGate(self.config, self.rng)
-        self.background_fit = (
-            self.config.background_fit
-            if self.config.background_fit is not None
-            else not self.off_policy and (os.cpu_count() or 1) >= 2
-        )
+        self.background_fit = self.config.background_fit
         if self.background_fit:
             try:
                 self._worker = FitWorker.shared()  # started now: its imports overlap the first rollouts

@@ -201,3 +201,36 @@ def test_sac_on_sparse_hopper_relabels_the_replay_buffer_and_windows_render(tmp_
     assert tail.render_states.shape == (w, 12) and tail.render_states.dtype == np.float64
     gif = hopper_gif(tail.render_states, mask=tail.mask)
     assert iio.imread(gif, extension=".gif", index=None).shape[0] == tail.mask.sum()
+
+
+def test_merge_keeps_the_runs_settings_and_dense_from_checks_them(tmp_path):
+    import json
+
+    from experiments.hopper import Args, dense_runs_from, merged_settings
+
+    def study(folder, merge=(), **settings):
+        args = {
+            **{k: v for k, v in Args().__dict__.items()},
+            "net_arch": [64, 64],
+            "merge": list(merge),
+            **settings,
+        }
+        runs = [{"condition": "dense", "seed": 0, "final": {"dense_return": 1.0}}]
+        path = tmp_path / folder / "results.json"
+        path.parent.mkdir()
+        path.write_text(json.dumps({"args": args, "runs": runs}))
+        return json.loads(path.read_text())
+
+    a, b = study("a"), study("b")
+    merged = merged_settings(
+        Args(merge=("a", "b"), out_dir="m"), [a, study("m0", merge=("x",), net_arch=[256, 256]), b]
+    )
+    assert merged["net_arch"] == [64, 64] and merged["out_dir"] == "m"  # the runs', not the merge command's
+    with pytest.raises(ValueError, match="differ in steps"):
+        merged_settings(Args(merge=("a", "c")), [a, study("c", steps=5)])
+    runs = dense_runs_from(Args(net_arch=(64, 64), dense_from=str(tmp_path / "a" / "results.json")))
+    assert runs[0]["dense_from"].endswith("results.json")
+    with pytest.raises(ValueError, match="net_arch"):
+        dense_runs_from(Args(dense_from=str(tmp_path / "a" / "results.json")))  # 256x256 here, 64x64 there
+    with pytest.raises(FileNotFoundError, match="no such results.json"):
+        dense_runs_from(Args(dense_from=str(tmp_path / "missing.json")))

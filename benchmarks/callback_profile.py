@@ -1,0 +1,149 @@
+"""Where the callback's time goes inside a PPO four-rooms run: seconds per phase, beside plain PPO's total.
+
+    python -m benchmarks.callback_profile            # frozen RP + gate, and retraining (about 2 minutes)
+    python -m benchmarks.callback_profile --quick    # smoke run
+
+Each phase is timed by wrapping the method that does it (the wrappers cost about a microsecond a call, so the
+shares are what to read). Writes ``benchmarks/results/callback_profile.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import tempfile
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.env_util import make_vec_env
+
+import experiments  # noqa: F401  (registers FourRooms-v0)
+from benchmarks.core_bench import labelled, model
+from labeller.queue import FeedbackQueue
+from labeller.scorer import SimulatedScorer
+from rp_callback import TrajectoryFeedbackCallback
+from rp_callback.callback import TrajectoryFeedbackCallback as Callback
+from rp_callback.fit_worker import FitWorker
+from rp_callback.reward_net import RewardModel
+from rp_callback.trainer import fit_reward_model
+from rp_callback.window import WindowBuffer
+
+# (owner, method, phase): the phases a PPO run with the callback spends time in.
+PHASES: list[tuple[Any, str, str]] = [
+    (Callback, "_on_step", "per step: record the step"),
+    (WindowBuffer, "cut", "sync: cut the windows"),
+    (Callback, "_shape_rollout", "rollout end: shape the rollout"),
+    (RewardModel, "agent_reward", "  of which the reward model's forward"),
+    (RolloutBuffer, "compute_returns_and_advantage", "  of which returns/advantages again"),
+    (Callback, "_gate_candidates", "sync: gate the candidates"),
+    (FeedbackQueue, "enqueue", "  of which the queue's enqueue"),
+    (FeedbackQueue, "labels_since", "sync: read new labels"),
+    (Callback, "update_reward_model", "sync: fit inline"),
+    (Callback, "_start_fit", "sync: hand the fit to the worker"),
+    (Callback, "_finish_fit", "rollout end: join the worker's fit"),
+    (Callback, "sync", "sync, all of it"),
+]
+
+
+@contextmanager
+def timed_phases(acc: dict[str, float]) -> Iterator[None]:
+    """Wraps every method of PHASES so its calls add their seconds to ``acc[phase]``."""
+    originals = []
+    for owner, name, phase in PHASES:
+        fn = getattr(owner, name)
+        originals.append((owner, name, fn))
+
+        def wrapper(*a: Any, _fn: Callable[..., Any] = fn, _phase: str = phase, **k: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return _fn(*a, **k)
+            finally:
+                acc[_phase] += time.perf_counter() - t0
+
+        setattr(owner, name, functools.wraps(fn)(wrapper))
+    try:
+        yield
+    finally:
+        for owner, name, fn in originals:
+            setattr(owner, name, fn)
+
+
+def profile(steps: int, tmp: Path) -> dict[str, Any]:
+    frozen = model()
+    fit_reward_model(frozen, *labelled(200).batch(), np.random.default_rng(0))
+    budget = max(10, round(200 * steps / 300_000))
+    worker = FitWorker.shared()
+    while not worker.ready:
+        time.sleep(0.01)
+
+    def run(variant: str) -> tuple[float, dict[str, float]]:
+        env = make_vec_env("FourRooms-v0", n_envs=8, seed=0)
+        algo = PPO("MlpPolicy", env, n_steps=256, batch_size=256, seed=0)
+        cb = None
+        if variant == "frozen_gating":
+            cb = TrajectoryFeedbackCallback(
+                db=tmp / "f.sqlite", reward_model=frozen, train_reward_model=True, retrain_every=10**9,
+                label_budget=budget, run_name="f",
+            )  # fmt: skip
+        elif variant.startswith("retraining"):
+            cb = TrajectoryFeedbackCallback(
+                db=tmp / f"{variant}.sqlite", scorer=SimulatedScorer("discrete", -10, 10),
+                label_budget=budget, run_name=variant, background_fit=variant == "retraining_background",
+            )  # fmt: skip
+        acc: dict[str, float] = defaultdict(float)
+        with timed_phases(acc):
+            t0 = time.perf_counter()
+            algo.learn(steps, callback=cb)
+            total = time.perf_counter() - t0
+        return total, dict(acc)
+
+    out: dict[str, Any] = {"steps": steps, "runs": {}}
+    for variant in ("plain", "frozen_gating", "retraining", "retraining_background"):
+        total, phases = run(variant)
+        out["runs"][variant] = {"seconds": total, "phases": phases}
+    return out
+
+
+def format_report(r: dict[str, Any]) -> str:
+    runs = r["runs"]
+    names = [v for v in runs if v != "plain"]
+    lines = [
+        f"{r['steps']} transitions; plain PPO took {runs['plain']['seconds']:.2f} s",
+        "| phase | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    for _, _, phase in PHASES:
+        cells = [f"{runs[v]['phases'].get(phase, 0.0):.3f}" for v in names]
+        if any(c != "0.000" for c in cells):
+            lines.append(f"| {phase} | " + " | ".join(cells) + " |")
+    extra = [f"{runs[v]['seconds'] - runs['plain']['seconds']:+.2f}" for v in names]
+    lines.append("| run time beside plain PPO (s) | " + " | ".join(extra) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", default="benchmarks/results/callback_profile.json")
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as d:
+        result = profile(4096 if a.quick else 61_440, Path(d))
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(format_report(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -106,6 +106,7 @@ def profile(steps: int, tmp: Path) -> dict[str, Any]:
             total = time.perf_counter() - t0
         return total, dict(acc)
 
+    run("frozen_gating")  # unmeasured: a first run in a process pays one-off costs (imports, caches)
     out: dict[str, Any] = {"steps": steps, "runs": {}}
     for variant in ("plain", "frozen_gating", "retraining", "retraining_background"):
         total, phases = run(variant)

@@ -59,13 +59,27 @@ def model(k: int = 5, seed: int = 0) -> RewardModel:
     return RewardModel(ENV.observation_space, ENV.action_space, RewardNetConfig(ensemble_size=k), seed=seed)
 
 
-def alternate(variants: dict[str, Callable[[int], float]], rounds: int) -> dict[str, float]:
-    """Median steps/s of each variant over ``rounds``, run in turn so drift on a shared machine hits all alike."""
+def alternate(variants: dict[str, Callable[[int], float]], rounds: int) -> dict[str, list[float]]:
+    """Steps/s of each variant in each of ``rounds``, run in turn so drift on a shared machine hits all alike."""
     rates: dict[str, list[float]] = {k: [] for k in variants}
     for i in range(rounds):
         for name, run in variants.items():
             rates[name].append(run(i))
-    return {k: float(np.median(v)) for k, v in rates.items()}
+    return rates
+
+
+def ratios(rates: dict[str, list[float]], baseline: str = "plain") -> dict[str, Any]:
+    """Per variant: the median over rounds of its steps/s over the baseline's in the same round, and the range.
+
+    Pairing by round takes out most of the machine's drift; the range shows what is left.
+    """
+    out: dict[str, Any] = {"steps_per_s": {k: float(np.median(v)) for k, v in rates.items()}}
+    for name, v in rates.items():
+        if name != baseline:
+            r = np.asarray(v) / np.asarray(rates[baseline])
+            out[f"ratio_{name}"] = float(np.median(r))
+            out[f"ratio_{name}_range"] = [float(r.min()), float(r.max())]
+    return out
 
 
 # --- 1. callback overhead ---------------------------------------------------------------------------------
@@ -108,7 +122,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
     while not worker.ready and time.perf_counter() - t0 < 60:
         time.sleep(0.01)
     start_s = time.perf_counter() - t0
-    med = alternate(
+    rates = alternate(
         {
             v: (lambda i, v=v: learn(v, i))
             for v in ("plain", "frozen_gating", "retraining", "retraining_background")
@@ -118,10 +132,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
     return {
         "steps_per_run": steps,
         "rounds": rounds,
-        "steps_per_s": med,
-        "ratio_frozen_gating": med["frozen_gating"] / med["plain"],
-        "ratio_retraining": med["retraining"] / med["plain"],
-        "ratio_retraining_background": med["retraining_background"] / med["plain"],
+        **ratios(rates),
         "fit_worker_start_s": start_s,
         "label_budget": budget,
         "goal": {"ratio_frozen_gating": 0.95, "ratio_retraining": 0.90},
@@ -150,12 +161,11 @@ def sac_hopper_overhead(steps: int, rounds: int) -> dict[str, Any]:
         algo.learn(steps, callback=cb)
         return steps / (time.perf_counter() - t0)
 
-    med = alternate({"plain": lambda _: learn(False), "frozen": lambda _: learn(True)}, rounds)
+    rates = alternate({"plain": lambda _: learn(False), "frozen": lambda _: learn(True)}, rounds)
     return {
         "steps_per_run": steps,
         "rounds": rounds,
-        "steps_per_s": med,
-        "ratio_frozen": med["frozen"] / med["plain"],
+        **ratios(rates),
         "goal": 0.97,
     }
 
@@ -323,7 +333,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "rp": rp_costs(a.quick, hopper=not a.no_hopper),
             "queue": queue_costs(tmp, a.quick),
             "scaling": scaling(a.quick),
-            "ppo_overhead": ppo_overhead(4096 if a.quick else 61_440, 1 if a.quick else 3, tmp),
+            "ppo_overhead": ppo_overhead(4096 if a.quick else 61_440, 1 if a.quick else 5, tmp),
         }
         if not a.no_hopper:
             results["sac_hopper_overhead"] = sac_hopper_overhead(
@@ -336,21 +346,26 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     return results
 
 
+def _ratio(d: dict[str, Any], name: str) -> str:
+    lo, hi = d[f"ratio_{name}_range"]
+    return f"{d[f'ratio_{name}']:.3f} ({lo:.3f}-{hi:.3f})"
+
+
 def format_report(r: dict[str, Any]) -> str:
     rp, q, ppo = r["rp"], r["queue"], r["ppo_overhead"]
     lines = ["| figure | value | goal |", "|---|---|---|"]
     lines.append(
-        f"| PPO four rooms + callback, frozen RP + gating (ratio of steps/s) | {ppo['ratio_frozen_gating']:.3f} | >= 0.95 |"
+        f"| PPO four rooms + callback, frozen RP + gating (ratio of steps/s) | {_ratio(ppo, 'frozen_gating')} | >= 0.95 |"
     )
     lines.append(
-        f"| PPO four rooms + callback, retraining (ratio of steps/s) | {ppo['ratio_retraining']:.3f} | >= 0.90 |"
+        f"| PPO four rooms + callback, retraining (ratio of steps/s) | {_ratio(ppo, 'retraining')} | >= 0.90 |"
     )
     lines.append(
-        f"| the same, `background_fit=True` (ratio of steps/s) | {ppo['ratio_retraining_background']:.3f} | |"
+        f"| the same, `background_fit=True` (ratio of steps/s) | {_ratio(ppo, 'retraining_background')} | |"
     )
     if "sac_hopper_overhead" in r:
         lines.append(
-            f"| SAC sparse Hopper + callback, frozen RP (ratio of steps/s) | {r['sac_hopper_overhead']['ratio_frozen']:.3f} | >= 0.97 |"
+            f"| SAC sparse Hopper + callback, frozen RP (ratio of steps/s) | {_ratio(r['sac_hopper_overhead'], 'frozen')} | >= 0.97 |"
         )
     lines.append(f"| fit worker start, once per process (s) | {ppo['fit_worker_start_s']:.1f} | |")
     for k, v in rp.items():

@@ -43,7 +43,7 @@ PHASES: list[tuple[Any, str, str]] = [
     (WindowBuffer, "cut", "sync: cut the windows"),
     (Callback, "_shape_rollout", "rollout end: shape the rollout"),
     (RewardModel, "agent_reward", "  of which the reward model's forward"),
-    (RolloutBuffer, "compute_returns_and_advantage", "  of which returns/advantages again"),
+    (RolloutBuffer, "compute_returns_and_advantage", "returns/advantages: SB3's own and again (half each)"),
     (Callback, "_gate_candidates", "sync: gate the candidates"),
     (FeedbackQueue, "enqueue", "  of which the queue's enqueue"),
     (FeedbackQueue, "labels_since", "sync: read new labels"),
@@ -85,18 +85,23 @@ def profile(steps: int, tmp: Path) -> dict[str, Any]:
     while not worker.ready:
         time.sleep(0.01)
 
+    made = iter(range(10**6))
+
     def run(variant: str) -> tuple[float, dict[str, float]]:
+        db = (
+            tmp / f"{variant}-{next(made)}.sqlite"
+        )  # a fresh queue each run: a reused one keeps its spent budget
         env = make_vec_env("FourRooms-v0", n_envs=8, seed=0)
         algo = PPO("MlpPolicy", env, n_steps=256, batch_size=256, seed=0)
         cb = None
         if variant == "frozen_gating":
             cb = TrajectoryFeedbackCallback(
-                db=tmp / "f.sqlite", reward_model=frozen, train_reward_model=True, retrain_every=10**9,
+                db=db, reward_model=frozen, train_reward_model=True, retrain_every=10**9,
                 label_budget=budget, run_name="f",
             )  # fmt: skip
         elif variant.startswith("retraining"):
             cb = TrajectoryFeedbackCallback(
-                db=tmp / f"{variant}.sqlite", scorer=SimulatedScorer("discrete", -10, 10),
+                db=db, scorer=SimulatedScorer("discrete", -10, 10),
                 label_budget=budget, run_name=variant, background_fit=variant == "retraining_background",
             )  # fmt: skip
         acc: dict[str, float] = defaultdict(float)

@@ -109,7 +109,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
                 scorer=SimulatedScorer("discrete", -10, 10),
                 label_budget=budget,
                 run_name=f"r{i}",
-                background_fit=variant == "retraining_background",
+                background_fit=variant == "retraining_background",  # the default on 2+ cores
             )
         t0 = time.perf_counter()
         algo.learn(steps, callback=cb)
@@ -135,7 +135,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
         **ratios(rates),
         "fit_worker_start_s": start_s,
         "label_budget": budget,
-        "goal": {"ratio_frozen_gating": 0.95, "ratio_retraining": 0.90},
+        "goal": {"ratio_frozen_gating": 0.95, "ratio_retraining_background": 0.90},
     }
 
 
@@ -358,10 +358,10 @@ def format_report(r: dict[str, Any]) -> str:
         f"| PPO four rooms + callback, frozen RP + gating (ratio of steps/s) | {_ratio(ppo, 'frozen_gating')} | >= 0.95 |"
     )
     lines.append(
-        f"| PPO four rooms + callback, retraining (ratio of steps/s) | {_ratio(ppo, 'retraining')} | >= 0.90 |"
+        f"| PPO four rooms + callback, retraining, fit inline (ratio of steps/s) | {_ratio(ppo, 'retraining')} | |"
     )
     lines.append(
-        f"| the same, `background_fit=True` (ratio of steps/s) | {_ratio(ppo, 'retraining_background')} | |"
+        f"| the same, fit in the child process (the default with 2+ cores) | {_ratio(ppo, 'retraining_background')} | >= 0.90 |"
     )
     if "sac_hopper_overhead" in r:
         lines.append(

@@ -9,6 +9,7 @@ of these markers, so a rerun of a study and of this script updates the page:
 - ``<!-- accuracy: results/window_len/accuracy.md -->``: likewise, any markdown file under results/;
 - ``<!-- offline: results/offline/results.json -->``: the offline RPs' fit figures per window count;
 - ``<!-- hopper: results/hopper/results.json -->``: the Hopper summary table;
+- ``<!-- rp_accuracy: results/hopper/rp_accuracy.json -->``: the online RPs' correlation with the truth;
 - ``<!-- maps: results/reward_maps/summary.json -->``: the reward maps' correlations;
 - ``<!-- headline: results/core_optimism/results.json -->``: the studies' two targets, met or not.
 
@@ -63,6 +64,21 @@ def _hopper(path: Path) -> str:
     return "\n".join(lines)
 
 
+def _rp_accuracy(path: Path) -> str:
+    runs = json.loads(path.read_text())["runs"]
+    lines = [
+        "| run | corr. at 10% of the run (labels) | at 50% | at the end | mean over the second half |",
+        "|---|---|---|---|---|",
+    ]
+    for r in sorted(runs, key=lambda r: (r["condition"], r["run"])):
+        e, m, z = r["early"], r["middle"], r["end"]
+        lines.append(
+            f"| {r['run']} | {e['corr']:.2f} ({e['labels']:.0f}) | {m['corr']:.2f} ({m['labels']:.0f}) | "
+            f"{z['corr']:.2f} ({z['labels']:.0f}) | {r['corr_mean_second_half']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
 def _maps(path: Path) -> str:
     runs = json.loads(path.read_text())["runs"]
     lines = ["| scored windows | Phi corr with -BFS distance (mean, min-max) | seeds |", "|---|---|---|"]
@@ -113,6 +129,8 @@ def render(template: str, root: Path = ROOT) -> str:
             return _headline(root)
         if kind == "maps":
             return _maps(path)
+        if kind == "rp_accuracy":
+            return _rp_accuracy(path)
         raise ValueError(f"unknown marker kind {kind!r} in {m.group(0)}")
 
     return MARKER.sub(one, template)

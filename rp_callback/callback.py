@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -197,7 +198,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
             n_envs, self.config.window_len, self.config.short_windows, self.config.min_window_len
         )
         self.gate = UncertaintyGate(self.config, self.rng)
-        self.background_fit = self.config.background_fit
+        self.background_fit = (
+            self.config.background_fit
+            if self.config.background_fit is not None
+            else not self.off_policy and (os.cpu_count() or 1) >= 2
+        )
         if self.background_fit:
             try:
                 self._worker = FitWorker.shared()  # started now: its imports overlap the first rollouts

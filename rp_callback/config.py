@@ -73,8 +73,9 @@ class FeedbackConfig:
     retrain_growth: float = (
         0.0  # ... and the label set has grown by this share since the last fit (0.2: fewer fits)
     )
-    background_fit: bool = False  # fit in a child process while the agent trains, joined before the next
-    # rollout is shaped: the inline run bit for bit. Pays only where a core is free (not on 2 busy vCPUs)
+    background_fit: bool | None = None  # fit in a child process while the agent trains, joined before the
+    # next rollout is shaped: the inline run bit for bit. None: on for on-policy agents (PPO, A2C) with 2+
+    # CPU cores; off-policy agents would join at their next step, so it cannot pay there
     sync_every: int | None = (
         None  # env transitions between gate/label syncs; None: every rollout (PPO) or 1000
     )

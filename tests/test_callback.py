@@ -1,4 +1,5 @@
 import copy
+import os
 import time
 
 import numpy as np
@@ -204,6 +205,14 @@ def _labelled_batch(n):
     for w in random_four_rooms_windows(n):
         labels.add(w, scorer.score(w))
     return labels.batch()
+
+
+def test_background_fit_default_is_on_for_on_policy_agents_only(tmp_path):
+    _, ppo = _ppo_run(tmp_path / "ppo" / "q.sqlite", steps=512)
+    assert ppo.background_fit == ((os.cpu_count() or 1) >= 2)
+    sac = sac_feedback(tmp_path / "sac" / "q.sqlite")
+    SAC("MlpPolicy", make_vec_env(lambda: PointEnv(), n_envs=1), seed=0).learn(50, callback=sac)
+    assert not sac.background_fit
 
 
 def test_background_fit_survives_a_dead_worker():

@@ -249,6 +249,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             assert next_obs is not None
             self._rollout.record(self.model.rollout_buffer.pos, obs, actions, next_obs)  # type: ignore[attr-defined]
         if self.train_reward_model:
+            assert next_obs is not None
             self._collect(obs, actions, next_obs, dones, infos)
         return True
 
@@ -317,7 +318,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self,
         obs: np.ndarray,
         actions: np.ndarray,
-        next_obs: np.ndarray | None,
+        next_obs: np.ndarray,
         dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
@@ -330,8 +331,6 @@ class TrajectoryFeedbackCallback(BaseCallback):
                     f"the env's info has no {key!r} key, which the simulated scorer needs: put the per-step truth "
                     f"there or pass truth_key=<your key> (info keys seen: {sorted(infos[0])})"
                 )
-        if next_obs is None:
-            next_obs = real_next_obs(self.locals["new_obs"], dones, infos)
         self.buffer.record(obs, actions, next_obs, dones, infos, truth_key=key)
 
     def _take_windows(self) -> None:
@@ -422,7 +421,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         """
         assert self.reward_model is not None
         batch, targets = self.labels.batch()
-        if self._worker is None:
+        if self._worker is None:  # sync() called outside learn(): _init_callback did not start it
             self._worker = FitWorker.shared()
         # The generator goes with the fit and its state comes back at the join; nothing draws from it in
         # between (the next gate runs after the join), so the run is the inline run, bit for bit.

@@ -81,9 +81,7 @@ def profile(steps: int, tmp: Path) -> dict[str, Any]:
     frozen = model()
     fit_reward_model(frozen, *labelled(200).batch(), np.random.default_rng(0))
     budget = max(10, round(200 * steps / 300_000))
-    worker = FitWorker.shared()
-    while not worker.ready:
-        time.sleep(0.01)
+    FitWorker.shared().wait_ready(60)
 
     made = iter(range(10**6))
 

@@ -118,9 +118,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
     # background_fit uses the process's fit worker; it starts once per process (seconds, on another core)
     # and is started here, so the rounds measure the steady state. Until it is ready, fits run inline.
     t0 = time.perf_counter()
-    worker = FitWorker.shared()
-    while not worker.ready and time.perf_counter() - t0 < 60:
-        time.sleep(0.01)
+    FitWorker.shared().wait_ready(60)
     start_s = time.perf_counter() - t0
     rates = alternate(
         {

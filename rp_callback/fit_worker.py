@@ -35,9 +35,9 @@ class FitWorker:
     """One fit at a time in a child process; ``submit`` returns at once, ``result`` waits for the fit.
 
     The child needs a few seconds to import torch. Until it says it is ready (or while it fits for another
-    caller), ``submit`` declines (returns False) and the caller fits inline, which gives the same result. If the child fails (it died, or the fit
-    raised there), ``result`` warns and fits in this process on the same inputs, so a run never loses a fit
-    or changes its numbers because of the worker.
+    caller), ``submit`` declines (returns False) and the caller fits inline, which gives the same result. If
+    the child fails (it died, or the fit raised there), ``result`` warns and fits in this process on the
+    same inputs, so a run never loses a fit or changes its numbers because of the worker.
     """
 
     _shared: FitWorker | None = None
@@ -78,6 +78,11 @@ class FitWorker:
     def ready(self) -> bool:
         """True once the child has started and is alive."""
         return self._ready.is_set() and not self._closed and self._proc.poll() is None
+
+    def wait_ready(self, timeout: float) -> bool:
+        """Waits up to ``timeout`` seconds for the child to start; returns ``ready``."""
+        self._ready.wait(timeout)
+        return self.ready
 
     def submit(
         self,

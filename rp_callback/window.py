@@ -106,7 +106,6 @@ class WindowBuffer:
         self.window_len = window_len
         self.short_windows = short_windows
         self.min_len = min(min_len, window_len)
-        self.n_steps = 0  # transitions recorded so far, all sub-envs together
         self._steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[Any], list[Any]]] = []
         self._carry: dict[str, np.ndarray] | None = (
             None  # the open windows' steps, as arrays (rows, n_envs, ...)
@@ -136,7 +135,6 @@ class WindowBuffer:
                 states,
             )
         )
-        self.n_steps += self.n_envs
 
     def add(
         self,

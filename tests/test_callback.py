@@ -1,6 +1,5 @@
 import copy
 import os
-import time
 
 import numpy as np
 import pytest
@@ -222,10 +221,7 @@ def test_background_fit_survives_a_dead_worker():
     batch, targets = _labelled_batch(40)
     worker = FitWorker()
     assert not worker.submit(m, batch, targets, np.random.default_rng(0))  # still starting: declined
-    for _ in range(600):
-        if worker.ready:
-            break
-        time.sleep(0.05)
+    worker.wait_ready(30)
     assert worker.submit(m, batch, targets, np.random.default_rng(0))
     worker._proc.kill()  # mid-fit
     with pytest.warns(UserWarning, match="fitting in this process"):

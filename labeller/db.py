@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sqlite3
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -45,8 +46,8 @@ def make_engine(
             )
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.touch()
-            path.unlink()
+            # a probe of its own, so that processes creating the same file at once do not delete each other's
+            tempfile.TemporaryFile(dir=path.parent).close()
         except OSError as e:
             raise QueueFileError(
                 f"cannot create the queue database at {path}: {e}; pass a writable db path"
@@ -59,10 +60,24 @@ def make_engine(
     if synchronous not in ("FULL", "NORMAL"):
         raise ValueError(f"synchronous must be 'FULL' or 'NORMAL', got {synchronous!r}")
     event.listen(engine, "connect", lambda conn, rec: _on_connect(conn, rec, synchronous))
-    SQLModel.metadata.create_all(engine)
-    with engine.begin() as conn:
-        conn.exec_driver_sql(f"PRAGMA user_version = {SCHEMA_VERSION}")
+    _create_schema(engine)
     return engine
+
+
+def _create_schema(engine: Engine) -> None:
+    """Creates the missing tables and sets the schema version in one write transaction.
+
+    A trainer and a web server often open a fresh file at the same moment. ``create_all`` checks for each
+    table and then creates it; without a lock both processes can see a table missing and the second
+    ``CREATE TABLE`` fails. ``BEGIN IMMEDIATE`` takes SQLite's write lock first (waiting up to the busy
+    timeout), so one process creates the schema and the other finds it complete. A process killed midway
+    leaves no partial schema, since the transaction never commits.
+    """
+    with engine.connect() as conn:
+        conn.exec_driver_sql("BEGIN IMMEDIATE")
+        SQLModel.metadata.create_all(conn)
+        conn.exec_driver_sql(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        conn.commit()
 
 
 def _on_connect(dbapi_conn: Any, _record: Any, synchronous: str = "FULL") -> None:

@@ -106,8 +106,12 @@ class FeedbackQueue:
                     created_at=time.time(),
                 )
                 s.add(row)
-                s.commit()
-                s.refresh(row)
+                try:
+                    s.commit()
+                    s.refresh(row)
+                except IntegrityError:  # another process created it between the read and the write
+                    s.rollback()
+                    row = s.exec(select(RunRow).where(RunRow.name == name)).one()
             assert row.id is not None
             return row.id
 

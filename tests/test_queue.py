@@ -153,3 +153,40 @@ def test_labels_commit_with_a_full_sync_and_leases_without(queue):
         assert conn.execute(text("PRAGMA synchronous")).scalar_one() == 2  # FULL
     with queue.fast_engine.connect() as conn:
         assert conn.execute(text("PRAGMA synchronous")).scalar_one() == 1  # NORMAL
+
+
+def test_processes_opening_a_fresh_file_at_once_all_get_the_schema(tmp_path):
+    """A trainer and a web server often create the queue file at the same moment; neither may fail."""
+    import subprocess
+    import sys
+
+    code = (
+        "import pathlib, sys, time\n"
+        "from labeller.queue import FeedbackQueue\n"
+        "pathlib.Path(sys.argv[2]).touch()\n"
+        "go = pathlib.Path(sys.argv[3])\n"
+        "while not go.exists(): pass\n"
+        "FeedbackQueue(sys.argv[1]).ensure_run('r', env_id='FourRooms-v0', label_budget=1)\n"
+    )
+    n = 6
+    ready = [tmp_path / f"ready{i}" for i in range(n)]
+    procs = []
+    for rnd in range(2):
+        go = tmp_path / f"go{rnd}"
+        path = tmp_path / f"q{rnd}.sqlite"
+        for r in ready:
+            r.unlink(missing_ok=True)
+        procs = [
+            subprocess.Popen(
+                [sys.executable, "-c", code, str(path), str(ready[i]), str(go)], stderr=subprocess.PIPE
+            )
+            for i in range(n)
+        ]
+        deadline = time.monotonic() + 120
+        while not all(r.exists() for r in ready) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        go.touch()
+        for p in procs:
+            _, err = p.communicate(timeout=60)
+            assert p.returncode == 0, err.decode()[-1500:]
+        assert len(FeedbackQueue(path).runs()) == 1

@@ -5,7 +5,10 @@ Conditions, each for ``--seeds`` seeds of ``--steps`` transitions of SAC (SB3 de
 - ``dense``: Hopper's own reward (the ceiling);
 - ``sparse``: the report's +1 per 0.23 m of new progress (``experiments.hopper_env``);
 - ``rp-<budget>``: sparse, plus the reward learned from a simulated discrete scorer's 1..10 scores of
-  ``--window-len``-step windows, asking at most ``budget`` labels.
+  ``--window-len``-step windows, asking at most ``budget`` labels;
+- ``frozen-<budget>`` (only with ``--rp-from DIR``): sparse, plus the final reward model of the run
+  ``DIR/rp-<budget>-s<seed>``, frozen from the first step (offline mode). It separates what the labels taught
+  from what the agent did with a reward that changed under it: the same labels, no refits, no relabelling.
 
 Every ``--eval-every`` steps the deterministic policy is run for ``--eval-episodes`` fixed-horizon episodes and
 its true (dense) return recorded; the summary gives each condition's final return and its fraction of dense
@@ -84,6 +87,9 @@ class Args:
     learning_starts: int = 100  # SB3 default
     max_episode_steps: int = 1000
     milestone: float = MILESTONE  # metres of new progress per sparse +1 (the report's 0.23; larger: sparser)
+    budget_horizon: float = 0.5  # share of the run over which the label budget is spent
+    retrain_growth: float = 0.0  # refit only once the label set has grown by this share (0.5: fewer refits)
+    rp_from: str = ""  # runs folder whose rp-<budget>-s<seed>/rp.pt the frozen-<budget> conditions use
     dense_from: str = ""  # results.json whose dense runs stand in for running dense SAC (same steps, nets,
     # horizon: the dense reward does not depend on the milestone)
     eval_every: int = 10_000
@@ -105,6 +111,8 @@ class Args:
             self.eval_every, self.eval_episodes = 1_000, 1
             self.out_dir, self.runs_dir = f"{self.out_dir}/quick", f"{self.runs_dir}/quick"
         known = {"dense", "sparse"} | {f"rp-{b}" for b in self.budgets}
+        if self.rp_from:
+            known |= {f"frozen-{b}" for b in self.budgets}
         unknown = set(self.conditions) - known
         if unknown:
             raise SystemExit(f"unknown condition(s) {sorted(unknown)}; choose from {sorted(known)}")
@@ -228,7 +236,15 @@ def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
             form=args.form,
             reward_scale=args.reward_scale,
             prior_scale=args.prior_scale,
+            budget_horizon=args.budget_horizon,
+            retrain_growth=args.retrain_growth,
             seed=seed,
+        )
+        callbacks.insert(0, feedback)
+    elif condition.startswith("frozen-"):
+        rp_path = Path(args.rp_from) / f"rp-{condition.removeprefix('frozen-')}-s{seed}" / "rp.pt"
+        feedback = TrajectoryFeedbackCallback(
+            db=None, reward_model=rp_path, reward_scale=args.reward_scale, seed=seed
         )
         callbacks.insert(0, feedback)
     t0 = time.perf_counter()
@@ -246,7 +262,10 @@ def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
         "seconds_per_1k_steps": 1000.0 * train_seconds / args.steps,
     }
     if feedback is not None:
-        out["labels"] = len(feedback.labels)
+        rm = feedback.reward_model
+        out["labels"] = (
+            len(feedback.labels) if feedback.train_reward_model or rm is None else int(rm.n_labels)
+        )
         out["feedback"] = {k: float(v) for k, v in feedback.stats.items()}
     return out
 
@@ -281,6 +300,7 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 RUN_SETTINGS = (
     "steps", "net_arch", "max_episode_steps", "learning_starts", "eval_every", "eval_episodes", "window_len",
     "scorer", "noise_std", "form", "reward_scale", "prior_scale", "ensemble_size", "milestone",
+    "budget_horizon", "retrain_growth",
 )  # fmt: skip
 
 

@@ -234,3 +234,26 @@ def test_merge_keeps_the_runs_settings_and_dense_from_checks_them(tmp_path):
         dense_runs_from(Args(dense_from=str(tmp_path / "a" / "results.json")))  # 256x256 here, 64x64 there
     with pytest.raises(FileNotFoundError, match="no such results.json"):
         dense_runs_from(Args(dense_from=str(tmp_path / "missing.json")))
+
+
+def test_frozen_condition_trains_on_an_earlier_runs_final_reward_model(tmp_path):
+    import gymnasium as gym
+
+    from experiments.hopper import Args, run_one
+    from rp_callback import RewardModel, RewardNetConfig
+
+    with pytest.raises(SystemExit, match="unknown condition"):
+        Args(conditions=("frozen-500",), budgets=(500,))  # frozen-<budget> needs --rp-from
+    env = gym.make("SparseHopper-v0")
+    rm = RewardModel(env.observation_space, env.action_space, RewardNetConfig(form="sas"), window_len=25)
+    rm.n_labels.fill_(37)
+    (tmp_path / "src" / "rp-500-s0").mkdir(parents=True)
+    rm.save(tmp_path / "src" / "rp-500-s0" / "rp.pt")
+    args = Args(
+        steps=300, seeds=1, budgets=(500,), conditions=("frozen-500",), rp_from=str(tmp_path / "src"),
+        net_arch=(8,), eval_every=10_000, eval_episodes=1, max_episode_steps=50,
+        runs_dir=str(tmp_path / "runs"), out_dir=str(tmp_path / "out"),
+    )  # fmt: skip
+    r = run_one(args, "frozen-500", 0)
+    assert r["labels"] == 37  # the labels behind the frozen model, none asked by this run
+    assert not (tmp_path / "runs" / "frozen-500-s0" / "feedback.sqlite").exists()

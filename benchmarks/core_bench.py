@@ -35,6 +35,7 @@ from rp_callback.uncertainty import UncertaintyGate
 from rp_callback.window import stack_windows
 
 ENV = FourRoomsEnv()
+DEFAULT_THREADS = torch.get_num_threads()  # torch's own choice on this machine, before main() pins it to 1
 
 
 def labelled(n: int, seed: int = 0) -> LabelSet:
@@ -200,6 +201,14 @@ def rp_costs(quick: bool, hopper: bool = True) -> dict[str, Any]:
         for form in ("sas", "potential"):
             out[f"relabel_100k_hopper_{form}_ms"] = relabel_100k_hopper(form)
         out["relabel_100k_transitions_ms"] = out["relabel_100k_hopper_sas_ms"]
+        # The learner waits while the buffer is relabelled, so the relabel may use every core torch would
+        # use by default (SB3 leaves torch's thread count alone). Same values: matmul splits rows, not sums.
+        if DEFAULT_THREADS > 1:
+            torch.set_num_threads(DEFAULT_THREADS)
+            try:
+                out[f"relabel_100k_hopper_sas_ms_{DEFAULT_THREADS}_threads"] = relabel_100k_hopper("sas")
+            finally:
+                torch.set_num_threads(1)
     obs = np.random.default_rng(0).uniform(0, 1, (8, 4)).astype(np.float32)
     acts = np.random.default_rng(1).integers(4, size=8)
     for n_envs in (1, 8):

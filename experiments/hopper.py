@@ -89,6 +89,9 @@ class Args:
     milestone: float = MILESTONE  # metres of new progress per sparse +1 (the report's 0.23; larger: sparser)
     budget_horizon: float = 0.5  # share of the run over which the label budget is spent
     retrain_growth: float = 0.0  # refit only once the label set has grown by this share (0.5: fewer refits)
+    reset_after: int = (
+        0  # re-initialise SAC's networks (not its replay buffer) after this many steps; 0: never
+    )
     rp_from: str = ""  # runs folder whose rp-<budget>-s<seed>/rp.pt the frozen-<budget> conditions use
     dense_from: str = ""  # results.json whose dense runs stand in for running dense SAC (same steps, nets,
     # horizon: the dense reward does not depend on the milestone)
@@ -199,6 +202,26 @@ class EvalRecorder(BaseCallback):
             self._evaluate()
 
 
+class ResetAgent(BaseCallback):
+    """Re-initialises SAC's actor, critics, target critics, entropy coefficient and optimisers once, at ``at``
+    steps, keeping the replay buffer (whose rewards the feedback callback keeps relabelled).
+
+    For a study of what the agent learned while the reward was still being learned: after the label budget is
+    spent the reward no longer changes, and a fresh agent learns from the whole (relabelled) buffer.
+    """
+
+    def __init__(self, at: int) -> None:
+        super().__init__()
+        self.at, self.done = at, False
+
+    def _on_step(self) -> bool:
+        if not self.done and self.num_timesteps >= self.at:
+            self.done = True
+            assert isinstance(self.model, SAC) and self.model.replay_buffer is not None
+            self.model._setup_model()  # SB3 keeps an existing replay buffer
+        return True
+
+
 # --- one run ----------------------------------------------------------------------------------------------
 def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
     """Trains one condition with one seed; returns its curve, final evaluation and timings."""
@@ -223,6 +246,8 @@ def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
     model.set_logger(configure(str(run_dir), ["csv"]))
     recorder = EvalRecorder(args.eval_every, args.eval_episodes, args.max_episode_steps, seed)
     callbacks: list[BaseCallback] = [recorder]
+    if args.reset_after:
+        callbacks.append(ResetAgent(args.reset_after))
     feedback = None
     if condition.startswith("rp-"):
         low, high = score_range(args.window_len)
@@ -300,7 +325,7 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 RUN_SETTINGS = (
     "steps", "net_arch", "max_episode_steps", "learning_starts", "eval_every", "eval_episodes", "window_len",
     "scorer", "noise_std", "form", "reward_scale", "prior_scale", "ensemble_size", "milestone",
-    "budget_horizon", "retrain_growth",
+    "budget_horizon", "retrain_growth", "reset_after",
 )  # fmt: skip
 
 

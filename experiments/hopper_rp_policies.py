@@ -72,6 +72,10 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1]) if a.std() > 0 and b.std() > 0 else float("nan")
 
 
+def _ranks(x: np.ndarray) -> np.ndarray:
+    return np.argsort(np.argsort(x)).astype(np.float64)
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("rp_runs", nargs="*", default=DEFAULT_RP, help="run folders holding rp.pt and policy.zip")
@@ -99,9 +103,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             }
         own = rows[rp_dir]
         dense = [v for k, v in rows.items() if "/dense-" in k]
+        true_ret = np.array([v["true_return"] for v in rows.values()])
+        rp_ret = np.array([v["rp_return"] for v in rows.values()])
         out["models"][rp_dir] = {
             "policies": rows,
             "corr_pooled": _corr(np.concatenate(pooled_r), np.concatenate(pooled_t)),
+            # Spearman: do the policies come in the same order by what the model pays as by the truth?
+            "rank_corr_policies": _corr(_ranks(true_ret), _ranks(rp_ret)),
             "own_rp_return": own["rp_return"],
             "dense_rp_return_mean": float(np.mean([v["rp_return"] for v in dense]))
             if dense
@@ -115,7 +123,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 f"{rp_dir:34s} {d:30s} {v['true_return']:11.1f} {v['rp_return']:10.1f} {v['corr_within']:6.2f}"
             )
         print(
-            f"{rp_dir:34s} pooled corr {m['corr_pooled']:.2f}; prefers every dense policy: {m['prefers_dense']}"
+            f"{rp_dir:34s} pooled per-step corr {m['corr_pooled']:.2f}, rank corr over policies "
+            f"{m['rank_corr_policies']:.2f}; pays every dense policy more than its own: {m['prefers_dense']}"
         )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

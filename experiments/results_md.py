@@ -10,6 +10,7 @@ of these markers, so a rerun of a study and of this script updates the page:
 - ``<!-- offline: results/offline/results.json -->``: the offline RPs' fit figures per window count;
 - ``<!-- hopper: results/hopper/results.json -->``: the Hopper summary table;
 - ``<!-- rp_accuracy: results/hopper/rp_accuracy.json -->``: the online RPs' correlation with the truth;
+- ``<!-- rp_policies: results/hopper_1m/rp_policies.json -->``: what each final RP pays each final policy;
 - ``<!-- maps: results/reward_maps/summary.json -->``: the reward maps' correlations;
 - ``<!-- headline: results/core_optimism/results.json -->``: the studies' two targets, met or not.
 
@@ -79,6 +80,25 @@ def _rp_accuracy(path: Path) -> str:
     return "\n".join(lines)
 
 
+def _rp_policies(path: Path) -> str:
+    models = json.loads(path.read_text())["models"]
+    lines = [
+        "| reward model of | pays its own agent (true return) | pays dense SAC, mean of 3 | pays sparse-only, "
+        "mean of 3 | rank corr. over all policies | per-step corr. |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, m in models.items():
+        pol = m["policies"]
+        own = pol[name]
+        dense = [v["rp_return"] for k, v in pol.items() if "/dense-" in k]
+        sparse = [v["rp_return"] for k, v in pol.items() if "/sparse-" in k]
+        lines.append(
+            f"| {Path(name).name} | {own['rp_return']:.0f} ({own['true_return']:.0f}) | {np.mean(dense):.0f} | "
+            f"{np.mean(sparse):.0f} | {m['rank_corr_policies']:.2f} | {m['corr_pooled']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
 def _maps(path: Path) -> str:
     runs = json.loads(path.read_text())["runs"]
     lines = ["| scored windows | Phi corr with -BFS distance (mean, min-max) | seeds |", "|---|---|---|"]
@@ -131,6 +151,8 @@ def render(template: str, root: Path = ROOT) -> str:
             return _maps(path)
         if kind == "rp_accuracy":
             return _rp_accuracy(path)
+        if kind == "rp_policies":
+            return _rp_policies(path)
         raise ValueError(f"unknown marker kind {kind!r} in {m.group(0)}")
 
     return MARKER.sub(one, template)

@@ -257,3 +257,32 @@ def test_frozen_condition_trains_on_an_earlier_runs_final_reward_model(tmp_path)
     r = run_one(args, "frozen-500", 0)
     assert r["labels"] == 37  # the labels behind the frozen model, none asked by this run
     assert not (tmp_path / "runs" / "frozen-500-s0" / "feedback.sqlite").exists()
+
+
+def test_reset_agent_reinitialises_the_networks_and_keeps_the_replay_buffer():
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import SAC
+
+    from experiments.hopper import ResetAgent
+
+    def sac():
+        return SAC(
+            "MlpPolicy",
+            gym.make("SparseHopper-v0"),
+            learning_starts=50,
+            policy_kwargs={"net_arch": [8]},
+            seed=3,
+        )
+
+    init = [p.detach().clone() for p in sac().policy.parameters()]
+    model = sac()
+    model.learn(120)
+    rb = model.replay_buffer
+    assert not all(torch.equal(a, b) for a, b in zip(init, model.policy.parameters(), strict=True))
+    reset = ResetAgent(at=0)
+    reset.init_callback(model)
+    reset.on_step()
+    assert model.replay_buffer is rb and rb.pos == 120
+    assert all(torch.equal(a, b) for a, b in zip(init, model.policy.parameters(), strict=True))
+    assert float(model.log_ent_coef.exp()) == 1.0

@@ -184,3 +184,24 @@ def test_distinct_rows_shortcut_is_checked():
     nan = x.clone()
     nan[::2] = float("nan")
     assert _distinct(nan) is None  # NaN never equals itself: the check refuses the shortcut
+
+
+@pytest.mark.parametrize("form", ["sas", "potential"])
+def test_more_torch_threads_give_the_same_rewards(form):
+    """The relabel may run on every core (benchmarks.core_bench); a row's reward must not depend on it."""
+    space = spaces.Box(-np.inf, np.inf, (11,), np.float32)
+    acts = spaces.Box(-1.0, 1.0, (3,), np.float32)
+    m = RewardModel(space, acts, RewardNetConfig(form=form), window_len=25)
+    m.n_labels.fill_(1)
+    rng = np.random.default_rng(0)
+    walk = np.cumsum(rng.normal(0, 0.05, (5001, 11)), axis=0).astype(np.float32)
+    a = rng.uniform(-1, 1, (5000, 3)).astype(np.float32)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = m.agent_reward(walk[:-1], a, walk[1:])
+        torch.set_num_threads(2)
+        two = m.agent_reward(walk[:-1], a, walk[1:])
+    finally:
+        torch.set_num_threads(before)
+    np.testing.assert_array_equal(one, two)

@@ -161,3 +161,11 @@ def test_results_page_renders_tables_from_output_files_and_flags_missing_ones(tm
     assert "| 1 |" in page and "results/none/table.md` is missing" in page
     with pytest.raises(ValueError, match="unknown marker"):
         results_md.render("<!-- bogus: results/x/table.md -->", root=tmp_path)
+
+
+def test_benchmark_report_renders_the_committed_outputs(capsys):
+    from benchmarks import report
+
+    report.main()
+    out = capsys.readouterr().out
+    assert "| PPO four rooms (8 envs)" in out and "| run time beside plain PPO |" in out

@@ -1,0 +1,182 @@
+"""The README's cost tables, printed from the committed benchmark outputs (nothing is measured here).
+
+    python -m benchmarks.report     # after core_bench and callback_profile have written benchmarks/results/
+
+Three tables: the core figures against their goals (``core.json``), before and after the profiled fixes
+(``core_before.json`` against ``core.json``), and the callback's phases inside a PPO run
+(``callback_profile.json``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _ratio(d: dict[str, Any], name: str) -> str:
+    lo, hi = d[f"ratio_{name}_range"]
+    return f"{d[f'ratio_{name}']:.3f} ({lo:.2f}-{hi:.2f})"
+
+
+def core_table(c: dict[str, Any]) -> str:
+    ppo, rp, q = c["ppo_overhead"], c["rp"], c["queue"]
+    rows = [
+        (
+            "PPO four rooms (8 envs), + callback with a frozen RP and the gate on, steps/s ratio (range over rounds)",
+            _ratio(ppo, "frozen_gating"),
+            ">= 0.95",
+        ),
+        (
+            f"PPO four rooms, + callback retraining at the default cadence ({ppo['label_budget']} labels over 61K "
+            "transitions, the rate of 200 over 300K), fitting in the child process (the default with 2+ cores)",
+            _ratio(ppo, "retraining_background"),
+            ">= 0.90",
+        ),
+        ("the same, fitting inline (`background_fit=False`)", _ratio(ppo, "retraining"), ""),
+    ]
+    if "sac_hopper_overhead" in c:
+        rows.append(
+            (
+                "SAC sparse Hopper (64x64 nets), + callback with a frozen RP",
+                _ratio(c["sac_hopper_overhead"], "frozen"),
+                ">= 0.97",
+            )
+        )
+    rows += [
+        (
+            "RP refit after 10% new labels (what the callback does: it warm-starts), 500 / 2000 windows",
+            f"{rp['warm_retrain_500_windows_s']:.2f} s / {rp['warm_retrain_2000_windows_s']:.2f} s",
+            "2000: <= 1 s",
+        ),
+        (
+            "RP fit from scratch (a first fit, or `reinit=True`) on 500 / 2000 windows",
+            f"{rp['retrain_500_windows_s']:.2f} s / {rp['retrain_2000_windows_s']:.2f} s",
+            "2000: <= 1 s",
+        ),
+        ("gate scoring of 5000 windows", f"{rp['gate_5000_windows_ms']:.1f} ms", "<= 50 ms"),
+    ]
+    if "relabel_100k_hopper_sas_ms" in rp:
+        rows.append(
+            (
+                "relabelling a full 100K-transition replay buffer, Hopper states (`sas` / potential form), "
+                "one torch thread",
+                f"{rp['relabel_100k_hopper_sas_ms']:.0f} / {rp['relabel_100k_hopper_potential_ms']:.0f} ms",
+                "<= 150 ms",
+            )
+        )
+        threaded = [k for k in rp if k.startswith("relabel_100k_hopper_sas_ms_")]
+        for k in threaded:
+            n = k.removeprefix("relabel_100k_hopper_sas_ms_").removesuffix("_threads")
+            rows.append(
+                (
+                    f"the same (`sas`), at torch's default of {n} threads here (SB3 leaves it alone)",
+                    f"{rp[k]:.0f} ms",
+                    "<= 150 ms",
+                )
+            )
+    rows += [
+        (
+            "the same, four rooms (733 distinct states: Phi once per state)",
+            f"{rp['relabel_100k_four_rooms_ms']:.0f} ms",
+            "",
+        ),
+        (
+            "per-step inference, 1 / 8 sub-envs",
+            f"{rp['step_inference_us_per_subenv_n1']:.0f} / {rp['step_inference_us_per_subenv_n8']:.0f} us per sub-env",
+            "",
+        ),
+        (
+            "queue: batched enqueue; label write (durable) p50 / p99",
+            f"{q['enqueue_windows_per_s']:,.0f} windows/s; {q['label_write_ms_p50']:.2f} / "
+            f"{q['label_write_ms_p99']:.2f} ms",
+            "",
+        ),
+        ("fit worker start, once per process (`background_fit`)", f"{ppo['fit_worker_start_s']:.1f} s", ""),
+    ]
+    return "\n".join(
+        ["| figure | measured | goal |", "|---|---|---|"] + [f"| {a} | {b} | {g} |" for a, b, g in rows]
+    )
+
+
+def before_after_table(b: dict[str, Any], c: dict[str, Any], label: str) -> str:
+    bp, brp, ppo, rp = b["ppo_overhead"], b["rp"], c["ppo_overhead"], c["rp"]
+    rows = [
+        ("PPO, frozen RP + gate", f"{bp['ratio_frozen_gating']:.3f}", f"{ppo['ratio_frozen_gating']:.3f}"),
+        ("PPO, retraining inline", f"{bp['ratio_retraining']:.3f}", f"{ppo['ratio_retraining']:.3f}"),
+        (
+            "PPO, retraining with `background_fit=True` (a thread before, a process after)",
+            f"{bp['ratio_retraining_background']:.3f}",
+            f"{ppo['ratio_retraining_background']:.3f}",
+        ),
+        (
+            "RP fit from scratch, 2000 windows",
+            f"{brp['retrain_2000_windows_s']:.2f} s",
+            f"{rp['retrain_2000_windows_s']:.2f} s",
+        ),
+        (
+            "RP refit, 2000 windows",
+            f"{brp['warm_retrain_2000_windows_s']:.2f} s",
+            f"{rp['warm_retrain_2000_windows_s']:.2f} s",
+        ),
+        (
+            "gate, 5000 windows",
+            f"{brp['gate_5000_windows_ms']:.1f} ms",
+            f"{rp['gate_5000_windows_ms']:.1f} ms",
+        ),
+        (
+            "relabel 100K, four rooms",
+            f"{brp['relabel_100k_transitions_ms']:.0f} ms",
+            f"{rp['relabel_100k_four_rooms_ms']:.0f} ms",
+        ),
+    ]
+    head = [f"| figure | before ({label}) | after |", "|---|---|---|"]
+    return "\n".join(head + [f"| {a} | {x} | {y} |" for a, x, y in rows])
+
+
+def phases_table(p: dict[str, Any]) -> str:
+    from benchmarks.callback_profile import PHASES
+
+    runs = p["runs"]
+    names = [v for v in runs if v != "plain"]
+    title = {
+        "frozen_gating": "frozen RP + gate",
+        "retraining": "retraining, inline",
+        "retraining_background": "retraining, child process (default)",
+    }
+    lines = [
+        f"| phase (seconds per {p['steps']:,} transitions; plain PPO {runs['plain']['seconds']:.2f} s) | "
+        + " | ".join(title.get(n, n) for n in names)
+        + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    for phase in [name for _, _, name in PHASES if any(name in runs[v]["phases"] for v in names)]:
+        label = "- " + phase.strip() if phase.startswith("  ") else phase
+        lines.append(
+            f"| {label} | " + " | ".join(f"{runs[v]['phases'].get(phase, 0.0):.3f}" for v in names) + " |"
+        )
+    lines.append(
+        "| run time beside plain PPO | "
+        + " | ".join(f"{runs[v]['seconds'] - runs['plain']['seconds']:+.2f} s" for v in names)
+        + " |"
+    )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    c = json.loads((RESULTS / "core.json").read_text())
+    print(core_table(c))
+    before = RESULTS / "core_before.json"
+    if before.is_file():
+        print()
+        print(before_after_table(json.loads(before.read_text()), c, "ba9aa47"))
+    profile = RESULTS / "callback_profile.json"
+    if profile.is_file():
+        print()
+        print(phases_table(json.loads(profile.read_text())))
+
+
+if __name__ == "__main__":
+    main()

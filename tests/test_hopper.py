@@ -285,4 +285,4 @@ def test_reset_agent_reinitialises_the_networks_and_keeps_the_replay_buffer():
     reset.on_step()
     assert model.replay_buffer is rb and rb.pos == 120
     assert all(torch.equal(a, b) for a, b in zip(init, model.policy.parameters(), strict=True))
-    assert float(model.log_ent_coef.exp()) == 1.0
+    assert float(model.log_ent_coef.detach().exp()) == 1.0

@@ -202,7 +202,7 @@ def rp_costs(quick: bool, hopper: bool = True) -> dict[str, Any]:
             out[f"relabel_100k_hopper_{form}_ms"] = relabel_100k_hopper(form)
         out["relabel_100k_transitions_ms"] = out["relabel_100k_hopper_sas_ms"]
         # The learner waits while the buffer is relabelled, so the relabel may use every core torch would
-        # use by default (SB3 leaves torch's thread count alone). Same values: matmul splits rows, not sums.
+        # use by default (SB3 leaves torch's thread count alone). The same values: a test checks every reward.
         if DEFAULT_THREADS > 1:
             torch.set_num_threads(DEFAULT_THREADS)
             try:

@@ -94,6 +94,7 @@ class Args:
     reset_after: int = (
         0  # re-initialise SAC's networks (not its replay buffer) after this many steps; 0: never
     )
+    reset_agent: bool = False  # the callback's reset_agent: fresh SAC once the budget is spent and fit
     rp_from: str = ""  # runs folder whose rp-<budget>-s<seed>/rp.pt the frozen-<budget> conditions use
     dense_from: str = ""  # results.json whose dense runs stand in for running dense SAC (same steps, nets,
     # horizon: the dense reward does not depend on the milestone)
@@ -265,6 +266,7 @@ def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
             prior_scale=args.prior_scale,
             budget_horizon=args.budget_horizon,
             retrain_growth=args.retrain_growth,
+            reset_agent=args.reset_agent,
             seed=seed,
         )
         callbacks.insert(0, feedback)
@@ -294,6 +296,8 @@ def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
             len(feedback.labels) if feedback.train_reward_model or rm is None else int(rm.n_labels)
         )
         out["feedback"] = {k: float(v) for k, v in feedback.stats.items()}
+        if "agent_reset_step" in feedback.figures:
+            out["agent_reset_step"] = int(feedback.figures["agent_reset_step"])
     return out
 
 
@@ -327,7 +331,7 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 RUN_SETTINGS = (
     "steps", "net_arch", "max_episode_steps", "learning_starts", "eval_every", "eval_episodes", "window_len",
     "scorer", "noise_std", "form", "reward_scale", "prior_scale", "ensemble_size", "milestone",
-    "budget_horizon", "retrain_growth", "reset_after",
+    "budget_horizon", "retrain_growth", "reset_after", "reset_agent",
 )  # fmt: skip
 
 

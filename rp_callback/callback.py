@@ -192,6 +192,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._unshaped_from, self._steps_since_flush = rb.pos, 0
         else:
             self._rollout = RolloutRecord(self.model.rollout_buffer.buffer_size)  # type: ignore[attr-defined]
+        if self.config.reset_agent and not (self.off_policy and self.train_reward_model):
+            raise ValueError(
+                "reset_agent is for an off-policy agent (SAC, TD3, DQN) whose reward model is being trained: "
+                "an on-policy agent keeps no buffer to learn from after a reset, and a frozen model never "
+                "changes; drop reset_agent=True"
+            )
         if not self.train_reward_model:
             return
         self.buffer = WindowBuffer(
@@ -221,6 +227,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.gate.asked = sum(
             v for k, v in counts.items() if k != "labels"
         )  # a resumed run keeps its spent budget
+        if self.config.reset_agent:  # a resumed run that already reset its agent does not reset it again
+            done = self.queue.latest_metrics(self.run_id).get("agent_resets", 0.0) if self.resume else 0.0
+            self.stats["agent_resets"] = max(self.stats.get("agent_resets", 0.0), done)
 
     def _on_training_start(self) -> None:
         self.total_timesteps = int(
@@ -362,6 +371,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._fit_figures = {}
         if self._refit_due():
             figures.update(self._start_fit() if self.background_fit else self.update_reward_model())
+        if self.config.reset_agent and not self.stats["agent_resets"] and self._labels_complete():
+            figures.update(self._reset_agent())
         figures.update({k: float(v) for k, v in self.stats.items()})
         figures["labels_used"] = float(len(self.labels))
         figures["labels_dropped"] = float(self.labels.dropped)
@@ -383,6 +394,33 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if len(self.labels) and not self.reward_model.trained:
             return True
         return new >= max(self.config.retrain_every, self.config.retrain_growth * self._labels_at_fit)
+
+    def _labels_complete(self) -> bool:
+        """Whether the whole label budget was asked and every asked window is labelled (or set aside)."""
+        assert self.queue is not None and self.config.label_budget is not None
+        if self.gate.asked < self.config.label_budget:
+            return False
+        counts = self.queue.counts(self.run_id)
+        return counts.get("pending", 0) + counts.get("leased", 0) == 0
+
+    def _reset_agent(self) -> dict[str, float]:
+        """``reset_agent``: fits the last labels if a fit has not seen them, then re-creates the agent's networks.
+
+        SB3's ``_setup_model`` builds a new policy (actor, critics, targets), optimisers and, for SAC, the
+        entropy coefficient; it keeps an existing replay buffer, whose rewards are the final model's. A fit
+        still running in the fit process defers the reset to the sync after it is joined.
+        """
+        figures: dict[str, float] = {}
+        if self._fit is None and self._labels_at_fit < len(self.labels):
+            figures.update(self.update_reward_model())  # the labels that arrived after the last fit
+        if self._fit is not None:
+            return figures
+        self.model._setup_model()
+        self.stats["agent_resets"] += 1
+        figures["agent_reset_step"] = float(self.num_timesteps)
+        if self.verbose:
+            print(f"feedback: budget spent and fitted; agent re-initialised at step {self.num_timesteps}")
+        return figures
 
     def _gate_candidates(self) -> dict[str, float]:
         assert self.queue is not None and self.reward_model is not None

@@ -76,6 +76,9 @@ class FeedbackConfig:
     background_fit: bool | None = None  # fit in a child process while the agent trains, joined before the
     # next rollout is shaped: the inline run bit for bit. None: on for on-policy agents (PPO, A2C) with 2+
     # CPU cores; off-policy agents would join at their next step, so it cannot pay there
+    reset_agent: bool = False  # off-policy: once the budget is spent and every label is in and fitted,
+    # re-initialise the agent's networks and optimisers once, keeping its (relabelled) replay buffer, so it
+    # learns from the finished reward rather than carrying what it learned while the reward was changing
     sync_every: int | None = (
         None  # env transitions between gate/label syncs; None: every rollout (PPO) or 1000
     )
@@ -106,6 +109,8 @@ class FeedbackConfig:
             raise ValueError(f"budget_horizon must be in (0, 1], got {self.budget_horizon}")
         if self.short_windows not in ("mask", "drop"):
             raise ValueError(f"short_windows must be 'mask' or 'drop', got {self.short_windows!r}")
+        if self.reset_agent and self.label_budget is None:
+            raise ValueError("reset_agent waits for the label budget to be spent; set a label_budget")
         if self.retrain_every < 1:
             raise ValueError(f"retrain_every must be >= 1, got {self.retrain_every}")
 

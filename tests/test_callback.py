@@ -141,6 +141,67 @@ def test_off_policy_replay_buffer_is_relabelled_after_each_update(tmp_path):
     assert (fb._env_rewards[:n] == 1.0).all()
 
 
+class _PolicySpy(BaseCallback):
+    """Records which policy object acted at each step."""
+
+    def __init__(self):
+        super().__init__()
+        self.policies = []
+
+    def _on_step(self):
+        if not self.policies or self.policies[-1][1] is not self.model.policy:
+            self.policies.append((self.num_timesteps, self.model.policy))
+        return True
+
+
+def test_reset_agent_starts_sac_over_once_every_label_is_fitted_and_keeps_the_buffer(tmp_path):
+    env = make_vec_env(PointEnv, n_envs=2, seed=0)
+    model, fresh = _sac(env), _sac(make_vec_env(PointEnv, n_envs=2, seed=0))
+    buffer, captured, setup = model.replay_buffer, [], model._setup_model
+
+    def setup_and_capture():
+        setup()
+        captured.extend([copy.deepcopy(model.policy.state_dict()), float(model.log_ent_coef)])
+
+    model._setup_model = setup_and_capture
+    # retrain_every=15 of a 20-label budget: without the reset's own fit the last labels would never be fit
+    settings = dict(label_budget=20, retrain_every=15, initial_fraction=0.5, budget_horizon=0.3)
+    fb, spy = sac_feedback(tmp_path / "feedback.sqlite", reset_agent=True, **settings), _PolicySpy()
+    model.learn(1000, callback=[fb, spy])
+    assert fb.stats["agent_resets"] == 1 and len(spy.policies) == 2
+    reset_step = fb.queue.latest_metrics(fb.run_id)["agent_reset_step"]
+    assert spy.policies[1][0] == reset_step + 2 and reset_step < 1000  # the next step acts with the new one
+    assert fb._labels_at_fit == len(fb.labels) == 20  # the budget was spent and its last labels fit first
+    assert model.replay_buffer is buffer and buffer.pos == 500
+    # the networks it starts over with are the seed's fresh ones (SB3 re-seeds in _setup_model), as is the
+    # entropy coefficient; the trained ones are gone
+    at_reset = captured[0]
+    for k, v in fresh.policy.state_dict().items():
+        assert torch.equal(at_reset[k], v), k
+    assert any(not torch.equal(spy.policies[0][1].state_dict()[k], v) for k, v in at_reset.items())
+    assert captured[1] == float(fresh.log_ent_coef)
+    # a resumed run that has reset already does not reset again
+    fb2, spy2 = (
+        sac_feedback(tmp_path / "feedback.sqlite", reset_agent=True, resume=True, **settings),
+        _PolicySpy(),
+    )
+    model.learn(300, callback=[fb2, spy2], reset_num_timesteps=False)
+    assert fb2.stats["agent_resets"] == 1 and len(spy2.policies) == 1
+
+
+def test_reset_agent_is_refused_where_it_cannot_help(tmp_path):
+    with pytest.raises(ValueError, match="label_budget"):
+        TrajectoryFeedbackCallback(
+            db=tmp_path / "q.sqlite", label_budget=None, gate="threshold", reset_agent=True
+        )
+    ppo = PPO("MlpPolicy", make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_steps=64, batch_size=64)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "p.sqlite", scorer=SimulatedScorer("discrete", -10, 10), reset_agent=True
+    )
+    with pytest.raises(ValueError, match="off-policy"):
+        ppo.learn(64, callback=fb)
+
+
 def test_dqn_discrete_off_policy_works(tmp_path):
     env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
     model = DQN(

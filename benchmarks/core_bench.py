@@ -223,6 +223,34 @@ def rp_costs(quick: bool, hopper: bool = True) -> dict[str, Any]:
     return out
 
 
+def scratch_tradeoff(quick: bool) -> dict[str, Any]:
+    """A fit from scratch on 2000 windows: the default early stop against a coarser one, time against accuracy.
+
+    Accuracy is the ensemble-mean window return's MSE (label units^2) on 1000 windows no fit has seen.
+    """
+    n, seeds = (500, 1) if quick else (2000, 3)
+    labels, test = labelled(n, seed=n), labelled(1000, seed=99)
+    test_batch, test_targets = test.batch()
+    rows = []
+    for floor, patience in ((0.0, 10), (0.01, 5)):
+        for s in range(seeds):
+            cfg = RewardNetConfig(min_rel_improvement=floor, patience=patience)
+            m = RewardModel(ENV.observation_space, ENV.action_space, cfg, seed=s)
+            fit = fit_reward_model(m, *labels.batch(), np.random.default_rng(0))
+            mean, _ = m.predict_windows(test_batch)
+            rows.append(
+                {
+                    "min_rel_improvement": floor,
+                    "patience": patience,
+                    "seed": s,
+                    "seconds": fit["seconds"],
+                    "epochs": fit["epochs"],
+                    "test_mse": float(((mean - test_targets) ** 2).mean()),
+                }
+            )
+    return {"windows": n, "rows": rows}
+
+
 def relabel_100k_hopper(form: str, repeat: int = 5) -> float:
     """Median milliseconds to relabel a full 100K-transition SAC buffer of Hopper-shaped continuous states."""
     import gymnasium as gym
@@ -340,6 +368,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "rp": rp_costs(a.quick, hopper=not a.no_hopper),
             "queue": queue_costs(tmp, a.quick),
             "scaling": scaling(a.quick),
+            "scratch_tradeoff": scratch_tradeoff(a.quick),
             "ppo_overhead": ppo_overhead(4096 if a.quick else 61_440, 1 if a.quick else 5, tmp),
         }
         if not a.no_hopper:

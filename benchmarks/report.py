@@ -56,6 +56,10 @@ def core_table(c: dict[str, Any]) -> str:
             f"{rp['retrain_500_windows_s']:.2f} s / {rp['retrain_2000_windows_s']:.2f} s",
             "2000: <= 1 s",
         ),
+    ]
+    if "scratch_tradeoff" in c:
+        rows.append(_tradeoff_row(c["scratch_tradeoff"]))
+    rows += [
         ("gate scoring of 5000 windows", f"{rp['gate_5000_windows_ms']:.1f} ms", "<= 50 ms"),
     ]
     if "relabel_100k_hopper_sas_ms" in rp:
@@ -98,6 +102,31 @@ def core_table(c: dict[str, Any]) -> str:
     ]
     return "\n".join(
         ["| figure | measured | goal |", "|---|---|---|"] + [f"| {a} | {b} | {g} |" for a, b, g in rows]
+    )
+
+
+def _tradeoff_row(t: dict[str, Any]) -> tuple[str, str, str]:
+    """The from-scratch fit with the default early stop against a coarser one: median time, mean test MSE."""
+    import statistics
+
+    groups: dict[tuple[float, int], list[dict[str, Any]]] = {}
+    for r in t["rows"]:
+        groups.setdefault((r["min_rel_improvement"], r["patience"]), []).append(r)
+    (default, d_rows), (coarse, c_rows) = sorted(groups.items())
+
+    def med(rows: list[dict[str, Any]], key: str) -> float:
+        return statistics.median(r[key] for r in rows)
+
+    def mean(rows: list[dict[str, Any]]) -> float:
+        return statistics.fmean(r["test_mse"] for r in rows)
+
+    return (
+        f"the same from scratch, {t['windows']} windows, stopping on a coarser rule "
+        f"(`min_rel_improvement={coarse[0]}, patience={coarse[1]}`): median time, and held-out MSE against the "
+        f"default rule's",
+        f"{med(c_rows, 'seconds'):.2f} s ({med(c_rows, 'epochs'):.0f} epochs against "
+        f"{med(d_rows, 'epochs'):.0f}); MSE {mean(c_rows):.4f} against {mean(d_rows):.4f}",
+        "",
     )
 
 

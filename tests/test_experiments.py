@@ -169,3 +169,13 @@ def test_benchmark_report_renders_the_committed_outputs(capsys):
     report.main()
     out = capsys.readouterr().out
     assert "| PPO four rooms (8 envs)" in out and "| run time beside plain PPO |" in out
+
+
+def test_scratch_tradeoff_times_both_stopping_rules_and_the_report_reads_it():
+    from benchmarks import core_bench, report
+
+    t = core_bench.scratch_tradeoff(quick=True)
+    rules = {(r["min_rel_improvement"], r["patience"]) for r in t["rows"]}
+    assert rules == {(0.0, 10), (0.01, 5)} and all(r["test_mse"] > 0 for r in t["rows"])
+    name, value, _ = report._tradeoff_row(t)
+    assert "min_rel_improvement=0.01, patience=5" in name and "MSE" in value

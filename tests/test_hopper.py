@@ -286,3 +286,16 @@ def test_reset_agent_reinitialises_the_networks_and_keeps_the_replay_buffer():
     assert model.replay_buffer is rb and rb.pos == 120
     assert all(torch.equal(a, b) for a, b in zip(init, model.policy.parameters(), strict=True))
     assert float(model.log_ent_coef.detach().exp()) == 1.0
+
+
+def test_reset_agent_flag_resets_sac_once_the_budget_is_spent(tmp_path):
+    from experiments.hopper import Args, run_one
+
+    args = Args(
+        steps=1200, seeds=1, budgets=(12,), conditions=("rp-12",), reset_agent=True, budget_horizon=0.25,
+        net_arch=(8,), learning_starts=100, eval_every=10_000, eval_episodes=1, max_episode_steps=50,
+        runs_dir=str(tmp_path / "runs"), out_dir=str(tmp_path / "out"),
+    )  # fmt: skip
+    r = run_one(args, "rp-12", 0)
+    assert r["labels"] == 12 and r["feedback"]["agent_resets"] == 1
+    assert r["agent_reset_step"] == 1000  # the first sync (every 1000 SAC steps) after the budget was spent

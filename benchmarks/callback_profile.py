@@ -50,6 +50,9 @@ PHASES: list[tuple[Any, str, str]] = [
     (Callback, "update_reward_model", "sync: fit inline"),
     (Callback, "_start_fit", "sync: hand the fit to the worker"),
     (Callback, "_finish_fit", "rollout end: join the worker's fit"),
+    (FitWorker, "result", "  of which waiting for the worker's reply"),
+    (SimulatedScorer, "label_pending", "sync: the simulated scorer labels"),
+    (FeedbackQueue, "record_metrics", "sync: record the figures in the queue"),
     (Callback, "sync", "sync, all of it"),
 ]
 

@@ -282,7 +282,7 @@ def test_background_fit_survives_a_dead_worker():
     batch, targets = _labelled_batch(40)
     worker = FitWorker()
     assert not worker.submit(m, batch, targets, np.random.default_rng(0))  # still starting: declined
-    worker.wait_ready(30)
+    assert worker.wait_ready(120), "the fit process did not start"
     assert worker.submit(m, batch, targets, np.random.default_rng(0))
     worker._proc.kill()  # mid-fit
     with pytest.warns(UserWarning, match="fitting in this process"):

@@ -72,14 +72,20 @@ def alternate(variants: dict[str, Callable[[int], float]], rounds: int) -> dict[
 def ratios(rates: dict[str, list[float]], baseline: str = "plain") -> dict[str, Any]:
     """Per variant: the median over rounds of its steps/s over the baseline's in the same round, and the range.
 
-    Pairing by round takes out most of the machine's drift; the range shows what is left.
+    Pairing by round takes out most of the machine's drift; the range shows what is left. ``_best`` is the
+    best round's steps/s over the baseline's best: another tenant's load only ever slows a run down, so the
+    fastest run of each is the least disturbed estimate of its cost.
     """
-    out: dict[str, Any] = {"steps_per_s": {k: float(np.median(v)) for k, v in rates.items()}}
+    out: dict[str, Any] = {
+        "steps_per_s": {k: float(np.median(v)) for k, v in rates.items()},
+        "rates": {k: [float(x) for x in v] for k, v in rates.items()},
+    }
     for name, v in rates.items():
         if name != baseline:
             r = np.asarray(v) / np.asarray(rates[baseline])
             out[f"ratio_{name}"] = float(np.median(r))
             out[f"ratio_{name}_range"] = [float(r.min()), float(r.max())]
+            out[f"ratio_{name}_best"] = float(max(v) / max(rates[baseline]))
     return out
 
 

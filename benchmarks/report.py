@@ -3,7 +3,7 @@
     python -m benchmarks.report     # after core_bench and callback_profile have written benchmarks/results/
 
 Three tables: the core figures against their goals (``core.json``), before and after the profiled fixes
-(``core_before.json`` against ``core.json``), and the callback's phases inside a PPO run
+(``core_before.json`` against ``core_after.json``, two runs minutes apart), and the callback's phases inside a PPO run
 (``callback_profile.json``).
 """
 
@@ -18,7 +18,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def _ratio(d: dict[str, Any], name: str) -> str:
     lo, hi = d[f"ratio_{name}_range"]
-    return f"{d[f'ratio_{name}']:.3f} ({lo:.2f}-{hi:.2f})"
+    best = f"; best of {d['rounds']}: {d[f'ratio_{name}_best']:.3f}" if f"ratio_{name}_best" in d else ""
+    return f"{d[f'ratio_{name}']:.3f} ({lo:.2f}-{hi:.2f}{best})"
 
 
 def core_table(c: dict[str, Any]) -> str:
@@ -197,10 +198,12 @@ def phases_table(p: dict[str, Any]) -> str:
 def main() -> None:
     c = json.loads((RESULTS / "core.json").read_text())
     print(core_table(c))
-    before = RESULTS / "core_before.json"
+    # The before/after pair was measured minutes apart; core.json itself may come from a later run.
+    before, after = RESULTS / "core_before.json", RESULTS / "core_after.json"
     if before.is_file():
+        paired = json.loads(after.read_text()) if after.is_file() else c
         print()
-        print(before_after_table(json.loads(before.read_text()), c, "ba9aa47"))
+        print(before_after_table(json.loads(before.read_text()), paired, "ba9aa47"))
     profile = RESULTS / "callback_profile.json"
     if profile.is_file():
         print()

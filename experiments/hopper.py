@@ -40,8 +40,9 @@ Usage::
     python -m experiments.hopper --check-forms      # the reward-model comparison above (about a minute)
     python -m experiments.hopper --first-seed 2 --seeds 1 --out-dir results/hopper_s2   # seeds apart, then
     python -m experiments.hopper --merge results/hopper results/hopper_s2              # one summary
-    python -m experiments.hopper --milestone 1.0 --budget-horizon 0.25 --reset-after 27000 ...  # RESULTS.md's
-    # protocol: labels in the first quarter, then fresh SAC networks on the finished reward (ResetAgent)
+    python -m experiments.hopper --milestone 1.0 --budget-horizon 0.25 --reset-agent ...  # RESULTS.md's
+    # protocol: labels in the first quarter, then fresh SAC networks on the finished reward (the callback's
+    # reset_agent; --reset-after N is the same at a fixed step, the experiment's ResetAgent)
 """
 
 from __future__ import annotations

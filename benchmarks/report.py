@@ -10,6 +10,7 @@ Three tables: the core figures against their goals (``core.json``), before and a
 from __future__ import annotations
 
 import json
+import statistics
 from pathlib import Path
 from typing import Any
 
@@ -108,8 +109,6 @@ def core_table(c: dict[str, Any]) -> str:
 
 def _tradeoff_row(t: dict[str, Any]) -> tuple[str, str, str]:
     """The from-scratch fit with the default early stop against a coarser one: median time, mean test MSE."""
-    import statistics
-
     groups: dict[tuple[float, int], list[dict[str, Any]]] = {}
     for r in t["rows"]:
         groups.setdefault((r["min_rel_improvement"], r["patience"]), []).append(r)

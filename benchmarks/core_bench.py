@@ -23,6 +23,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 
 import experiments  # noqa: F401  (registers FourRooms-v0)
+from benchmarks.report import _ratio
 from experiments.envs import FourRoomsEnv
 from experiments.envs import random_walk_windows as random_windows
 from labeller.queue import FeedbackQueue
@@ -386,11 +387,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out.write_text(json.dumps(results, indent=2))
     print(format_report(results))
     return results
-
-
-def _ratio(d: dict[str, Any], name: str) -> str:
-    lo, hi = d[f"ratio_{name}_range"]
-    return f"{d[f'ratio_{name}']:.3f} ({lo:.3f}-{hi:.3f})"
 
 
 def format_report(r: dict[str, Any]) -> str:

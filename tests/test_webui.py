@@ -91,6 +91,9 @@ def test_the_ends_of_the_scale_are_accepted(client, queue, score):
         "not json",
         '{"score": 7}',
         '{"score": 7, "labeller": ""}',
+        '{"score": 7, "labeller": "   "}',
+        '{"score": 7, "labeller": "\\u3000\\ufeff"}',  # whitespace as JSON Schema has it
+        '{"score": 7, "labeller": " ' + "a" * 100 + ' "}',  # the limit is on the name as sent
         '{"score": 7, "labeller": "a", "truth": 1}',
     ],
 )

@@ -6,6 +6,7 @@ from typing import Annotated
 
 from fastapi import Path
 from pydantic import (
+    AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -42,10 +43,33 @@ Score = Annotated[
 # Window ids are SQLite rowids (64-bit): anything larger is a 422, never an overflow inside the database.
 WindowId = Annotated[int, Path(ge=0, le=2**63 - 1, description="a window id from POST /api/next")]
 
+# Whitespace as JSON Schema patterns (ECMA-262) define it, spelled out so every regex engine agrees on it.
+_SPACE = (
+    "\t\n\v\f\r \u00a0\u1680\u2000\u2001\u2002\u2003\u2004\u2005\u2006\u2007\u2008\u2009\u200a"
+    "\u2028\u2029\u202f\u205f\u3000\ufeff"
+)
+
+
+def _name(v: str) -> str:
+    """The name without surrounding whitespace; a blank one is refused."""
+    name = v.strip(_SPACE)
+    if not name:
+        raise ValueError("the labeller name is blank; give a name, e.g. 'ada'")
+    return name
+
+
+# The limits apply to the name as sent, as the schema states: at most 100 characters, at least one of them not
+# whitespace (the schema's pattern; ``_name`` checks it with a readable message). Surrounding whitespace is then
+# dropped.
 LabellerName = Annotated[
     str,
-    StringConstraints(strip_whitespace=True, min_length=1, max_length=100),
-    Field(description="who is scoring: a name given once on the page", examples=["ada"]),
+    StringConstraints(min_length=1, max_length=100),
+    AfterValidator(_name),
+    Field(
+        description="who is scoring: a name given once on the page",
+        examples=["ada"],
+        json_schema_extra={"pattern": f"[^{_SPACE}]"},
+    ),
 ]
 
 

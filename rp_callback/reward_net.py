@@ -5,6 +5,7 @@ All members run in one batched forward (weights of shape (K, in, out)), so the e
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import tempfile
@@ -132,6 +133,8 @@ class EnsembleMLP(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         last = len(self.weights) - 1
+        if not torch.is_grad_enabled():
+            return self._evaluate(x, last)
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             if x.dim() == 2:  # input shared by all members: one matmul against their weights side by side
                 k, d_in, d_out = w.shape
@@ -142,6 +145,23 @@ class EnsembleMLP(nn.Module):
                 x = torch.baddbmm(b, x, w)
             if i < last:
                 x = torch.relu(x)
+        return x.squeeze(-1)
+
+    def _evaluate(self, x: Tensor, last: int) -> Tensor:
+        """``forward`` without autograd: the same operations, bit for bit, with the adds and ReLUs in place.
+
+        An out-of-place op allocates its result, and above glibc's mmap threshold a fresh allocation faults in
+        new pages; in place, a chunk's activations stay in the pages it already has.
+        """
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if x.dim() == 2:
+                k, d_in, d_out = w.shape
+                x = (x @ w.permute(1, 0, 2).reshape(d_in, k * d_out)).reshape(-1, k, d_out).transpose(0, 1)
+                x = x.add_(b)
+            else:
+                x = torch.baddbmm(b, x, w)
+            if i < last:
+                x = x.relu_()
         return x.squeeze(-1)
 
 
@@ -166,10 +186,12 @@ class RandomFourierPrior(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() == 2:  # shared input: one matmul against every member's features side by side
             k, d_in, f = self.w.shape
-            z = (x @ self.w.permute(1, 0, 2).reshape(d_in, k * f)).reshape(-1, k, f).transpose(0, 1) + self.b
+            z = (x @ self.w.permute(1, 0, 2).reshape(d_in, k * f)).reshape(-1, k, f).transpose(0, 1)
+            z = z + self.b if z.requires_grad else z.add_(self.b)
         else:
             z = torch.baddbmm(self.b, x, self.w)
-        return torch.bmm(torch.cos(z), self.a).squeeze(-1)
+        # z is this call's own tensor: add and cos in place unless autograd needs it (as EnsembleMLP._evaluate)
+        return torch.bmm(z.cos() if z.requires_grad else z.cos_(), self.a).squeeze(-1)
 
 
 class RewardModel(nn.Module):
@@ -237,7 +259,10 @@ class RewardModel(nn.Module):
     def _f(self, x: Tensor) -> Tensor:
         out = self.net(x)
         if self.config.prior_scale != 0:
-            out = out + self.prior_scale * self.prior(x)
+            if torch.is_grad_enabled():
+                out = out + self.prior_scale * self.prior(x)
+            else:  # the same two roundings, without two temporaries
+                out = out.add_(self.prior(x).mul_(self.prior_scale))
         return out
 
     @property
@@ -402,6 +427,14 @@ class RewardModel(nn.Module):
         return model
 
 
+@functools.lru_cache(maxsize=16)
+def _projection(dim: int) -> np.ndarray:
+    """The fixed random direction ``_distinct`` keys rows by (read-only, shared)."""
+    v = np.random.default_rng(0).standard_normal(dim)
+    v.flags.writeable = False
+    return v
+
+
 def _distinct(x: Tensor) -> tuple[Tensor, Tensor] | None:
     """(first, inverse) with ``x[first][inverse] == x`` when x's rows repeat enough to pay, else None.
 
@@ -412,7 +445,7 @@ def _distinct(x: Tensor) -> tuple[Tensor, Tensor] | None:
     n = len(x)
     if n < 2 * MIN_DISTINCT or x.dim() != 2:
         return None
-    key = x.double().numpy() @ np.random.default_rng(0).standard_normal(x.shape[1])
+    key = x.double().numpy() @ _projection(x.shape[1])
     _, first_np, inverse_np = np.unique(key, return_index=True, return_inverse=True)
     if not MIN_DISTINCT <= len(first_np) <= n // 2:
         return None

@@ -68,6 +68,21 @@ def stack_windows(windows: Sequence[Window]) -> dict[str, np.ndarray]:
     }
 
 
+def _truth_arrays(truth: Sequence[Sequence[Any]], shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    """(rows, n_envs) float64 truth (NaN where unknown) and whether each step has one."""
+    if not any(t is None for row in truth for t in row):  # every step has one: a single conversion
+        try:
+            arr = np.array(truth, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is not None and arr.shape == shape:
+            return {"truth": arr, "has_truth": np.ones(shape, dtype=bool)}
+    return {
+        "truth": np.array([[np.nan if t is None else float(t) for t in row] for row in truth]),
+        "has_truth": np.array([[t is not None for t in row] for row in truth], dtype=bool),
+    }
+
+
 def real_next_obs(new_obs: np.ndarray, dones: np.ndarray, infos: Sequence[dict[str, Any]]) -> np.ndarray:
     """The observation each sub-env's step led to, as a copy.
 
@@ -207,17 +222,20 @@ class WindowBuffer:
         self._steps = []
         act = np.stack(actions)
         act = act.astype(np.int64) if np.issubdtype(act.dtype, np.integer) else act.astype(np.float32)
-        has_truth = np.array([[t is not None for t in row] for row in truth], dtype=bool)
-        truth_arr = np.array([[np.nan if t is None else float(t) for t in row] for row in truth])
+        shape = (len(truth), self.n_envs)
         out = {
             "obs": np.stack(obs).astype(np.float32, copy=False),
             "actions": act,
             "next_obs": np.stack(nxt).astype(np.float32, copy=False),
             "dones": np.stack(dones),
-            "truth": truth_arr,
-            "has_truth": has_truth,
-            "has_state": np.array([[s is not None for s in row] for row in states], dtype=bool),
+            **_truth_arrays(truth, shape),
         }
+        if not any(x is None for row in states for x in row):  # every step has one: a single conversion
+            rs = np.array(states)
+            if rs.shape[:2] == shape:
+                out["render_states"], out["has_state"] = rs, np.ones(shape, dtype=bool)
+                return out
+        out["has_state"] = np.array([[s is not None for s in row] for row in states], dtype=bool)
         present = [s for row in states for s in row if s is not None]
         if present:
             zero = np.zeros_like(np.asarray(present[0]))

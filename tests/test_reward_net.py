@@ -171,6 +171,21 @@ def test_batched_inference_does_not_change_a_rows_value(monkeypatch):
     np.testing.assert_array_equal(var_fast, var_slow)
 
 
+@pytest.mark.parametrize("form", ["potential", "free", "sas"])
+def test_inference_in_place_gives_the_bits_of_the_training_forward(form):
+    """Without autograd the nets add and rectify in place (EnsembleMLP._evaluate); the values are the same."""
+    m = _model(form, k=3)
+    m.n_labels.fill_(1)
+    d = m.net.weights[0].shape[1]
+    gen = torch.Generator().manual_seed(0)
+    for shape in [(1, d), (7, d), (256, d), (1000, d), (3, 1, d), (3, 200, d)]:  # shared, and per member
+        x = torch.randn(*shape, generator=gen)
+        trained = m.f(x)
+        assert trained.requires_grad
+        with torch.no_grad():
+            assert torch.equal(m.f(x), trained.detach()), shape
+
+
 def test_distinct_rows_shortcut_is_checked():
     from rp_callback.reward_net import MIN_DISTINCT, _distinct
 

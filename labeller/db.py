@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sqlite3
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -82,11 +83,29 @@ def _create_schema(engine: Engine) -> None:
 
 def _on_connect(dbapi_conn: Any, _record: Any, synchronous: str = "FULL") -> None:
     cur = dbapi_conn.cursor()
-    cur.execute("PRAGMA journal_mode=WAL")
     cur.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
+    _set_wal(cur)
     cur.execute(f"PRAGMA synchronous={synchronous}")
     cur.execute("PRAGMA foreign_keys=ON")
     cur.close()
+
+
+def _set_wal(cur: Any) -> None:
+    """Switches the file to WAL, retrying while another process holds the lock the switch needs.
+
+    On a fresh file several processes connect at once, and SQLite can answer the switch "database is
+    locked" at once instead of waiting out the busy timeout (it declines to wait where waiting could
+    deadlock). The retries stop at the same timeout.
+    """
+    deadline = time.monotonic() + BUSY_TIMEOUT_MS / 1000
+    while True:
+        try:
+            cur.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as e:
+            if "locked" not in str(e) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
 
 
 def _check_existing(path: Path) -> None:

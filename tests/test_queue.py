@@ -91,6 +91,8 @@ def test_labels_validated_durable_and_once(queue):
     assert [(g.window_id, g.score) for g in got] == [(ids[0], 7.0), (ids[1], 5.5)]
     assert got[0].label_id == lid and np.array_equal(got[0].window.obs, windows[0].obs)
     assert queue.labels_since(lid, run)[0].window_id == ids[1]
+    assert queue.latest_label_id(run) == got[-1].label_id == queue.latest_label_id()
+    assert queue.latest_label_id(queue.ensure_run("other")) == 0  # per run; 0 when it has none
     assert queue.counts(run) == {
         "pending": 0,
         "leased": 0,
@@ -190,3 +192,27 @@ def test_processes_opening_a_fresh_file_at_once_all_get_the_schema(tmp_path):
             _, err = p.communicate(timeout=60)
             assert p.returncode == 0, err.decode()[-1500:]
         assert len(FeedbackQueue(path).runs()) == 1
+
+
+def test_switching_to_wal_retries_while_another_process_holds_the_lock():
+    """SQLite may answer the switch to WAL 'database is locked' at once; the connection retries, and other
+    errors still surface."""
+    import sqlite3
+
+    from labeller.db import _set_wal
+
+    class Cursor:
+        def __init__(self, errors):
+            self.errors, self.calls = list(errors), 0
+
+        def execute(self, sql):
+            self.calls += 1
+            if self.errors:
+                raise self.errors.pop(0)
+
+    locked = sqlite3.OperationalError("database is locked")
+    cur = Cursor([locked, locked])
+    _set_wal(cur)
+    assert cur.calls == 3
+    with pytest.raises(sqlite3.OperationalError, match="disk I/O"):
+        _set_wal(Cursor([sqlite3.OperationalError("disk I/O error")]))

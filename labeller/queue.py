@@ -302,6 +302,14 @@ class FeedbackQueue:
                 insert(SkipRow).values(window_id=int(window_id), labeller=labeller, created_at=time.time())
             )
 
+    def latest_label_id(self, run_id: int | None = None) -> int:
+        """The newest label's id (0 when there is none): a cheap check before ``labels_since``."""
+        q = select(func.max(LabelRow.id))
+        if run_id is not None:
+            q = q.where(LabelRow.run_id == run_id)
+        with self.engine.connect() as conn:
+            return int(conn.execute(q).scalar() or 0)
+
     def labels_since(self, after_label_id: int = 0, run_id: int | None = None) -> list[ScoredWindow]:
         """Labels with id > ``after_label_id``, oldest first, each with its window."""
         with Session(self.engine) as s:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import types
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -60,8 +61,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
     """Learns a reward from 1..10 scores of short windows while an SB3 agent trains, and pays it to the agent.
 
     The learner sees ``r_env + reward_scale * r_hat / sigma``. For on-policy algorithms (PPO) the whole
-    rollout is shaped in one batch at rollout end, added to the stored rewards (so SB3's time-out bootstrap
-    is kept, never overwritten), and returns and advantages are recomputed before the policy update. For
+    rollout is shaped in one batch when it is complete, just before SB3 computes its returns and advantages,
+    added to the stored rewards (so SB3's time-out bootstrap is kept, never overwritten). For
     off-policy algorithms (SAC, DQN) the newest stored transitions are shaped every 64 steps in one batch and
     the whole replay buffer is relabelled after every reward-model update.
 
@@ -146,6 +147,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._worker: FitWorker | None = None  # background_fit: the child process that fits
         self._fit: dict[str, np.ndarray] | None = None  # the labelled batch of the fit in progress
         self._fit_figures: dict[str, float] = {}
+        self._hooked_buffer: Any = (
+            None  # on-policy: the rollout buffer whose returns are computed after shaping
+        )
+        self._rollout_shaped = False  # on-policy: this rollout was shaped before its returns were computed
 
     def _open_queue(self, db: str | Path | FeedbackQueue | None) -> FeedbackQueue | None:
         if db is None:
@@ -235,6 +240,41 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.total_timesteps = int(
             self.locals.get("total_timesteps", getattr(self.model, "_total_timesteps", 1))
         )
+        if not self.off_policy:
+            self._hook_returns()
+
+    def _hook_returns(self) -> None:
+        """On-policy: shapes each rollout just before SB3 computes its returns and advantages, so they are
+        computed once, from the shaped rewards.
+
+        SB3 calls ``rollout_buffer.compute_returns_and_advantage`` after the rollout's last step and before
+        ``on_rollout_end``; the buffer's rewards then already hold the time-out bootstraps, so the learned
+        reward is added to those, as it would be at rollout end. The buffer's own method is restored when
+        training ends. Where the hook does not run (another buffer), rollout end shapes and recomputes.
+        """
+        rb = self.model.rollout_buffer  # type: ignore[attr-defined]
+        sb3_compute = type(rb).compute_returns_and_advantage  # never a hook a run that raised left behind
+
+        def compute_returns_and_advantage(buffer: Any, last_values: Any, dones: np.ndarray) -> None:
+            if (
+                buffer is self._hooked_buffer
+            ):  # a copy of the buffer (deepcopy rebinds the method) is not shaped
+                self._before_returns()
+            sb3_compute(buffer, last_values=last_values, dones=dones)
+
+        rb.compute_returns_and_advantage = types.MethodType(compute_returns_and_advantage, rb)
+        self._hooked_buffer = rb
+
+    def _unhook_returns(self) -> None:
+        rb, self._hooked_buffer = self._hooked_buffer, None
+        if rb is not None and "compute_returns_and_advantage" in vars(rb):
+            del rb.compute_returns_and_advantage
+
+    def _before_returns(self) -> None:
+        if self._fit is not None:
+            self._finish_fit()  # before shaping: the rollout is shaped by the same model as without a thread
+        self._shape_rollout(recompute=False)
+        self._rollout_shaped = True
 
     def _on_step(self) -> bool:
         assert self.reward_model is not None
@@ -263,14 +303,19 @@ class TrajectoryFeedbackCallback(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
+        if not self.off_policy and not self._rollout_shaped:  # SB3 did not call the hooked method
+            if self._fit is not None:
+                self._finish_fit()
+            self._shape_rollout(recompute=True)
+        self._rollout_shaped = False
         if self._fit is not None:
-            self._finish_fit()  # before shaping: the rollout is shaped by the same model as without a thread
-        if not self.off_policy:
-            self._shape_rollout()
+            self._finish_fit()
         if self.train_reward_model and self.num_timesteps - self._last_sync >= self.sync_every:
             self.sync()
 
     def _on_training_end(self) -> None:
+        if not self.off_policy:
+            self._unhook_returns()
         if self._fit is not None:
             self._finish_fit()
         if self.off_policy:
@@ -296,11 +341,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
             r_hat[bad] = 0.0
         return r_hat
 
-    def _shape_rollout(self) -> None:
-        """Adds the learned reward to the whole rollout buffer in one batch, then recomputes returns/advantages.
+    def _shape_rollout(self, recompute: bool) -> None:
+        """Adds the learned reward to the whole rollout buffer in one batch (``recompute``: then recomputes
+        returns and advantages, with the last values and dones SB3 used).
 
         SB3 has already added the time-out bootstrap ``gamma * V(terminal_obs)`` to ``rewards``; this adds to
-        it, never overwrites it, and the recomputation uses the same last values and dones SB3 used.
+        it, never overwrites it.
         """
         assert self.reward_model is not None
         if not self.reward_model.trained:
@@ -310,7 +356,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
         obs, actions, next_obs = self._rollout.get(n)
         r_hat = self._shaped(obs, actions, next_obs)  # env-major, see RolloutRecord.get
         rb.rewards[:n] += r_hat.reshape(-1, n).T.astype(rb.rewards.dtype)
-        rb.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
+        if recompute:
+            rb.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
 
     def _shape_new_transitions(self) -> None:
         """Off-policy: gives the transitions stored since the last call the current learned reward."""
@@ -364,9 +411,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
             figures.update(self._gate_candidates())
         if self.scorer is not None and hasattr(self.scorer, "label_pending"):
             self.scorer.label_pending(self.queue, self.run_id)
-        for scored in self.queue.labels_since(self._last_label_id, self.run_id):
-            self._last_label_id = scored.label_id
-            self.labels.add(scored.window, scored.score)
+        if self.queue.latest_label_id(self.run_id) > self._last_label_id:  # most syncs bring none
+            for scored in self.queue.labels_since(self._last_label_id, self.run_id):
+                self._last_label_id = scored.label_id
+                self.labels.add(scored.window, scored.score)
         figures.update(self._fit_figures)  # a background fit joined since the last sync
         self._fit_figures = {}
         if self._refit_due():

@@ -106,6 +106,52 @@ def test_ppo_rollout_buffer_holds_env_reward_plus_scaled_prediction_and_keeps_ti
     assert np.abs(rec.buffer_rewards).sum() > 0
 
 
+def test_ppo_returns_are_computed_once_per_rollout_from_the_shaped_rewards(monkeypatch):
+    """The rollout is shaped inside SB3's call to compute its returns, so they are computed once; the hook
+    is gone after learn(), and one left by a run that raised never shapes a later run's rollout twice."""
+    from stable_baselines3.common.buffers import RolloutBuffer
+
+    calls = {"returns": 0, "shaped": 0}
+    sb3_compute = RolloutBuffer.compute_returns_and_advantage
+
+    def counted(buffer, last_values, dones):
+        calls["returns"] += 1
+        sb3_compute(buffer, last_values=last_values, dones=dones)
+
+    monkeypatch.setattr(RolloutBuffer, "compute_returns_and_advantage", counted)
+    shape = TrajectoryFeedbackCallback._shape_rollout
+
+    def counted_shape(cb, recompute):
+        calls["shaped"] += 1
+        shape(cb, recompute)
+
+    monkeypatch.setattr(TrajectoryFeedbackCallback, "_shape_rollout", counted_shape)
+    rm = _frozen_four_rooms_model()
+    model = PPO(
+        "MlpPolicy", make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_steps=32, batch_size=32, seed=0
+    )
+
+    class Boom(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps > 80:
+                raise RuntimeError("boom")
+            return True
+
+    with pytest.raises(RuntimeError):
+        model.learn(
+            640, callback=CallbackList([TrajectoryFeedbackCallback(db=None, reward_model=rm), Boom()])
+        )
+    assert "compute_returns_and_advantage" in vars(model.rollout_buffer)  # the interrupted run's hook
+    calls.update(returns=0, shaped=0)
+    rec = Recorder()
+    model.learn(128, callback=CallbackList([TrajectoryFeedbackCallback(db=None, reward_model=rm), rec]))
+    # two 64-transition rollouts, each shaped once and computed once by SB3 (+1: the recorder's own check,
+    # on a copy of the buffer, which is not shaped again)
+    assert calls == {"returns": 3, "shaped": 2}
+    assert rec.advantages_consistent  # returns and advantages are those of the shaped rewards
+    assert "compute_returns_and_advantage" not in vars(model.rollout_buffer)
+
+
 def _sac(env, **kw):
     return SAC(
         "MlpPolicy",

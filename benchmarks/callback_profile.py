@@ -4,7 +4,9 @@
     python -m benchmarks.callback_profile --quick    # smoke run
 
 Each phase is timed by wrapping the method that does it (the wrappers cost about a microsecond a call, so the
-shares are what to read). Writes ``benchmarks/results/callback_profile.json``.
+shares are what to read). The callback's own time, the sum of its hooks, beside plain PPO's run time is the
+steadiest estimate of its cost: unlike a ratio of two runs' speeds, it does not move with the other run's luck
+on a shared machine. Writes ``benchmarks/results/callback_profile.json``.
 """
 
 from __future__ import annotations
@@ -39,22 +41,40 @@ from rp_callback.window import WindowBuffer
 
 # (owner, method, phase): the phases a PPO run with the callback spends time in.
 PHASES: list[tuple[Any, str, str]] = [
+    (Callback, "_init_callback", "start: open the queue, register the run"),
     (Callback, "_on_step", "per step: record the step"),
-    (WindowBuffer, "cut", "sync: cut the windows"),
-    (Callback, "_shape_rollout", "rollout end: shape the rollout"),
-    (RewardModel, "agent_reward", "  of which the reward model's forward"),
-    (RolloutBuffer, "compute_returns_and_advantage", "returns/advantages: SB3's own and again (half each)"),
-    (Callback, "_gate_candidates", "sync: gate the candidates"),
-    (FeedbackQueue, "enqueue", "  of which the queue's enqueue"),
-    (FeedbackQueue, "labels_since", "sync: read new labels"),
-    (Callback, "update_reward_model", "sync: fit inline"),
-    (Callback, "_start_fit", "sync: hand the fit to the worker"),
-    (Callback, "_finish_fit", "rollout end: join the worker's fit"),
-    (FitWorker, "result", "  of which waiting for the worker's reply"),
-    (SimulatedScorer, "label_pending", "sync: the simulated scorer labels"),
-    (FeedbackQueue, "record_metrics", "sync: record the figures in the queue"),
-    (Callback, "sync", "sync, all of it"),
+    (Callback, "_before_returns", "rollout complete, before SB3's returns: join a fit, shape"),
+    (Callback, "_finish_fit", "  of which joining the worker's fit"),
+    (FitWorker, "result", "    of which waiting for the worker's reply"),
+    (Callback, "_shape_rollout", "  of which shaping the rollout"),
+    (RewardModel, "agent_reward", "    of which the reward model's forward"),
+    (RolloutBuffer, "compute_returns_and_advantage", "returns/advantages (SB3's own, once a rollout)"),
+    (Callback, "_on_rollout_end", "rollout end: the sync"),
+    (WindowBuffer, "cut", "  sync: cut the windows"),
+    (Callback, "_gate_candidates", "  sync: gate the candidates"),
+    (FeedbackQueue, "enqueue", "    of which the queue's enqueue"),
+    (SimulatedScorer, "label_pending", "  sync: the simulated scorer labels"),
+    (FeedbackQueue, "latest_label_id", "  sync: check for new labels"),
+    (FeedbackQueue, "labels_since", "  sync: read new labels"),
+    (Callback, "update_reward_model", "  sync: fit inline"),
+    (Callback, "_start_fit", "  sync: hand the fit to the worker"),
+    (FeedbackQueue, "record_metrics", "  sync: record the figures in the queue"),
+    (Callback, "sync", "sync, all of it (rollout end's, and training end's)"),
+    (Callback, "_on_training_end", "training end: the last sync"),
 ]
+# The callback's hooks, none inside another: their sum is all the time the learner spends in the callback.
+OWN = (
+    "start: open the queue, register the run",
+    "per step: record the step",
+    "rollout complete, before SB3's returns: join a fit, shape",
+    "rollout end: the sync",
+    "training end: the last sync",
+)
+
+
+def own_time(run: dict[str, Any]) -> float:
+    """Seconds a profiled run spent inside the callback: the sum of its outermost hooks (``OWN``)."""
+    return float(sum(run["phases"].get(k, 0.0) for k in OWN))
 
 
 @contextmanager
@@ -132,7 +152,15 @@ def format_report(r: dict[str, Any]) -> str:
         cells = [f"{runs[v]['phases'].get(phase, 0.0):.3f}" for v in names]
         if any(c != "0.000" for c in cells):
             lines.append(f"| {phase} | " + " | ".join(cells) + " |")
-    extra = [f"{runs[v]['seconds'] - runs['plain']['seconds']:+.2f}" for v in names]
+    own = [own_time(runs[v]) for v in names]
+    lines.append("| the callback's own time, all hooks (s) | " + " | ".join(f"{x:.3f}" for x in own) + " |")
+    plain = runs["plain"]["seconds"]
+    lines.append(
+        "| plain PPO's time over plain + the callback's own time | "
+        + " | ".join(f"{plain / (plain + x):.3f}" for x in own)
+        + " |"
+    )
+    extra = [f"{runs[v]['seconds'] - plain:+.2f}" for v in names]
     lines.append("| run time beside plain PPO (s) | " + " | ".join(extra) + " |")
     return "\n".join(lines)
 

@@ -1,20 +1,30 @@
 """The README's cost tables, printed from the committed benchmark outputs (nothing is measured here).
 
-    python -m benchmarks.report     # after core_bench and callback_profile have written benchmarks/results/
+    python -m benchmarks.report            # after core_bench and callback_profile have written benchmarks/results/
+    python -m benchmarks.report --readme   # and write the README's cost section from docs/COST.template.md
 
 Three tables: the core figures against their goals (``core.json``), before and after the profiled fixes
 (``core_before.json`` against ``core_after.json``, two runs minutes apart), and the callback's phases inside a PPO run
-(``callback_profile.json``).
+(``callback_profile.json``). ``--readme`` fills the template's ``{name}`` fields (``cost_values``) and replaces
+the README between its two cost markers.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import statistics
 from pathlib import Path
 from typing import Any
 
-RESULTS = Path(__file__).resolve().parent / "results"
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+TEMPLATE = ROOT / "docs" / "COST.template.md"
+README = ROOT / "README.md"
+BEGIN = (
+    "<!-- cost: written by `python -m benchmarks.report --readme` from docs/COST.template.md; edit that -->"
+)
+END = "<!-- cost: end -->"
 
 
 def _ratio(d: dict[str, Any], name: str) -> str:
@@ -166,7 +176,7 @@ def before_after_table(b: dict[str, Any], c: dict[str, Any], label: str) -> str:
 
 
 def phases_table(p: dict[str, Any]) -> str:
-    from benchmarks.callback_profile import PHASES
+    from benchmarks.callback_profile import PHASES, own_time
 
     runs = p["runs"]
     names = [v for v in runs if v != "plain"]
@@ -182,10 +192,20 @@ def phases_table(p: dict[str, Any]) -> str:
         "|---|" + "---|" * len(names),
     ]
     for phase in [name for _, _, name in PHASES if any(name in runs[v]["phases"] for v in names)]:
-        label = "- " + phase.strip() if phase.startswith("  ") else phase
+        label = "- " * ((len(phase) - len(phase.lstrip())) // 2) + phase.strip()
         lines.append(
             f"| {label} | " + " | ".join(f"{runs[v]['phases'].get(phase, 0.0):.3f}" for v in names) + " |"
         )
+    plain = runs["plain"]["seconds"]
+    own = [own_time(runs[v]) for v in names]
+    lines.append(
+        "| **the callback's own time** (its hooks, summed) | " + " | ".join(f"{x:.3f}" for x in own) + " |"
+    )
+    lines.append(
+        "| plain PPO's time over plain + the callback's own time | "
+        + " | ".join(f"{plain / (plain + x):.3f}" for x in own)
+        + " |"
+    )
     lines.append(
         "| run time beside plain PPO | "
         + " | ".join(f"{runs[v]['seconds'] - runs['plain']['seconds']:+.2f} s" for v in names)
@@ -194,19 +214,109 @@ def phases_table(p: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def _verdict(value: float, goal: float, higher_is_better: bool = True) -> str:
+    met = value >= goal if higher_is_better else value <= goal
+    return "met" if met else "missed"
+
+
+def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str]) -> dict[str, Any]:
+    """Every ``{name}`` the cost template uses, from ``core.json`` and ``callback_profile.json``."""
+    from benchmarks.callback_profile import own_time
+
+    ppo, rp, sac = c["ppo_overhead"], c["rp"], c["sac_hopper_overhead"]
+    runs = prof["runs"]
+    plain = runs["plain"]["seconds"]
+    frozen_own = own_time(runs["frozen_gating"])
+    n_rollouts = prof["steps"] / 2048
+    per_step = runs["frozen_gating"]["phases"]["per step: record the step"]
+    thr = next(k for k in rp if k.startswith("relabel_100k_hopper_sas_ms_")).split("_")[-2]
+    bg = runs["retraining_background"]["phases"]
+    _, tradeoff, _ = _tradeoff_row(c["scratch_tradeoff"])
+
+    def band(name: str) -> str:
+        lo, hi = ppo[f"ratio_{name}_range"]
+        return f"{lo:.2f}-{hi:.2f}"
+
+    def verdict(name: str, goal: float) -> str:
+        median, best = ppo[f"ratio_{name}"], ppo[f"ratio_{name}_best"]
+        if median >= goal and best >= goal:
+            return "met"
+        if median >= goal or best >= goal:
+            return "met by one of the two and missed by the other"
+        return "missed"
+
+    return {
+        **tables,
+        "ppo_rounds": ppo["rounds"],
+        "sac_rounds": sac["rounds"],
+        "frozen_median": f"{ppo['ratio_frozen_gating']:.3f}",
+        "frozen_range": band("frozen_gating"),
+        "frozen_best": f"{ppo['ratio_frozen_gating_best']:.3f}",
+        "frozen_verdict": verdict("frozen_gating", 0.95),
+        "frozen_own": frozen_own,
+        "plain_s": plain,
+        "frozen_own_ratio": plain / (plain + frozen_own),
+        "per_sync_ms": 1000 * frozen_own / n_rollouts,
+        "per_step_us": 1e6 * per_step / prof["steps"] * 8,
+        "bg_median": f"{ppo['ratio_retraining_background']:.3f}",
+        "bg_range": band("retraining_background"),
+        "bg_best": f"{ppo['ratio_retraining_background_best']:.3f}",
+        "bg_verdict": verdict("retraining_background", 0.90),
+        "inline_median": f"{ppo['ratio_retraining']:.3f}",
+        "fit_inline": runs["retraining"]["phases"]["  sync: fit inline"],
+        "join_wait": bg["    of which waiting for the worker's reply"],
+        "warm_2000": rp["warm_retrain_2000_windows_s"],
+        "warm_verdict": _verdict(rp["warm_retrain_2000_windows_s"], 1.0, higher_is_better=False),
+        "scratch_2000": rp["retrain_2000_windows_s"],
+        "tradeoff": tradeoff,
+        "relabel_1": rp["relabel_100k_hopper_sas_ms"],
+        "relabel_1_verdict": _verdict(rp["relabel_100k_hopper_sas_ms"], 150, higher_is_better=False),
+        "relabel_rooms": rp["relabel_100k_four_rooms_ms"],
+        "threads": thr,
+        "relabel_default": rp[f"relabel_100k_hopper_sas_ms_{thr}_threads"],
+        "relabel_default_verdict": _verdict(
+            rp[f"relabel_100k_hopper_sas_ms_{thr}_threads"], 150, higher_is_better=False
+        ),
+    }
+
+
+def tables() -> dict[str, str]:
     c = json.loads((RESULTS / "core.json").read_text())
-    print(core_table(c))
+    out = {"table_core": core_table(c)}
     # The before/after pair was measured minutes apart; core.json itself may come from a later run.
     before, after = RESULTS / "core_before.json", RESULTS / "core_after.json"
     if before.is_file():
         paired = json.loads(after.read_text()) if after.is_file() else c
-        print()
-        print(before_after_table(json.loads(before.read_text()), paired, "ba9aa47"))
+        out["table_before"] = before_after_table(json.loads(before.read_text()), paired, "ba9aa47")
     profile = RESULTS / "callback_profile.json"
     if profile.is_file():
-        print()
-        print(phases_table(json.loads(profile.read_text())))
+        out["table_phases"] = phases_table(json.loads(profile.read_text()))
+    return out
+
+
+def write_readme(readme: Path = README) -> str:
+    """Replaces the README's cost section (between ``BEGIN`` and ``END``) with the rendered template."""
+    c = json.loads((RESULTS / "core.json").read_text())
+    prof = json.loads((RESULTS / "callback_profile.json").read_text())
+    section = TEMPLATE.read_text().format_map(cost_values(c, prof, tables())).rstrip("\n")
+    text = readme.read_text()
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"{readme} lacks the cost markers; put {BEGIN!r} and {END!r} where the section goes")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    readme.write_text(f"{head}{BEGIN}\n{section}\n{END}{tail}")
+    return section
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--readme", action="store_true", help="write the README's cost section")
+    a = p.parse_args(argv)
+    if a.readme:
+        write_readme()
+        print(f"wrote the cost section of {README}")
+        return
+    print("\n\n".join(tables().values()))
 
 
 if __name__ == "__main__":

@@ -213,7 +213,10 @@ def rp_costs(quick: bool, hopper: bool = True) -> dict[str, Any]:
         if DEFAULT_THREADS > 1:
             torch.set_num_threads(DEFAULT_THREADS)
             try:
-                out[f"relabel_100k_hopper_sas_ms_{DEFAULT_THREADS}_threads"] = relabel_100k_hopper("sas")
+                for form in ("sas", "potential"):
+                    out[f"relabel_100k_hopper_{form}_ms_{DEFAULT_THREADS}_threads"] = relabel_100k_hopper(
+                        form
+                    )
             finally:
                 torch.set_num_threads(1)
     obs = np.random.default_rng(0).uniform(0, 1, (8, 4)).astype(np.float32)

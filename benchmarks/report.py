@@ -86,10 +86,11 @@ def core_table(c: dict[str, Any]) -> str:
         threaded = [k for k in rp if k.startswith("relabel_100k_hopper_sas_ms_")]
         for k in threaded:
             n = k.removeprefix("relabel_100k_hopper_sas_ms_").removesuffix("_threads")
+            pot = rp.get(f"relabel_100k_hopper_potential_ms_{n}_threads")
             rows.append(
                 (
-                    f"the same (`sas`), at torch's default of {n} threads here (SB3 leaves it alone)",
-                    f"{rp[k]:.0f} ms",
+                    f"the same at torch's default of {n} threads here (SB3 leaves it alone)",
+                    f"{rp[k]:.0f} / {pot:.0f} ms" if pot is not None else f"{rp[k]:.0f} ms (`sas`)",
                     "<= 150 ms",
                 )
             )
@@ -272,6 +273,8 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
         "relabel_1": rp["relabel_100k_hopper_sas_ms"],
         "relabel_1_verdict": _verdict(rp["relabel_100k_hopper_sas_ms"], 150, higher_is_better=False),
         "relabel_rooms": rp["relabel_100k_four_rooms_ms"],
+        "relabel_pot": rp["relabel_100k_hopper_potential_ms"],
+        "relabel_pot_default": rp.get(f"relabel_100k_hopper_potential_ms_{thr}_threads", float("nan")),
         "threads": thr,
         "relabel_default": rp[f"relabel_100k_hopper_sas_ms_{thr}_threads"],
         "relabel_default_verdict": _verdict(

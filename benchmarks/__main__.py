@@ -1,6 +1,7 @@
 """Every benchmark, one after another: ``python -m benchmarks`` (or ``make bench``); ``--quick`` for a smoke run.
 
-Each writes its JSON under ``benchmarks/results/`` and prints its table.
+Each writes its JSON under ``benchmarks/results/`` and prints its table; a full run then writes the README's
+cost section from them (``benchmarks.report --readme``).
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks import core_bench, hopper_render, reliability, web_bench
+from benchmarks import callback_profile, core_bench, hopper_render, reliability, report, web_bench
 
 
 def main(argv: list[str]) -> None:
@@ -18,6 +19,8 @@ def main(argv: list[str]) -> None:
     out = (lambda name: ["--out", str(tmp / name)]) if quick else (lambda name: [])
     print("## Core: callback overhead, reward model, queue, scaling")
     core_bench.main((["--quick"] if quick else []) + out("core.json"))
+    print("\n## Where the callback's time goes inside a PPO run")
+    callback_profile.main((["--quick"] if quick else []) + out("callback_profile.json"))
     print("\n## Web: GIF build and labelling latency")
     web_bench.main(
         (["--windows", "10", "--rounds", "5", "--max-seconds", "5"] if quick else []) + out("web.json")
@@ -29,6 +32,8 @@ def main(argv: list[str]) -> None:
         (["--kills", "1", "--server-kills", "1", "--load-seconds", "5"] if quick else [])
         + out("reliability.json")
     )
+    if not quick:
+        report.main(["--readme"])
 
 
 if __name__ == "__main__":

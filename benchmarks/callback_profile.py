@@ -82,6 +82,8 @@ def timed_phases(acc: dict[str, float]) -> Iterator[None]:
     """Wraps every method of PHASES so its calls add their seconds to ``acc[phase]``."""
     originals = []
     for owner, name, phase in PHASES:
+        if not hasattr(owner, name):  # an older version of the callback (a before/after comparison)
+            continue
         fn = getattr(owner, name)
         originals.append((owner, name, fn))
 

@@ -215,6 +215,24 @@ def phases_table(p: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def own_time_table(before: dict[str, Any], after: dict[str, Any], label: str) -> str:
+    """The callback's own time per variant, two profiles run back to back (the older code first)."""
+    from benchmarks.callback_profile import own_time
+
+    title = {
+        "frozen_gating": "frozen RP + gate",
+        "retraining": "retraining, inline",
+        "retraining_background": "retraining, child process (default)",
+    }
+    lines = [f"| the callback's own time per {after['steps']:,} transitions | before ({label}) | after |"]
+    lines.append("|---|---|---|")
+    for v in title:
+        b, a = own_time(before["runs"][v]), own_time(after["runs"][v])
+        pb, pa = before["runs"]["plain"]["seconds"], after["runs"]["plain"]["seconds"]
+        lines.append(f"| {title[v]} | {b:.3f} s ({pb / (pb + b):.3f}) | {a:.3f} s ({pa / (pa + a):.3f}) |")
+    return "\n".join(lines)
+
+
 def _verdict(value: float, goal: float, higher_is_better: bool = True) -> str:
     met = value >= goal if higher_is_better else value <= goal
     return "met" if met else "missed"
@@ -294,6 +312,11 @@ def tables() -> dict[str, str]:
     profile = RESULTS / "callback_profile.json"
     if profile.is_file():
         out["table_phases"] = phases_table(json.loads(profile.read_text()))
+        older = RESULTS / "callback_profile_before.json"
+        if older.is_file():
+            out["table_own_before_after"] = own_time_table(
+                json.loads(older.read_text()), json.loads(profile.read_text()), "3cedb3a"
+            )
     return out
 
 

@@ -25,6 +25,12 @@ BEGIN = (
     "<!-- cost: written by `python -m benchmarks.report --readme` from docs/COST.template.md; edit that -->"
 )
 END = "<!-- cost: end -->"
+# The profiled variants, as the tables name them.
+TITLES = {
+    "frozen_gating": "frozen RP + gate",
+    "retraining": "retraining, inline",
+    "retraining_background": "retraining, child process (default)",
+}
 
 
 def _ratio(d: dict[str, Any], name: str) -> str:
@@ -181,14 +187,9 @@ def phases_table(p: dict[str, Any]) -> str:
 
     runs = p["runs"]
     names = [v for v in runs if v != "plain"]
-    title = {
-        "frozen_gating": "frozen RP + gate",
-        "retraining": "retraining, inline",
-        "retraining_background": "retraining, child process (default)",
-    }
     lines = [
         f"| phase (seconds per {p['steps']:,} transitions; plain PPO {runs['plain']['seconds']:.2f} s) | "
-        + " | ".join(title.get(n, n) for n in names)
+        + " | ".join(TITLES.get(n, n) for n in names)
         + " |",
         "|---|" + "---|" * len(names),
     ]
@@ -219,17 +220,12 @@ def own_time_table(before: dict[str, Any], after: dict[str, Any], label: str) ->
     """The callback's own time per variant, two profiles run back to back (the older code first)."""
     from benchmarks.callback_profile import own_time
 
-    title = {
-        "frozen_gating": "frozen RP + gate",
-        "retraining": "retraining, inline",
-        "retraining_background": "retraining, child process (default)",
-    }
     lines = [f"| the callback's own time per {after['steps']:,} transitions | before ({label}) | after |"]
     lines.append("|---|---|---|")
-    for v in title:
+    for v in TITLES:
         b, a = own_time(before["runs"][v]), own_time(after["runs"][v])
         pb, pa = before["runs"]["plain"]["seconds"], after["runs"]["plain"]["seconds"]
-        lines.append(f"| {title[v]} | {b:.3f} s ({pb / (pb + b):.3f}) | {a:.3f} s ({pa / (pa + a):.3f}) |")
+        lines.append(f"| {TITLES[v]} | {b:.3f} s ({pb / (pb + b):.3f}) | {a:.3f} s ({pa / (pa + a):.3f}) |")
     return "\n".join(lines)
 
 

@@ -147,10 +147,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._worker: FitWorker | None = None  # background_fit: the child process that fits
         self._fit: dict[str, np.ndarray] | None = None  # the labelled batch of the fit in progress
         self._fit_figures: dict[str, float] = {}
-        self._hooked_buffer: Any = (
-            None  # on-policy: the rollout buffer whose returns are computed after shaping
-        )
-        self._rollout_shaped = False  # on-policy: this rollout was shaped before its returns were computed
+        # On-policy: the rollout buffer whose returns are computed after shaping, and whether this rollout was.
+        self._hooked_buffer: Any = None
+        self._rollout_shaped = False
 
     def _open_queue(self, db: str | Path | FeedbackQueue | None) -> FeedbackQueue | None:
         if db is None:
@@ -256,10 +255,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         sb3_compute = type(rb).compute_returns_and_advantage  # never a hook a run that raised left behind
 
         def compute_returns_and_advantage(buffer: Any, last_values: Any, dones: np.ndarray) -> None:
-            if (
-                buffer is self._hooked_buffer
-            ):  # a copy of the buffer (deepcopy rebinds the method) is not shaped
-                self._before_returns()
+            # A copy of the buffer (deepcopy rebinds the method to the copy) is not shaped.
+            if buffer is self._hooked_buffer:
+                self._before_returns(recompute=False)
             sb3_compute(buffer, last_values=last_values, dones=dones)
 
         rb.compute_returns_and_advantage = types.MethodType(compute_returns_and_advantage, rb)
@@ -270,10 +268,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if rb is not None and "compute_returns_and_advantage" in vars(rb):
             del rb.compute_returns_and_advantage
 
-    def _before_returns(self) -> None:
+    def _before_returns(self, recompute: bool) -> None:
+        """On-policy, once a rollout is complete: joins a background fit, then shapes the rollout."""
         if self._fit is not None:
             self._finish_fit()  # before shaping: the rollout is shaped by the same model as without a thread
-        self._shape_rollout(recompute=False)
+        self._shape_rollout(recompute)
         self._rollout_shaped = True
 
     def _on_step(self) -> bool:
@@ -304,11 +303,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         if not self.off_policy and not self._rollout_shaped:  # SB3 did not call the hooked method
-            if self._fit is not None:
-                self._finish_fit()
-            self._shape_rollout(recompute=True)
+            self._before_returns(recompute=True)
         self._rollout_shaped = False
-        if self._fit is not None:
+        if self._fit is not None:  # off-policy: the fit started at the last sync
             self._finish_fit()
         if self.train_reward_model and self.num_timesteps - self._last_sync >= self.sync_every:
             self.sync()
@@ -411,7 +408,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             figures.update(self._gate_candidates())
         if self.scorer is not None and hasattr(self.scorer, "label_pending"):
             self.scorer.label_pending(self.queue, self.run_id)
-        if self.queue.latest_label_id(self.run_id) > self._last_label_id:  # most syncs bring none
+        if self.queue.latest_label_id(self.run_id) > self._last_label_id:  # often none, with people
             for scored in self.queue.labels_since(self._last_label_id, self.run_id):
                 self._last_label_id = scored.label_id
                 self.labels.add(scored.window, scored.score)

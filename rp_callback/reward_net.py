@@ -135,36 +135,19 @@ class EnsembleMLP(nn.Module):
             self.biases.append(nn.Parameter((torch.rand(k, 1, b, generator=generator) * 2 - 1) * bound))
 
     def forward(self, x: Tensor) -> Tensor:
+        # Without autograd the adds and ReLUs run in place: the same values, bit for bit, and no fresh
+        # activation tensor per op (above glibc's mmap threshold a fresh allocation faults in new pages).
+        inplace = not torch.is_grad_enabled()
         last = len(self.weights) - 1
-        if not torch.is_grad_enabled():
-            return self._evaluate(x, last)
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             if x.dim() == 2:  # input shared by all members: one matmul against their weights side by side
                 k, d_in, d_out = w.shape
-                x = (x @ w.permute(1, 0, 2).reshape(d_in, k * d_out)).reshape(-1, k, d_out).transpose(
-                    0, 1
-                ) + b
-            else:
-                x = torch.baddbmm(b, x, w)
-            if i < last:
-                x = torch.relu(x)
-        return x.squeeze(-1)
-
-    def _evaluate(self, x: Tensor, last: int) -> Tensor:
-        """``forward`` without autograd: the same operations, bit for bit, with the adds and ReLUs in place.
-
-        An out-of-place op allocates its result, and above glibc's mmap threshold a fresh allocation faults in
-        new pages; in place, a chunk's activations stay in the pages it already has.
-        """
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            if x.dim() == 2:
-                k, d_in, d_out = w.shape
                 x = (x @ w.permute(1, 0, 2).reshape(d_in, k * d_out)).reshape(-1, k, d_out).transpose(0, 1)
-                x = x.add_(b)
+                x = x.add_(b) if inplace else x + b
             else:
                 x = torch.baddbmm(b, x, w)
             if i < last:
-                x = x.relu_()
+                x = x.relu_() if inplace else torch.relu(x)
         return x.squeeze(-1)
 
 
@@ -193,7 +176,7 @@ class RandomFourierPrior(nn.Module):
             z = z + self.b if z.requires_grad else z.add_(self.b)
         else:
             z = torch.baddbmm(self.b, x, self.w)
-        # z is this call's own tensor: add and cos in place unless autograd needs it (as EnsembleMLP._evaluate)
+        # z is this call's own tensor: add and cos in place unless autograd needs it (as EnsembleMLP.forward)
         return torch.bmm(z.cos() if z.requires_grad else z.cos_(), self.a).squeeze(-1)
 
 

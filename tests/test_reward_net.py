@@ -173,7 +173,7 @@ def test_batched_inference_does_not_change_a_rows_value(monkeypatch):
 
 @pytest.mark.parametrize("form", ["potential", "free", "sas"])
 def test_inference_in_place_gives_the_bits_of_the_training_forward(form):
-    """Without autograd the nets add and rectify in place (EnsembleMLP._evaluate); the values are the same."""
+    """Without autograd the nets add and rectify in place (EnsembleMLP.forward); the values are the same."""
     m = _model(form, k=3)
     m.n_labels.fill_(1)
     d = m.net.weights[0].shape[1]

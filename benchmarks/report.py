@@ -260,8 +260,13 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
             return "met by one of the two and missed by the other"
         return "missed"
 
+    # The learning cost of cheaper fits: the four-rooms study's 200-label condition, default and coarse fits.
+    default = json.loads((ROOT / "results/core_optimism/results.json").read_text())["aggregate"]
+    coarse = json.loads((ROOT / "results/core_coarsefit/results.json").read_text())["aggregate"]
     return {
         **tables,
+        "success_default_fit": default["feedback-potential-b200-opt05"]["success_mean"],
+        "success_coarse_fit": coarse["feedback-potential-b200-opt05-coarsefit"]["success_mean"],
         "ppo_rounds": ppo["rounds"],
         "sac_rounds": sac["rounds"],
         "frozen_median": f"{ppo['ratio_frozen_gating']:.3f}",

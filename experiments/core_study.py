@@ -36,6 +36,14 @@ CONDITIONS: dict[str, dict[str, Any]] = {
     "feedback-potential-b100-random": {**FEEDBACK, "uniform_fraction": 1.0},
     "feedback-potential-b100-opt05": {**FEEDBACK, "optimism": 0.5},
     "feedback-potential-b200-opt05": {**FEEDBACK, "budget": 200, "optimism": 0.5},
+    # The same with a coarser early stop for every fit: cheaper fits (issue: the retraining overhead).
+    "feedback-potential-b200-opt05-coarsefit": {
+        **FEEDBACK,
+        "budget": 200,
+        "optimism": 0.5,
+        "patience": 5,
+        "min_rel_improvement": 0.01,
+    },
     "feedback-potential-b200-opt1": {**FEEDBACK, "budget": 200, "optimism": 1.0},
     "feedback-potential-b100-opt1": {**FEEDBACK, "optimism": 1.0},
     "feedback-potential-b100-opt3": {**FEEDBACK, "optimism": 3.0},

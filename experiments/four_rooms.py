@@ -58,6 +58,8 @@ class Args:
     optimism: float = 0.5  # potential form: pay for moving toward states the ensemble disagrees on
     prior_scale: float = -1.0  # std of the ensemble's random prior per member; < 0: the library's default
     prior_gain: float = 5.0  # the prior's length scale is ~1/gain in scaled observation units
+    patience: int = 10  # the reward-model fit's early stop: epochs without improvement (library default)
+    min_rel_improvement: float = 0.0  # ... and the share an epoch must improve by (library default)
     dense_scale: float = 0.1  # dense baseline: r_env + dense_scale * truth
     n_envs: int = 8
     n_steps: int = 256  # PPO rollout length per sub-env
@@ -238,6 +240,8 @@ def main(a: Args, extra_callbacks: typing.Sequence[BaseCallback] = ()) -> dict[s
             budget_horizon=a.budget_horizon,
             prior_scale=None if a.prior_scale < 0 else a.prior_scale,
             prior_gain=a.prior_gain,
+            patience=a.patience,
+            min_rel_improvement=a.min_rel_improvement,
             reward_scale=a.reward_scale,
             optimism=a.optimism,
             seed=a.seed,

@@ -134,12 +134,15 @@ class EnsembleMLP(nn.Module):
             self.weights.append(nn.Parameter((torch.rand(k, a, b, generator=generator) * 2 - 1) * bound))
             self.biases.append(nn.Parameter((torch.rand(k, 1, b, generator=generator) * 2 - 1) * bound))
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, inputs: list[Tensor] | None = None) -> Tensor:
+        """The members' outputs; ``inputs``, if given, receives each layer's input (for ``backward``)."""
         # Without autograd the adds and ReLUs run in place: the same values, bit for bit, and no fresh
         # activation tensor per op (above glibc's mmap threshold a fresh allocation faults in new pages).
         inplace = not torch.is_grad_enabled()
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if inputs is not None:
+                inputs.append(x)
             if x.dim() == 2:  # input shared by all members: one matmul against their weights side by side
                 k, d_in, d_out = w.shape
                 x = (x @ w.permute(1, 0, 2).reshape(d_in, k * d_out)).reshape(-1, k, d_out).transpose(0, 1)
@@ -149,6 +152,36 @@ class EnsembleMLP(nn.Module):
             if i < last:
                 x = x.relu_() if inplace else torch.relu(x)
         return x.squeeze(-1)
+
+    def backward(
+        self,
+        grad: Tensor,
+        inputs: list[Tensor],
+        w_grads: list[Tensor],
+        b_grads: list[Tensor],
+        accumulate: bool = False,
+    ) -> None:
+        """Gradients of ``(grad * forward(x)).sum()`` for the weights and biases, without autograd.
+
+        Takes ``grad`` (K, N) and the layer inputs a 3-D ``forward`` kept, and writes (or, with
+        ``accumulate``, adds) into ``w_grads`` / ``b_grads``. These are the ops autograd runs for ``baddbmm``
+        and ReLU, in its order, so the gradients are autograd's, bit for bit (no input gradient is computed).
+        """
+        g = grad.unsqueeze(-1)
+        last = len(self.weights) - 1
+        for i in range(last, -1, -1):
+            if i < last:  # ReLU's backward, on its saved output (the next layer's input)
+                g = torch.ops.aten.threshold_backward(g, inputs[i + 1], 0)
+            gw = torch.bmm(inputs[i].transpose(1, 2), g)
+            gb = g.sum(1, keepdim=True)  # the bias was broadcast over the rows
+            if accumulate:
+                w_grads[i].add_(gw)
+                b_grads[i].add_(gb)
+            else:
+                w_grads[i].copy_(gw)
+                b_grads[i].copy_(gb)
+            if i > 0:
+                g = torch.bmm(g, self.weights[i].detach().transpose(1, 2))
 
 
 class RandomFourierPrior(nn.Module):
@@ -245,8 +278,8 @@ class RewardModel(nn.Module):
             return torch.cat([self._f(part) for part in parts], dim=-1)
         return self._f(x)
 
-    def _f(self, x: Tensor) -> Tensor:
-        out = self.net(x)
+    def _f(self, x: Tensor, inputs: list[Tensor] | None = None) -> Tensor:
+        out = self.net(x, inputs)
         if self.config.prior_scale != 0:
             if torch.is_grad_enabled():
                 out = out + self.prior_scale * self.prior(x)
@@ -262,14 +295,17 @@ class RewardModel(nn.Module):
     # --- per-step and per-window forwards on raw tensors -------------------------------------------------
     def step_rewards(self, obs: Tensor, actions: Tensor, next_obs: Tensor) -> Tensor:
         """Per-member per-step reward: obs (K?, N, obs_dim) raw -> (K, N)."""
-        fo = self.feat.obs(obs)
         if self.config.form == "potential":
-            fn = self.feat.obs(next_obs)
-            return self.f(fn) - self.f(fo)
+            return self.f(self.feat.obs(next_obs)) - self.f(self.feat.obs(obs))
+        return self.f(self.step_inputs(obs, actions, next_obs))
+
+    def step_inputs(self, obs: Tensor, actions: Tensor, next_obs: Tensor) -> Tensor:
+        """Free forms: the net's input for each step, (..., obs_dim) raw -> (..., in_dim)."""
+        fo = self.feat.obs(obs)
         fa = self.feat.act(actions, tuple(obs.shape[:-1]))
         if self.config.form == "free":
-            return self.f(torch.cat([fo, fa], dim=-1))
-        return self.f(torch.cat([fo, fa, self.feat.obs(next_obs)], dim=-1))
+            return torch.cat([fo, fa], dim=-1)
+        return torch.cat([fo, fa, self.feat.obs(next_obs)], dim=-1)
 
     def window_returns(self, obs: Tensor, actions: Tensor, next_obs: Tensor, mask: Tensor) -> Tensor:
         """Per-member window return in label units.

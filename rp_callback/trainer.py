@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import copy
 import time
 
 import numpy as np
 import torch
+from torch import nn
 
 from rp_callback.config import score_to_target
 from rp_callback.faults import crash_point
@@ -61,42 +61,35 @@ def fit_reward_model(
             for _ in range(k)
         ]
     )
-    # foreach: one kernel per step for all parameters instead of a loop over them; the same numbers.
-    opt = torch.optim.Adam(
-        [p for p in model.parameters() if p.requires_grad],
-        lr=cfg.lr,
-        weight_decay=cfg.weight_decay,
-        foreach=True,
-    )
-    best_loss, best_state, bad, epochs, train_loss = float("inf"), None, 0, 0, float("nan")
+    best_loss, best, bad, epochs, train_loss = float("inf"), None, 0, 0, float("nan")
     bs = min(cfg.batch_size, n_tr)
     # An epoch is at least ``min_updates_per_epoch`` minibatches, so a fit on a few dozen windows still takes
     # enough gradient steps before early stopping can end it.
     n_batches = max(-(-n_tr // bs), cfg.min_updates_per_epoch)
-    for epoch in range(cfg.max_epochs):
-        epochs = epoch + 1
-        losses = []
-        for _ in range(n_batches):
-            idx = torch.as_tensor(
-                np.take_along_axis(members, rng.integers(n_tr, size=(k, bs)), axis=1)
-            )  # (K, bs)
-            pred = _returns(model, t, idx)
-            loss = ((pred - y[idx]) ** 2).mean(1).sum()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            losses.append(loss.item() / k)
-        crash_point("fit")
-        train_loss = float(np.mean(losses))
-        monitor = _mse(model, t, y, val_idx) if n_val else train_loss
-        if monitor < best_loss * (1.0 - cfg.min_rel_improvement):
-            best_loss, best_state, bad = monitor, copy.deepcopy(model.state_dict()), 0
-        else:
-            bad += 1
-            if bad >= cfg.patience:
-                break
-    if best_state is not None:
-        model.load_state_dict(best_state)
+    with _FlatParameters(model) as flat:
+        opt = torch.optim.Adam([flat.param], lr=cfg.lr, weight_decay=cfg.weight_decay)
+        inputs = _net_inputs(model, t)
+        for epoch in range(cfg.max_epochs):
+            epochs = epoch + 1
+            losses = []
+            for _ in range(n_batches):
+                idx = torch.as_tensor(
+                    np.take_along_axis(members, rng.integers(n_tr, size=(k, bs)), axis=1)
+                )  # (K, bs)
+                loss = _loss_and_gradients(model, inputs, y, idx, flat)
+                opt.step()
+                losses.append(loss.item() / k)
+            crash_point("fit")
+            train_loss = float(np.mean(losses))
+            monitor = _mse(model, t, y, val_idx) if n_val else train_loss
+            if monitor < best_loss * (1.0 - cfg.min_rel_improvement):
+                best_loss, best, bad = monitor, flat.param.detach().clone(), 0
+            else:
+                bad += 1
+                if bad >= cfg.patience:
+                    break
+        if best is not None:
+            flat.param.data.copy_(best)
     _update_statistics(model, t, mask_np, n)
     return {
         "train_loss": _mse(model, t, y, train_idx),
@@ -106,6 +99,92 @@ def fit_reward_model(
         "n_val": float(n_val),
         "seconds": time.perf_counter() - t0,
     }
+
+
+class _FlatParameters:
+    """For one fit: the model's trainable tensors become views into one flat vector, with a flat gradient.
+
+    Adam then updates one tensor per step instead of one per layer, the same arithmetic element by element
+    (at these sizes the per-tensor overhead is most of an update's cost). The parameters get their own
+    storage back, with the fitted values, when the block ends.
+    """
+
+    def __init__(self, model: RewardModel) -> None:
+        net = model.net
+        self.params = [*net.weights, *net.biases, model.offset]
+        trainable = [p for p in model.parameters() if p.requires_grad]
+        if {id(p) for p in trainable} != {id(p) for p in self.params}:
+            raise TypeError("fit_reward_model fits the ensemble's weights, biases and offsets only")
+        self.param = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in self.params]))
+        self.param.grad = torch.zeros_like(self.param)
+        sizes = [p.numel() for p in self.params]
+        values = torch.split(self.param.data, sizes)
+        grads = torch.split(self.param.grad, sizes)
+        self.views = [v.view_as(p) for v, p in zip(values, self.params, strict=True)]
+        g = [v.view_as(p) for v, p in zip(grads, self.params, strict=True)]
+        n = len(net.weights)
+        self.w_grads, self.b_grads, self.offset_grad = g[:n], g[n : 2 * n], g[-1]
+        self._own = [p.data for p in self.params]
+
+    def __enter__(self) -> _FlatParameters:
+        for p, v in zip(self.params, self.views, strict=True):
+            p.data = v
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for p, own in zip(self.params, self._own, strict=True):
+            p.data = own.copy_(p.data)
+
+
+def _net_inputs(model: RewardModel, t: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The net's inputs for every labelled window, computed once per fit (elementwise, so a minibatch gathered
+    from them holds the values computing them per minibatch would give)."""
+    if model.config.form == "potential":
+        return {"end": model.feat.obs(t["end"]), "start": model.feat.obs(t["start"])}
+    return {
+        "steps": model.step_inputs(t["obs"], t["actions"], t["next_obs"]),
+        "mask": t["mask"].float(),
+    }
+
+
+@torch.no_grad()
+def _loss_and_gradients(
+    model: RewardModel,
+    inputs: dict[str, torch.Tensor],
+    y: torch.Tensor,
+    idx: torch.Tensor,
+    flat: _FlatParameters,
+) -> torch.Tensor:
+    """The minibatch loss ``sum_k mean_b (return - target)^2``, its gradient written into ``flat``'s.
+
+    Written out rather than left to autograd, which costs more than the arithmetic for nets this small. Each
+    op is the one autograd's backward runs, in its order, so the gradient is autograd's, bit for bit
+    (``tests/test_trainer.py`` checks this against ``loss.backward()`` for every form).
+    """
+    net, offset = model.net, model.offset.detach()
+    k, b = idx.shape
+    if "start" in inputs:
+        kept_end: list[torch.Tensor] = []
+        kept_start: list[torch.Tensor] = []
+        pred = model._f(inputs["end"][idx], kept_end) - model._f(inputs["start"][idx], kept_start)
+    else:
+        x = inputs["steps"][idx]  # (K, B, W, in)
+        w = x.shape[2]
+        kept: list[torch.Tensor] = []
+        r = model._f(x.reshape(k, b * w, -1), kept).reshape(k, b, w)
+        mask = inputs["mask"][idx]
+        pred = (r * mask).sum(-1)
+    err = pred + offset[:, None] - y[idx]
+    loss = (err**2).mean(1).sum()
+    grad = torch.ones_like(err) / b * (2 * err)  # of the mean over the batch, then of the square
+    torch.sum(grad, 1, out=flat.offset_grad)
+    if "start" in inputs:
+        net.backward(grad, kept_end, flat.w_grads, flat.b_grads)
+        net.backward(-grad, kept_start, flat.w_grads, flat.b_grads, accumulate=True)
+    else:
+        steps = grad.unsqueeze(-1).expand(k, b, w) * mask
+        net.backward(steps.reshape(k, b * w), kept, flat.w_grads, flat.b_grads)
+    return loss
 
 
 def _returns(model: RewardModel, t: dict[str, torch.Tensor], idx: torch.Tensor) -> torch.Tensor:

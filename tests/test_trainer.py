@@ -1,0 +1,156 @@
+"""The fit's hand-written gradient and flat Adam give what autograd and torch's Adam give, bit for bit."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from conftest import random_four_rooms_windows
+from gymnasium import spaces
+
+from experiments.envs import FourRoomsEnv
+from labeller.scorer import SimulatedScorer
+from rp_callback.config import RewardNetConfig
+from rp_callback.reward_net import RewardModel, _to_tensors, window_endpoints
+from rp_callback.trainer import (
+    LabelSet,
+    _FlatParameters,
+    _loss_and_gradients,
+    _mse,
+    _net_inputs,
+    _returns,
+    _update_statistics,
+    fit_reward_model,
+)
+
+ENV = FourRoomsEnv()
+BOX_OBS = spaces.Box(-np.inf, np.inf, (11,), np.float32)  # unbounded: standardised on the labelled steps
+BOX_ACT = spaces.Box(-1.0, 1.0, (3,), np.float32)
+
+CASES = [
+    pytest.param("four_rooms", "potential", {}, id="potential"),
+    pytest.param("four_rooms", "free", {}, id="free"),
+    pytest.param("four_rooms", "sas", {}, id="sas"),
+    pytest.param("box", "sas", {"ensemble_size": 3, "hidden": (16, 16, 16)}, id="sas-box-deep"),
+    pytest.param("box", "potential", {"prior_scale": 0.0, "hidden": (32,)}, id="potential-box-noprior"),
+    pytest.param("four_rooms", "free", {"ensemble_size": 1, "bootstrap": False}, id="free-one-member"),
+]
+
+
+def _setup(env, form, extra, n):
+    cfg = RewardNetConfig(form=form, **extra)
+    if env == "four_rooms":
+        model = RewardModel(ENV.observation_space, ENV.action_space, cfg, seed=1)
+        scorer = SimulatedScorer("discrete", -10, 10)
+        labels = LabelSet()
+        for w in random_four_rooms_windows(n, seed=n):
+            labels.add(w, scorer.score(w))
+        batch, y = labels.batch()
+        return model, batch, y
+    model = RewardModel(BOX_OBS, BOX_ACT, cfg, seed=1)
+    rng = np.random.default_rng(n)
+    obs = rng.normal(size=(n, 10, 11)).astype(np.float32)
+    batch = {
+        "obs": obs,
+        "actions": rng.uniform(-1, 1, (n, 10, 3)).astype(np.float32),
+        "next_obs": np.concatenate([obs[:, 1:], rng.normal(size=(n, 1, 11)).astype(np.float32)], 1),
+        "mask": np.arange(10)[None] < rng.integers(2, 11, n)[:, None],
+    }
+    return model, batch, rng.uniform(-1, 1, n).astype(np.float32)
+
+
+def _autograd_fit(model, batch, targets, rng):
+    """The fit as plain autograd and torch's Adam over the separate parameters: the reference."""
+    cfg = model.config
+    n = len(targets)
+    order = rng.permutation(n)
+    n_val = int(round(n * cfg.val_fraction)) if n >= 10 else 0
+    val_idx, train_idx = order[:n_val], order[n_val:]
+    model.feat.fit(batch["obs"][train_idx][batch["mask"][train_idx]])
+    t = _to_tensors(batch)
+    if cfg.form == "potential":
+        t["start"], t["end"] = window_endpoints(t["obs"], t["next_obs"], t["mask"])
+    y = torch.as_tensor(targets)
+    k, n_tr = cfg.ensemble_size, len(train_idx)
+    members = np.stack(
+        [
+            rng.choice(train_idx, n_tr, replace=True)
+            if cfg.bootstrap and k > 1
+            else rng.permutation(train_idx)
+            for _ in range(k)
+        ]
+    )
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+    best_loss, best_state, bad = float("inf"), None, 0
+    bs = min(cfg.batch_size, n_tr)
+    for _ in range(cfg.max_epochs):
+        losses = []
+        for _ in range(max(-(-n_tr // bs), cfg.min_updates_per_epoch)):
+            idx = torch.as_tensor(np.take_along_axis(members, rng.integers(n_tr, size=(k, bs)), axis=1))
+            loss = ((_returns(model, t, idx) - y[idx]) ** 2).mean(1).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(loss.item() / k)
+        monitor = _mse(model, t, y, val_idx) if n_val else float(np.mean(losses))
+        if monitor < best_loss:
+            best_loss, best_state, bad = monitor, copy.deepcopy(model.state_dict()), 0
+        else:
+            bad += 1
+            if bad >= cfg.patience:
+                break
+    model.load_state_dict(best_state)
+    _update_statistics(model, t, batch["mask"].astype(bool), n)
+
+
+@pytest.mark.parametrize(("env", "form", "extra"), CASES)
+def test_the_written_out_gradient_is_autograds(env, form, extra):
+    model, batch, y = _setup(env, form, extra, 60)
+    model.feat.fit(batch["obs"][batch["mask"]])
+    t = _to_tensors(batch)
+    if form == "potential":
+        t["start"], t["end"] = window_endpoints(t["obs"], t["next_obs"], t["mask"])
+    targets = torch.as_tensor(y)
+    gen = np.random.default_rng(0)
+    params = [*model.net.weights, *model.net.biases, model.offset]
+    for bs in (1, 7, 48):
+        idx = torch.as_tensor(gen.integers(60, size=(model.config.ensemble_size, bs)))
+        model.zero_grad(set_to_none=True)
+        loss = ((_returns(model, t, idx) - targets[idx]) ** 2).mean(1).sum()
+        loss.backward()
+        with _FlatParameters(model) as flat:
+            written = _loss_and_gradients(model, _net_inputs(model, t), targets, idx, flat)
+            grads = [g.clone() for g in (*flat.w_grads, *flat.b_grads, flat.offset_grad)]
+        assert torch.equal(written, loss.detach())
+        for p, g in zip(params, grads, strict=True):
+            assert torch.equal(g, p.grad), (bs, p.shape)
+
+
+@pytest.mark.parametrize(("env", "form", "extra"), CASES)
+def test_a_fit_is_the_autograd_fit_bit_for_bit(env, form, extra):
+    """Fresh fit, then a warm refit: the same weights, statistics, losses and generator state."""
+    ours, batch, y = _setup(env, form, extra, 80)
+    ref = copy.deepcopy(ours)
+    rng_ours, rng_ref = np.random.default_rng(3), np.random.default_rng(3)
+    for _ in range(2):
+        assert fit_reward_model(ours, batch, y, rng_ours)["epochs"] > 1
+        _autograd_fit(ref, batch, y, rng_ref)
+        assert rng_ours.bit_generator.state == rng_ref.bit_generator.state
+        theirs = ref.state_dict()
+        for name, value in ours.state_dict().items():
+            assert torch.equal(value, theirs[name]), name
+
+
+def test_a_fit_gives_the_parameters_their_own_storage_back():
+    model, batch, y = _setup("four_rooms", "potential", {}, 40)
+    before = [p.data_ptr() for p in model.parameters()]
+    fit_reward_model(model, batch, y, np.random.default_rng(0))
+    assert [p.data_ptr() for p in model.parameters()] == before
+    assert all(p.untyped_storage().nbytes() == p.numel() * 4 for p in model.parameters())
+
+
+def test_a_model_with_other_trainable_parameters_is_refused():
+    model, batch, y = _setup("four_rooms", "potential", {}, 20)
+    model.extra = torch.nn.Parameter(torch.zeros(3))
+    with pytest.raises(TypeError, match="weights, biases and offsets"):
+        fit_reward_model(model, batch, y, np.random.default_rng(0))

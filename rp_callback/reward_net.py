@@ -296,7 +296,7 @@ class RewardModel(nn.Module):
     def step_rewards(self, obs: Tensor, actions: Tensor, next_obs: Tensor) -> Tensor:
         """Per-member per-step reward: obs (K?, N, obs_dim) raw -> (K, N)."""
         if self.config.form == "potential":
-            return self.f(self.feat.obs(next_obs)) - self.f(self.feat.obs(obs))
+            return self.f_of(next_obs) - self.f_of(obs)
         return self.f(self.step_inputs(obs, actions, next_obs))
 
     def step_inputs(self, obs: Tensor, actions: Tensor, next_obs: Tensor) -> Tensor:
@@ -385,17 +385,22 @@ class RewardModel(nn.Module):
             r = (r - self.r_mean) / self.r_std
         return r.numpy().astype(np.float32)
 
-    def _phi_of(self, raw: Tensor, optimism: float) -> Tensor:
-        """``_phi`` of raw observations (N, obs_dim); the members run once per distinct row when rows repeat.
+    def f_of(self, raw: Tensor) -> Tensor:
+        """``f`` of raw observations, (K?, N, obs_dim) -> (K, N); without autograd, the members run once per
+        distinct row of an (N, obs_dim) batch whose rows repeat.
 
-        The members' values are spread back to every row before the ensemble statistics, so the result is the
-        same, bit for bit, as evaluating every row.
+        The members' values are spread back to every row, so the result is the same, bit for bit, as
+        evaluating every row (a row's value does not depend on its batch).
         """
-        distinct = _distinct(raw)
+        distinct = None if torch.is_grad_enabled() else _distinct(raw)
         if distinct is None:
-            return self._phi(self.feat.obs(raw), optimism)
+            return self.f(self.feat.obs(raw))
         first, inverse = distinct
-        return self._phi_stats(self.f(self.feat.obs(raw[first]))[:, inverse], optimism)
+        return self.f(self.feat.obs(raw[first]))[:, inverse]
+
+    def _phi_of(self, raw: Tensor, optimism: float) -> Tensor:
+        """``_phi`` of raw observations (N, obs_dim), through ``f_of``."""
+        return self._phi_stats(self.f_of(raw), optimism)
 
     def _phi(self, feats: Tensor, optimism: float) -> Tensor:
         """The potential paid to the agent, ensemble mean (+ optimism * std) of Phi; (N, in) -> (N,)."""

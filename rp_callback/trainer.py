@@ -213,7 +213,7 @@ def _update_statistics(model: RewardModel, t: dict[str, torch.Tensor], mask: np.
     model.r_mean.copy_(r.mean())
     model.r_std.copy_(r.std(unbiased=False).clamp_min(1e-4) if len(r) > 1 else torch.ones(()))
     if model.config.form == "potential":
-        model.phi_center.copy_(model.f(model.feat.obs(obs)).mean(1))
+        model.phi_center.copy_(model.f_of(obs).mean(1))
     model.n_labels.fill_(n)
 
 

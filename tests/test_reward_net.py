@@ -220,3 +220,17 @@ def test_more_torch_threads_give_the_same_rewards(form):
     finally:
         torch.set_num_threads(before)
     np.testing.assert_array_equal(one, two)
+
+
+def test_repeated_states_are_evaluated_once_with_the_same_values():
+    """``f_of`` (step rewards, the fit's statistics) runs the members once per distinct row of a batch."""
+    m = _model("potential")
+    m.n_labels.fill_(1)
+    rng = np.random.default_rng(0)
+    cells = rng.integers(0, 30, (200, ENV.observation_space.shape[0])).astype(np.float32)
+    o = torch.as_tensor(cells[rng.integers(len(cells), size=3000)])
+    n = torch.as_tensor(cells[rng.integers(len(cells), size=3000)])
+    with torch.no_grad():
+        every_row = m.f(m.feat.obs(o))
+        assert torch.equal(m.f_of(o), every_row)
+        assert torch.equal(m.step_rewards(o, o[:, 0], n), m.f(m.feat.obs(n)) - every_row)

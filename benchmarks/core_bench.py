@@ -36,6 +36,9 @@ from rp_callback.uncertainty import UncertaintyGate
 from rp_callback.window import stack_windows
 
 ENV = FourRoomsEnv()
+# Rounds of the PPO overhead runs: a round's ratio swings by several hundredths with plain PPO's own speed
+# on a shared machine, so the median needs more rounds than SAC's steadier one.
+PPO_ROUNDS = 7
 DEFAULT_THREADS = torch.get_num_threads()  # torch's own choice on this machine, before main() pins it to 1
 
 
@@ -62,11 +65,17 @@ def model(k: int = 5, seed: int = 0) -> RewardModel:
 
 
 def alternate(variants: dict[str, Callable[[int], float]], rounds: int) -> dict[str, list[float]]:
-    """Steps/s of each variant in each of ``rounds``, run in turn so drift on a shared machine hits all alike."""
+    """Steps/s of each variant in each of ``rounds``, run in turn so drift on a shared machine hits all alike.
+
+    Each round starts one variant further along, so no variant always runs first, or always right after
+    the same other one (what a run leaves behind, in caches or in the allocator, then hits all alike too).
+    """
     rates: dict[str, list[float]] = {k: [] for k in variants}
+    names = list(variants)
     for i in range(rounds):
-        for name, run in variants.items():
-            rates[name].append(run(i))
+        for j in range(len(names)):
+            name = names[(i + j) % len(names)]
+            rates[name].append(variants[name](i))
     return rates
 
 
@@ -379,7 +388,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "queue": queue_costs(tmp, a.quick),
             "scaling": scaling(a.quick),
             "scratch_tradeoff": scratch_tradeoff(a.quick),
-            "ppo_overhead": ppo_overhead(4096 if a.quick else 61_440, 1 if a.quick else 5, tmp),
+            "ppo_overhead": ppo_overhead(4096 if a.quick else 61_440, 1 if a.quick else PPO_ROUNDS, tmp),
         }
         if not a.no_hopper:
             results["sac_hopper_overhead"] = sac_hopper_overhead(

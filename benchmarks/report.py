@@ -3,9 +3,9 @@
     python -m benchmarks.report            # after core_bench and callback_profile have written benchmarks/results/
     python -m benchmarks.report --readme   # and write the README's cost section from docs/COST.template.md
 
-Three tables: the core figures against their goals (``core.json``), before and after the profiled fixes
-(``core_before.json`` against ``core_after.json``, two runs minutes apart), and the callback's phases inside a PPO run
-(``callback_profile.json``). ``--readme`` fills the template's ``{name}`` fields (``cost_values``) and replaces
+Four tables: the core figures against their goals (``core.json``), before and after the profiled fixes
+(``core_before.json`` against ``core_after.json``, two runs minutes apart), the callback's phases inside a PPO run
+(``callback_profile.json``), and its own time in profiles of older code (``OLDER_PROFILES``) and of now. ``--readme`` fills the template's ``{name}`` fields (``cost_values``) and replaces
 the README between its two cost markers.
 """
 
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 from pathlib import Path
 from typing import Any
@@ -33,10 +34,19 @@ TITLES = {
 }
 
 
+# Profiles of older code (commit, file), oldest first, each run just before the next on the same machine.
+OLDER_PROFILES = [("3cedb3a", "callback_profile_before.json"), ("f522cc4", "callback_profile_f522cc4.json")]
+
+
+def _r(x: float) -> str:
+    """A steps/s ratio to 3 decimals, rounded down: 0.8997 reads 0.899, never the goal's 0.900."""
+    return f"{math.floor(x * 1000 + 1e-9) / 1000:.3f}"  # the epsilon: 0.95 * 1000 may be 949.99...
+
+
 def _ratio(d: dict[str, Any], name: str) -> str:
     lo, hi = d[f"ratio_{name}_range"]
-    best = f"; best of {d['rounds']}: {d[f'ratio_{name}_best']:.3f}" if f"ratio_{name}_best" in d else ""
-    return f"{d[f'ratio_{name}']:.3f} ({lo:.2f}-{hi:.2f}{best})"
+    best = f"; best of {d['rounds']}: {_r(d[f'ratio_{name}_best'])}" if f"ratio_{name}_best" in d else ""
+    return f"{_r(d[f'ratio_{name}'])} ({lo:.2f}-{hi:.2f}{best})"
 
 
 def core_table(c: dict[str, Any]) -> str:
@@ -150,12 +160,12 @@ def _tradeoff_row(t: dict[str, Any]) -> tuple[str, str, str]:
 def before_after_table(b: dict[str, Any], c: dict[str, Any], label: str) -> str:
     bp, brp, ppo, rp = b["ppo_overhead"], b["rp"], c["ppo_overhead"], c["rp"]
     rows = [
-        ("PPO, frozen RP + gate", f"{bp['ratio_frozen_gating']:.3f}", f"{ppo['ratio_frozen_gating']:.3f}"),
-        ("PPO, retraining inline", f"{bp['ratio_retraining']:.3f}", f"{ppo['ratio_retraining']:.3f}"),
+        ("PPO, frozen RP + gate", _r(bp["ratio_frozen_gating"]), _r(ppo["ratio_frozen_gating"])),
+        ("PPO, retraining inline", _r(bp["ratio_retraining"]), _r(ppo["ratio_retraining"])),
         (
             "PPO, retraining with `background_fit=True` (a thread before, a process after)",
-            f"{bp['ratio_retraining_background']:.3f}",
-            f"{ppo['ratio_retraining_background']:.3f}",
+            _r(bp["ratio_retraining_background"]),
+            _r(ppo["ratio_retraining_background"]),
         ),
         (
             "RP fit from scratch, 2000 windows",
@@ -216,16 +226,23 @@ def phases_table(p: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def own_time_table(before: dict[str, Any], after: dict[str, Any], label: str) -> str:
-    """The callback's own time per variant, two profiles run back to back (the older code first)."""
+def own_time_table(profiles: list[tuple[str, dict[str, Any]]]) -> str:
+    """The callback's own time per variant in each profile, labelled, oldest code first; the last is now's.
+
+    Each older profile was run just before the one after it, on the same machine.
+    """
     from benchmarks.callback_profile import own_time
 
-    lines = [f"| the callback's own time per {after['steps']:,} transitions | before ({label}) | after |"]
-    lines.append("|---|---|---|")
+    steps = profiles[-1][1]["steps"]
+    heads = [f"before ({label})" for label, _ in profiles[:-1]] + ["now"]
+    lines = [f"| the callback's own time per {steps:,} transitions | " + " | ".join(heads) + " |"]
+    lines.append("|---" * (len(profiles) + 1) + "|")
     for v in TITLES:
-        b, a = own_time(before["runs"][v]), own_time(after["runs"][v])
-        pb, pa = before["runs"]["plain"]["seconds"], after["runs"]["plain"]["seconds"]
-        lines.append(f"| {TITLES[v]} | {b:.3f} s ({pb / (pb + b):.3f}) | {a:.3f} s ({pa / (pa + a):.3f}) |")
+        cells = []
+        for _, prof in profiles:
+            own, plain = own_time(prof["runs"][v]), prof["runs"]["plain"]["seconds"]
+            cells.append(f"{own:.3f} s ({plain / (plain + own):.3f})")
+        lines.append(f"| {TITLES[v]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -260,6 +277,11 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
             return "met by one of the two and missed by the other"
         return "missed"
 
+    # The fits before the written-out gradient: the profile of the code at f522cc4, run just before now's.
+    fit_before = json.loads((RESULTS / "callback_profile_f522cc4.json").read_text())["runs"]
+    scratch = [r for r in c["scratch_tradeoff"]["rows"] if r["min_rel_improvement"] == 0.0]
+    n_train = c["scratch_tradeoff"]["windows"] - round(0.2 * c["scratch_tradeoff"]["windows"])
+    updates_per_epoch = max(-(-n_train // 128), 10)  # RewardNetConfig's batch_size and min_updates_per_epoch
     # The learning cost of cheaper fits: the four-rooms study's 200-label condition, default and coarse fits.
     default = json.loads((ROOT / "results/core_optimism/results.json").read_text())["aggregate"]
     coarse = json.loads((ROOT / "results/core_coarsefit/results.json").read_text())["aggregate"]
@@ -268,23 +290,34 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
         "success_default_fit": default["feedback-potential-b200-opt05"]["success_mean"],
         "success_coarse_fit": coarse["feedback-potential-b200-opt05-coarsefit"]["success_mean"],
         "ppo_rounds": ppo["rounds"],
+        "plain_rates": f"{min(ppo['rates']['plain']):,.0f}-{max(ppo['rates']['plain']):,.0f}",
         "sac_rounds": sac["rounds"],
-        "frozen_median": f"{ppo['ratio_frozen_gating']:.3f}",
+        "frozen_median": _r(ppo["ratio_frozen_gating"]),
         "frozen_range": band("frozen_gating"),
-        "frozen_best": f"{ppo['ratio_frozen_gating_best']:.3f}",
+        "frozen_best": _r(ppo["ratio_frozen_gating_best"]),
         "frozen_verdict": verdict("frozen_gating", 0.95),
         "frozen_own": frozen_own,
         "plain_s": plain,
         "frozen_own_ratio": plain / (plain + frozen_own),
         "per_sync_ms": 1000 * frozen_own / n_rollouts,
         "per_step_us": 1e6 * per_step / prof["steps"] * 8,
-        "bg_median": f"{ppo['ratio_retraining_background']:.3f}",
+        "bg_median": _r(ppo["ratio_retraining_background"]),
         "bg_range": band("retraining_background"),
-        "bg_best": f"{ppo['ratio_retraining_background_best']:.3f}",
+        "bg_best": _r(ppo["ratio_retraining_background_best"]),
         "bg_verdict": verdict("retraining_background", 0.90),
-        "inline_median": f"{ppo['ratio_retraining']:.3f}",
+        "inline_median": _r(ppo["ratio_retraining"]),
         "fit_inline": runs["retraining"]["phases"]["  sync: fit inline"],
         "join_wait": bg["    of which waiting for the worker's reply"],
+        "join_wait_before": fit_before["retraining_background"]["phases"][
+            "    of which waiting for the worker's reply"
+        ],
+        "fit_inline_before": fit_before["retraining"]["phases"]["  sync: fit inline"],
+        "bg_own": own_time(runs["retraining_background"]),
+        "bg_own_before": own_time(fit_before["retraining_background"]),
+        "scratch_epochs": f"{min(r['epochs'] for r in scratch):.0f}-{max(r['epochs'] for r in scratch):.0f}",
+        "scratch_ms_per_update": statistics.median(
+            1000 * r["seconds"] / (r["epochs"] * updates_per_epoch) for r in scratch
+        ),
         "warm_2000": rp["warm_retrain_2000_windows_s"],
         "warm_verdict": _verdict(rp["warm_retrain_2000_windows_s"], 1.0, higher_is_better=False),
         "scratch_2000": rp["retrain_2000_windows_s"],
@@ -313,10 +346,11 @@ def tables() -> dict[str, str]:
     profile = RESULTS / "callback_profile.json"
     if profile.is_file():
         out["table_phases"] = phases_table(json.loads(profile.read_text()))
-        older = RESULTS / "callback_profile_before.json"
-        if older.is_file():
+        older = [(label, RESULTS / name) for label, name in OLDER_PROFILES if (RESULTS / name).is_file()]
+        if older:
             out["table_own_before_after"] = own_time_table(
-                json.loads(older.read_text()), json.loads(profile.read_text()), "3cedb3a"
+                [(label, json.loads(f.read_text())) for label, f in older]
+                + [("now", json.loads(profile.read_text()))]
             )
     return out
 

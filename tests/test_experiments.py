@@ -190,3 +190,15 @@ def test_scratch_tradeoff_times_both_stopping_rules_and_the_report_reads_it():
     assert rules == {(0.0, 10), (0.01, 5)} and all(r["test_mse"] > 0 for r in t["rows"])
     name, value, _ = report._tradeoff_row(t)
     assert "min_rel_improvement=0.01, patience=5" in name and "MSE" in value
+
+
+def test_benchmark_rounds_rotate_the_order_and_ratios_never_round_up_to_a_goal():
+    from benchmarks import core_bench, report
+
+    order = []
+    runs = {name: (lambda i, name=name: order.append((i, name)) or 1.0) for name in ("a", "b", "c")}
+    rates = core_bench.alternate(runs, 3)
+    assert all(len(v) == 3 for v in rates.values())
+    assert [name for i, name in order if i == 0][0] == "a" and [name for i, name in order if i == 1][0] == "b"
+    assert [sorted(name for i, name in order if i == r) for r in range(3)] == [["a", "b", "c"]] * 3
+    assert report._r(0.89997) == "0.899" and report._r(0.9) == "0.900"

@@ -104,9 +104,9 @@ def fit_reward_model(
 class _FlatParameters:
     """For one fit: the model's trainable tensors become views into one flat vector, with a flat gradient.
 
-    Adam then updates one tensor per step instead of one per layer, the same arithmetic element by element
-    (at these sizes the per-tensor overhead is most of an update's cost). The parameters get their own
-    storage back, with the fitted values, when the block ends.
+    Adam then updates one tensor per step instead of one per weight and bias, the same arithmetic element
+    by element (at these sizes the per-tensor overhead is most of an update's cost). The parameters get
+    their own storage back, with the fitted values, when the block ends.
     """
 
     def __init__(self, model: RewardModel) -> None:
@@ -114,7 +114,11 @@ class _FlatParameters:
         self.params = [*net.weights, *net.biases, model.offset]
         trainable = [p for p in model.parameters() if p.requires_grad]
         if {id(p) for p in trainable} != {id(p) for p in self.params}:
-            raise TypeError("fit_reward_model fits the ensemble's weights, biases and offsets only")
+            raise TypeError(
+                "fit_reward_model trains the ensemble's weights, biases and offsets, all of them and nothing "
+                "else; this model has a trainable parameter added or one of those frozen: fit it with a loop "
+                "of your own, or leave requires_grad as RewardModel sets it"
+            )
         self.param = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in self.params]))
         self.param.grad = torch.zeros_like(self.param)
         sizes = [p.numel() for p in self.params]

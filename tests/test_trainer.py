@@ -152,5 +152,5 @@ def test_a_fit_gives_the_parameters_their_own_storage_back():
 def test_a_model_with_other_trainable_parameters_is_refused():
     model, batch, y = _setup("four_rooms", "potential", {}, 20)
     model.extra = torch.nn.Parameter(torch.zeros(3))
-    with pytest.raises(TypeError, match="weights, biases and offsets"):
+    with pytest.raises(TypeError, match="weights, biases and offsets, all of them"):
         fit_reward_model(model, batch, y, np.random.default_rng(0))

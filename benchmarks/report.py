@@ -18,6 +18,8 @@ import statistics
 from pathlib import Path
 from typing import Any
 
+from rp_callback.config import RewardNetConfig
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 TEMPLATE = ROOT / "docs" / "COST.template.md"
@@ -277,11 +279,12 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
             return "met by one of the two and missed by the other"
         return "missed"
 
-    # The fits before the written-out gradient: the profile of the code at f522cc4, run just before now's.
-    fit_before = json.loads((RESULTS / "callback_profile_f522cc4.json").read_text())["runs"]
+    # The fits before the written-out gradient: the newest older profile, run just before now's.
+    fit_before = json.loads((RESULTS / OLDER_PROFILES[-1][1]).read_text())["runs"]
     scratch = [r for r in c["scratch_tradeoff"]["rows"] if r["min_rel_improvement"] == 0.0]
-    n_train = c["scratch_tradeoff"]["windows"] - round(0.2 * c["scratch_tradeoff"]["windows"])
-    updates_per_epoch = max(-(-n_train // 128), 10)  # RewardNetConfig's batch_size and min_updates_per_epoch
+    net = RewardNetConfig()  # the scratch fits run on its defaults
+    n_train = c["scratch_tradeoff"]["windows"] - round(net.val_fraction * c["scratch_tradeoff"]["windows"])
+    updates_per_epoch = max(-(-n_train // net.batch_size), net.min_updates_per_epoch)
     # The learning cost of cheaper fits: the four-rooms study's 200-label condition, default and coarse fits.
     default = json.loads((ROOT / "results/core_optimism/results.json").read_text())["aggregate"]
     coarse = json.loads((ROOT / "results/core_coarsefit/results.json").read_text())["aggregate"]

@@ -31,19 +31,24 @@ def relabel_replay_buffer(
     t0 = time.perf_counter()
     rb = model.replay_buffer
     assert rb is not None
-    if positions is None:
-        positions = np.arange(rb.buffer_size if rb.full else rb.pos)
-    if len(positions) == 0:
-        return 0.0
-    obs = rb.observations[positions]
-    if rb.optimize_memory_usage:
-        next_obs = rb.observations[(positions + 1) % rb.buffer_size]
+    where: np.ndarray | slice
+    if positions is None:  # every stored row: a slice reads the buffer's arrays without copying them
+        n = rb.buffer_size if rb.full else rb.pos
+        where = slice(0, n)
     else:
-        next_obs = rb.next_observations[positions]
-    actions = rb.actions[positions]
+        n, where = len(positions), positions
+    if n == 0:
+        return 0.0
+    obs = rb.observations[where]
+    if rb.optimize_memory_usage:
+        rows = np.arange(n) if positions is None else positions
+        next_obs = rb.observations[(rows + 1) % rb.buffer_size]
+    else:
+        next_obs = rb.next_observations[where]
+    actions = rb.actions[where]
     if isinstance(model.action_space, spaces.Box):
         actions = model.policy.unscale_action(actions)  # the buffer holds actions scaled to [-1, 1]
-    n, flat = len(positions), len(positions) * rb.n_envs
+    flat = n * rb.n_envs
     # Env-major order, so each env's transitions are consecutive and the model can reuse next_obs[i] = obs[i+1].
     obs, next_obs, actions = (x.swapaxes(0, 1).reshape(flat, -1) for x in (obs, next_obs, actions))
     # One call: the model evaluates in cache-sized chunks itself (reward_net.EVAL_CHUNK).
@@ -52,5 +57,5 @@ def relabel_replay_buffer(
     )
     r_hat[~np.isfinite(r_hat)] = 0.0
     by_position = r_hat.reshape(rb.n_envs, n).T
-    rb.rewards[positions] = env_rewards[positions] + config.reward_scale * by_position
+    rb.rewards[where] = env_rewards[where] + config.reward_scale * by_position
     return (time.perf_counter() - t0) * 1000.0

@@ -134,8 +134,13 @@ class EnsembleMLP(nn.Module):
             self.weights.append(nn.Parameter((torch.rand(k, a, b, generator=generator) * 2 - 1) * bound))
             self.biases.append(nn.Parameter((torch.rand(k, 1, b, generator=generator) * 2 - 1) * bound))
 
-    def forward(self, x: Tensor, inputs: list[Tensor] | None = None) -> Tensor:
-        """The members' outputs; ``inputs``, if given, receives each layer's input (for ``backward``)."""
+    def forward(
+        self, x: Tensor, inputs: list[Tensor] | None = None, side_by_side: Tensor | None = None
+    ) -> Tensor:
+        """The members' outputs; ``inputs``, if given, receives each layer's input (for ``backward``).
+
+        ``side_by_side``: ``first_weights()``, computed once by a caller that evaluates many batches.
+        """
         # Without autograd the adds and ReLUs run in place: the same values, bit for bit, and no fresh
         # activation tensor per op (above glibc's mmap threshold a fresh allocation faults in new pages).
         inplace = not torch.is_grad_enabled()
@@ -144,14 +149,21 @@ class EnsembleMLP(nn.Module):
             if inputs is not None:
                 inputs.append(x)
             if x.dim() == 2:  # input shared by all members: one matmul against their weights side by side
-                k, d_in, d_out = w.shape
-                x = (x @ w.permute(1, 0, 2).reshape(d_in, k * d_out)).reshape(-1, k, d_out).transpose(0, 1)
+                k, _, d_out = w.shape
+                wide = side_by_side if side_by_side is not None else self.first_weights()
+                x = (x @ wide).reshape(-1, k, d_out).transpose(0, 1)
                 x = x.add_(b) if inplace else x + b
             else:
                 x = torch.baddbmm(b, x, w)
             if i < last:
                 x = x.relu_() if inplace else torch.relu(x)
         return x.squeeze(-1)
+
+    def first_weights(self) -> Tensor:
+        """The first layer's weights of every member side by side, (in, K * hidden), for an input they share."""
+        w = self.weights[0]
+        k, d_in, d_out = w.shape
+        return w.permute(1, 0, 2).reshape(d_in, k * d_out)
 
     def backward(
         self,
@@ -202,10 +214,17 @@ class RandomFourierPrior(nn.Module):
             "a", torch.randn(k, n_features, 1, generator=generator) * math.sqrt(2.0 / n_features)
         )
 
-    def forward(self, x: Tensor) -> Tensor:
+    def side_by_side(self) -> Tensor:
+        """Every member's feature weights side by side, (in, K * F), for an input they share."""
+        k, d_in, f = self.w.shape
+        return self.w.permute(1, 0, 2).reshape(d_in, k * f)
+
+    def forward(self, x: Tensor, side_by_side: Tensor | None = None) -> Tensor:
+        """The members' prior values, (K, N); ``side_by_side`` as ``EnsembleMLP.forward``'s."""
         if x.dim() == 2:  # shared input: one matmul against every member's features side by side
-            k, d_in, f = self.w.shape
-            z = (x @ self.w.permute(1, 0, 2).reshape(d_in, k * f)).reshape(-1, k, f).transpose(0, 1)
+            k, _, f = self.w.shape
+            wide = side_by_side if side_by_side is not None else self.side_by_side()
+            z = (x @ wide).reshape(-1, k, f).transpose(0, 1)
             z = z + self.b if z.requires_grad else z.add_(self.b)
         else:
             z = torch.baddbmm(self.b, x, self.w)
@@ -275,16 +294,23 @@ class RewardModel(nn.Module):
         chunk = EVAL_CHUNK * torch.get_num_threads()
         if n > chunk and not torch.is_grad_enabled():
             parts = torch.tensor_split(x, -(-n // chunk), dim=-2)  # balanced: no chunk below half
-            return torch.cat([self._f(part) for part in parts], dim=-1)
+            # A shared input's side-by-side weights are laid out once, not once per chunk (the same values).
+            wide = (self.net.first_weights(), self.prior.side_by_side()) if x.dim() == 2 else (None, None)
+            return torch.cat([self._f(part, wide=wide) for part in parts], dim=-1)
         return self._f(x)
 
-    def _f(self, x: Tensor, inputs: list[Tensor] | None = None) -> Tensor:
-        out = self.net(x, inputs)
+    def _f(
+        self,
+        x: Tensor,
+        inputs: list[Tensor] | None = None,
+        wide: tuple[Tensor | None, Tensor | None] = (None, None),
+    ) -> Tensor:
+        out = self.net(x, inputs, wide[0])
         if self.config.prior_scale != 0:
             if torch.is_grad_enabled():
-                out = out + self.prior_scale * self.prior(x)
+                out = out + self.prior_scale * self.prior(x, wide[1])
             else:  # the same two roundings, without two temporaries
-                out = out.add_(self.prior(x).mul_(self.prior_scale))
+                out = out.add_(self.prior(x, wide[1]).mul_(self.prior_scale))
         return out
 
     @property

@@ -12,6 +12,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from experiments.envs import FourRoomsEnv
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
+from rp_callback.config import FeedbackConfig
+from rp_callback.relabel import relabel_replay_buffer
 from rp_callback.trainer import LabelSet, fit_reward_model
 
 
@@ -185,6 +187,42 @@ def test_off_policy_replay_buffer_is_relabelled_after_each_update(tmp_path):
     fb._env_rewards[:n] = 1.0
     model.learn(200, callback=fb, reset_num_timesteps=False)
     assert (fb._env_rewards[:n] == 1.0).all()
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+@pytest.mark.parametrize("optimize_memory_usage", [False, True])
+@pytest.mark.parametrize("full", [False, True])
+def test_relabelling_every_row_rewrites_rewards_only(n_envs, optimize_memory_usage, full):
+    """A full relabel reads the buffer without copying it: same rewards as by position, nothing else moved."""
+    kw = {"optimize_memory_usage": True, "replay_buffer_kwargs": {"handle_timeout_termination": False}}
+    env = make_vec_env(PointEnv, n_envs=n_envs, seed=0)
+    model = _sac(env, buffer_size=64, **(kw if optimize_memory_usage else {}))
+    rb, rng = model.replay_buffer, np.random.default_rng(0)
+    for key in ("observations", "next_observations", "actions"):
+        x = getattr(rb, key, None)  # no next_observations with optimize_memory_usage
+        if x is not None:
+            x[:] = rng.uniform(-1, 1, x.shape)
+    n = rb.buffer_size if full else rb.buffer_size - 7  # SB3 splits buffer_size over the envs
+    rb.full, rb.pos = full, 13 if full else n
+    rm = RewardModel(model.observation_space, model.action_space, RewardNetConfig(form="sas"))
+    rm.n_labels.fill_(1)
+    config, env_rewards = FeedbackConfig(), rng.normal(size=(rb.buffer_size, n_envs)).astype(np.float32)
+    keys = ("observations", "next_observations", "actions")
+    stored = {k: copy.deepcopy(getattr(rb, k, None)) for k in keys}
+    relabel_replay_buffer(model, env_rewards, rm, config)
+    every = rb.rewards.copy()
+    rb.rewards[:] = 0.0
+    relabel_replay_buffer(model, env_rewards, rm, config, positions=np.arange(n))
+    np.testing.assert_array_equal(rb.rewards, every)
+    assert (every[n:] == 0).all() and np.abs(every[:n]).sum() > 0
+    rows = np.arange(n)
+    nxt = rb.observations[(rows + 1) % rb.buffer_size] if optimize_memory_usage else rb.next_observations[:n]
+    steps = (rb.observations[:n], model.policy.unscale_action(rb.actions[:n]), nxt)
+    r_hat = rm.agent_reward(*(x.swapaxes(0, 1).reshape(n * n_envs, -1) for x in steps))
+    expected = env_rewards[:n] + config.reward_scale * r_hat.reshape(n_envs, n).T
+    np.testing.assert_allclose(every[:n], expected, rtol=1e-5, atol=1e-6)
+    for k, v in stored.items():
+        np.testing.assert_array_equal(getattr(rb, k, None), v)
 
 
 class _PolicySpy(BaseCallback):

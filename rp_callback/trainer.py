@@ -13,6 +13,8 @@ from rp_callback.faults import crash_point
 from rp_callback.reward_net import RewardModel, _to_tensors, window_endpoints
 from rp_callback.window import Window, stack_windows
 
+SMALLEST_NORMAL = torch.finfo(torch.float32).tiny  # below it (and above 0), a float32 is subnormal
+
 
 def fit_reward_model(
     model: RewardModel,
@@ -80,6 +82,8 @@ def fit_reward_model(
                 opt.step()
                 losses.append(loss.item() / k)
             crash_point("fit")
+            state = opt.state[flat.param]
+            _flush_subnormals(flat.param.data, state["exp_avg"], state["exp_avg_sq"])
             train_loss = float(np.mean(losses))
             monitor = _mse(model, t, y, val_idx) if n_val else train_loss
             if monitor < best_loss * (1.0 - cfg.min_rel_improvement):
@@ -99,6 +103,19 @@ def fit_reward_model(
         "n_val": float(n_val),
         "seconds": time.perf_counter() - t0,
     }
+
+
+def _flush_subnormals(*tensors: torch.Tensor) -> None:
+    """Sets the subnormal entries (0 < |x| < 1.2e-38) of each tensor to zero, in place.
+
+    A member's dead unit gets no gradient, so Adam's running mean of it decays by ``beta1`` a step, and after
+    some hundred steps it and the weight it moves are subnormal. The CPU computes with subnormals through a
+    slow microcode path: a long fit (thousands of steps) can take several times as long, and so does
+    every forward afterwards. Zero instead costs nothing, and is the value these entries add to any output
+    (they are far below a float's rounding of the sums they join).
+    """
+    for x in tensors:
+        x.masked_fill_(x.abs() < SMALLEST_NORMAL, 0.0)
 
 
 class _FlatParameters:

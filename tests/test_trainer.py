@@ -13,8 +13,10 @@ from labeller.scorer import SimulatedScorer
 from rp_callback.config import RewardNetConfig
 from rp_callback.reward_net import RewardModel, _to_tensors, window_endpoints
 from rp_callback.trainer import (
+    SMALLEST_NORMAL,
     LabelSet,
     _FlatParameters,
+    _flush_subnormals,
     _loss_and_gradients,
     _mse,
     _net_inputs,
@@ -22,6 +24,7 @@ from rp_callback.trainer import (
     _update_statistics,
     fit_reward_model,
 )
+from rp_callback.window import stack_windows
 
 ENV = FourRoomsEnv()
 BOX_OBS = spaces.Box(-np.inf, np.inf, (11,), np.float32)  # unbounded: standardised on the labelled steps
@@ -92,6 +95,8 @@ def _autograd_fit(model, batch, targets, rng):
             loss.backward()
             opt.step()
             losses.append(loss.item() / k)
+        for q in model.parameters():  # subnormals to zero, as the fit does at each epoch's end
+            _flush_subnormals(q.data, opt.state[q]["exp_avg"], opt.state[q]["exp_avg_sq"])
         monitor = _mse(model, t, y, val_idx) if n_val else float(np.mean(losses))
         if monitor < best_loss:
             best_loss, best_state, bad = monitor, copy.deepcopy(model.state_dict()), 0
@@ -154,3 +159,39 @@ def test_a_model_with_other_trainable_parameters_is_refused():
     model.extra = torch.nn.Parameter(torch.zeros(3))
     with pytest.raises(TypeError, match="weights, biases and offsets, all of them"):
         fit_reward_model(model, batch, y, np.random.default_rng(0))
+
+
+def _subnormal(x):
+    return int(((x.abs() > 0) & (x.abs() < SMALLEST_NORMAL)).sum())
+
+
+def test_a_fit_leaves_no_subnormal_and_predicts_what_keeping_them_would(monkeypatch):
+    """Dead units' weights decay into subnormals, which the CPU computes with slowly: the fit zeroes them."""
+    import rp_callback.trainer as trainer
+
+    model, batch, y = _setup("four_rooms", "potential", {}, 80)
+    with torch.no_grad():  # two dead hidden units whose weights have decayed to subnormals
+        model.net.weights[1][:, :, :2] = 1e-39
+        model.net.weights[2][:, :2] = -1e-39
+        model.net.biases[1][..., :2] = -1.0
+    kept = copy.deepcopy(model)
+    fit_reward_model(model, batch, y, np.random.default_rng(0))
+    assert sum(_subnormal(p) for p in model.parameters()) == 0
+    monkeypatch.setattr(trainer, "_flush_subnormals", lambda *tensors: None)
+    fit_reward_model(kept, batch, y, np.random.default_rng(0))
+    assert sum(_subnormal(p) for p in kept.parameters()) > 0
+    probe = stack_windows(random_four_rooms_windows(200, seed=9))
+    for a, b in zip(model.predict_windows(probe), kept.predict_windows(probe), strict=True):
+        np.testing.assert_array_equal(a, b)
+    real = probe["mask"]
+    steps = (probe["obs"][real], probe["actions"][real], probe["next_obs"][real])
+    np.testing.assert_array_equal(model.agent_reward(*steps), kept.agent_reward(*steps))
+
+
+def test_flushing_zeroes_subnormals_only():
+    x = torch.tensor(
+        [0.0, -0.0, 1e-39, -1e-39, SMALLEST_NORMAL, -SMALLEST_NORMAL, 1.0, float("nan"), float("inf")]
+    )
+    _flush_subnormals(x)
+    expected = [0.0, -0.0, 0.0, 0.0, SMALLEST_NORMAL, -SMALLEST_NORMAL, 1.0, float("nan"), float("inf")]
+    np.testing.assert_array_equal(x.numpy(), np.array(expected, dtype=np.float32))

@@ -200,6 +200,8 @@ def rp_costs(quick: bool, hopper: bool = True) -> dict[str, Any]:
             warm.append(fit_reward_model(m, *more.batch(), np.random.default_rng(1))["seconds"])
         out[f"retrain_{n}_windows_s"] = float(np.median(fresh))
         out[f"warm_retrain_{n}_windows_s"] = float(np.median(warm))  # what the callback does: 10% new labels
+        out[f"retrain_{n}_windows_s_by_seed"] = fresh
+        out[f"warm_retrain_{n}_windows_s_by_seed"] = warm
     m = model()
     fit_reward_model(m, *labelled(200).batch(), np.random.default_rng(0))
     batch = stack_windows(random_windows(5000, seed=7))
@@ -319,6 +321,55 @@ def relabel_100k(m: RewardModel) -> float:
     return relabel_replay_buffer(algo, np.zeros_like(rb.rewards), m, FeedbackConfig())
 
 
+def subnormal_flush(quick: bool) -> dict[str, Any]:
+    """Fits from scratch with the fit's zeroing of subnormals and without it, in turn in this process.
+
+    Per seed: seconds and epochs of each, the subnormal parameters the unzeroed fit leaves, and whether
+    the two fitted models give the same window predictions and agent rewards, bit for bit.
+    """
+    from unittest import mock
+
+    import rp_callback.trainer as trainer
+
+    n = 500 if quick else 2000
+    labels = labelled(n, seed=n)
+    probe = stack_windows(random_windows(1000, seed=5))
+    real = probe["mask"]
+    steps = (probe["obs"][real], probe["actions"][real], probe["next_obs"][real])
+    rows = []
+    for s in range(1 if quick else 3):
+        fits: dict[bool, tuple[dict[str, float], RewardModel]] = {}
+        for zeroed in (True, False) if s % 2 == 0 else (False, True):
+            m = model(seed=s)
+            with mock.patch.object(
+                trainer, "_flush_subnormals", trainer._flush_subnormals if zeroed else _keep
+            ):
+                fits[zeroed] = fit_reward_model(m, *labels.batch(), np.random.default_rng(0)), m
+        (on, m_on), (off, m_off) = fits[True], fits[False]
+        same = all(
+            np.array_equal(x, y)
+            for x, y in zip(m_on.predict_windows(probe), m_off.predict_windows(probe), strict=True)
+        ) and np.array_equal(m_on.agent_reward(*steps), m_off.agent_reward(*steps))
+        tiny = trainer.SMALLEST_NORMAL
+        rows.append(
+            {
+                "seed": s,
+                "seconds_zeroed": on["seconds"],
+                "seconds_kept": off["seconds"],
+                "epochs": [on["epochs"], off["epochs"]],
+                "subnormal_parameters_kept": sum(
+                    int(((p.abs() > 0) & (p.abs() < tiny)).sum()) for p in m_off.parameters()
+                ),
+                "same_outputs": bool(same),
+            }
+        )
+    return {"windows": n, "rows": rows}
+
+
+def _keep(*tensors: torch.Tensor) -> None:
+    """In place of the fit's zeroing of subnormals: keeps them."""
+
+
 # --- 3. queue costs ----------------------------------------------------------------------------------------
 def queue_costs(tmp: Path, quick: bool) -> dict[str, Any]:
     q = FeedbackQueue(tmp / "bench_queue.sqlite")
@@ -388,6 +439,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "queue": queue_costs(tmp, a.quick),
             "scaling": scaling(a.quick),
             "scratch_tradeoff": scratch_tradeoff(a.quick),
+            "subnormal_flush": subnormal_flush(a.quick),
             "ppo_overhead": ppo_overhead(4096 if a.quick else 61_440, 1 if a.quick else PPO_ROUNDS, tmp),
         }
         if not a.no_hopper:
@@ -419,7 +471,7 @@ def format_report(r: dict[str, Any]) -> str:
         )
     lines.append(f"| fit worker start, once per process (s) | {ppo['fit_worker_start_s']:.1f} | |")
     for k, v in rp.items():
-        if k != "goal":
+        if k != "goal" and not isinstance(v, list):  # per-seed lists: in the JSON only
             goal = rp["goal"].get(k, "")
             lines.append(f"| {k} | {v:.3g} | {'<= ' + str(goal) if goal != '' else ''} |")
     lines.append(f"| queue enqueue (windows/s) | {q['enqueue_windows_per_s']:.0f} | |")

@@ -192,6 +192,18 @@ def test_scratch_tradeoff_times_both_stopping_rules_and_the_report_reads_it():
     assert "min_rel_improvement=0.01, patience=5" in name and "MSE" in value
 
 
+def test_subnormal_benchmark_fits_both_ways_and_puts_the_fit_back():
+    import rp_callback.trainer as trainer
+    from benchmarks import core_bench
+
+    zeroing = trainer._flush_subnormals
+    t = core_bench.subnormal_flush(quick=True)
+    assert trainer._flush_subnormals is zeroing
+    (row,) = t["rows"]
+    assert row["seconds_zeroed"] > 0 and row["seconds_kept"] > 0 and row["same_outputs"]
+    assert row["epochs"][0] == row["epochs"][1]
+
+
 def test_benchmark_rounds_rotate_the_order_and_ratios_never_round_up_to_a_goal():
     from benchmarks import core_bench, report
 

@@ -285,6 +285,8 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
     net = RewardNetConfig()  # the scratch fits run on its defaults
     n_train = c["scratch_tradeoff"]["windows"] - round(net.val_fraction * c["scratch_tradeoff"]["windows"])
     updates_per_epoch = max(-(-n_train // net.batch_size), net.min_updates_per_epoch)
+    # The fit's zeroing of subnormals, against keeping them: the seed where they cost the most.
+    sub = max(c["subnormal_flush"]["rows"], key=lambda r: r["seconds_kept"] - r["seconds_zeroed"])
     # The learning cost of cheaper fits: the four-rooms study's 200-label condition, default and coarse fits.
     default = json.loads((ROOT / "results/core_optimism/results.json").read_text())["aggregate"]
     coarse = json.loads((ROOT / "results/core_coarsefit/results.json").read_text())["aggregate"]
@@ -324,6 +326,17 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
         "warm_2000": rp["warm_retrain_2000_windows_s"],
         "warm_verdict": _verdict(rp["warm_retrain_2000_windows_s"], 1.0, higher_is_better=False),
         "scratch_2000": rp["retrain_2000_windows_s"],
+        "scratch_2000_seeds": " / ".join(f"{x:.1f}" for x in rp["retrain_2000_windows_s_by_seed"]),
+        "sub_windows": c["subnormal_flush"]["windows"],
+        "sub_seed": sub["seed"],
+        "sub_count": f"{sub['subnormal_parameters_kept']:,}",
+        "sub_kept": sub["seconds_kept"],
+        "sub_zeroed": sub["seconds_zeroed"],
+        "sub_same": (
+            "the same outputs, bit for bit, on every seed"
+            if all(r["same_outputs"] for r in c["subnormal_flush"]["rows"])
+            else "outputs differ on some seed"
+        ),
         "tradeoff": tradeoff,
         "relabel_1": rp["relabel_100k_hopper_sas_ms"],
         "relabel_1_verdict": _verdict(rp["relabel_100k_hopper_sas_ms"], 150, higher_is_better=False),

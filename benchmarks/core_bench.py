@@ -2,6 +2,8 @@
 
     python -m benchmarks.core_bench            # full (a few minutes on 2 cores)
     python -m benchmarks.core_bench --quick    # smoke run
+    python -m benchmarks.core_bench --ppo-only 15 --out benchmarks/results/ppo_overhead_15.json
+                                               # the PPO overhead alone, over more rounds (about 10 minutes)
 
 Speed figures are ratios against a baseline run in the same process, alternating, same seed. Prints a table
 and writes ``benchmarks/results/core.json``.
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from collections.abc import Callable
@@ -429,12 +432,27 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default="benchmarks/results/core.json")
     p.add_argument("--no-hopper", action="store_true", help="skip the SAC Hopper overhead (needs mujoco)")
+    p.add_argument(
+        "--ppo-only",
+        type=int,
+        metavar="ROUNDS",
+        help="only the PPO overhead, over ROUNDS rounds (to --out; core.json's figures stay as they are)",
+    )
     a = p.parse_args(argv)
     torch.set_num_threads(1)
+    if a.ppo_only:
+        if a.out == p.get_default("out"):
+            p.error("--ppo-only writes a file of its own: give --out")
+        with tempfile.TemporaryDirectory() as d:
+            only = {"machine": _machine(), "ppo_overhead": ppo_overhead(61_440, a.ppo_only, Path(d))}
+        Path(a.out).write_text(json.dumps(only, indent=2))
+        print(f"| PPO frozen RP + gate | {_ratio(only['ppo_overhead'], 'frozen_gating')} |")
+        print(f"| PPO retraining, child process | {_ratio(only['ppo_overhead'], 'retraining_background')} |")
+        return only
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         results = {
-            "machine": {"torch_threads": torch.get_num_threads(), "cpu_count": __import__("os").cpu_count()},
+            "machine": _machine(),
             "rp": rp_costs(a.quick, hopper=not a.no_hopper),
             "queue": queue_costs(tmp, a.quick),
             "scaling": scaling(a.quick),
@@ -451,6 +469,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out.write_text(json.dumps(results, indent=2))
     print(format_report(results))
     return results
+
+
+def _machine() -> dict[str, Any]:
+    return {"torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()}
 
 
 def format_report(r: dict[str, Any]) -> str:

@@ -38,6 +38,8 @@ TITLES = {
 
 # Profiles of older code (commit, file), oldest first, each run just before the next on the same machine.
 OLDER_PROFILES = [("3cedb3a", "callback_profile_before.json"), ("f522cc4", "callback_profile_f522cc4.json")]
+# The PPO overhead alone over more rounds (`core_bench --ppo-only 15 --out ...`), beside core.json's 7.
+LONG_PPO = "ppo_overhead_15.json"
 
 
 def _r(x: float) -> str:
@@ -285,6 +287,7 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
     net = RewardNetConfig()  # the scratch fits run on its defaults
     n_train = c["scratch_tradeoff"]["windows"] - round(net.val_fraction * c["scratch_tradeoff"]["windows"])
     updates_per_epoch = max(-(-n_train // net.batch_size), net.min_updates_per_epoch)
+    long = json.loads((RESULTS / LONG_PPO).read_text())["ppo_overhead"]
     # The fit's zeroing of subnormals, against keeping them: the seed where they cost the most.
     sub = max(c["subnormal_flush"]["rows"], key=lambda r: r["seconds_kept"] - r["seconds_zeroed"])
     # The learning cost of cheaper fits: the four-rooms study's 200-label condition, default and coarse fits.
@@ -295,6 +298,11 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
         "success_default_fit": default["feedback-potential-b200-opt05"]["success_mean"],
         "success_coarse_fit": coarse["feedback-potential-b200-opt05-coarsefit"]["success_mean"],
         "ppo_rounds": ppo["rounds"],
+        "long_rounds": long["rounds"],
+        "long_frozen": _ratio(long, "frozen_gating"),
+        "long_bg": _ratio(long, "retraining_background"),
+        "long_inline": _ratio(long, "retraining"),
+        "long_plain_rates": f"{min(long['rates']['plain']):,.0f}-{max(long['rates']['plain']):,.0f}",
         "plain_rates": f"{min(ppo['rates']['plain']):,.0f}-{max(ppo['rates']['plain']):,.0f}",
         "sac_rounds": sac["rounds"],
         "frozen_median": _r(ppo["ratio_frozen_gating"]),

@@ -204,6 +204,14 @@ def test_subnormal_benchmark_fits_both_ways_and_puts_the_fit_back():
     assert row["epochs"][0] == row["epochs"][1]
 
 
+def test_the_ppo_only_benchmark_never_overwrites_core_json(capsys):
+    from benchmarks import core_bench
+
+    with pytest.raises(SystemExit):
+        core_bench.main(["--ppo-only", "1"])
+    assert "give --out" in capsys.readouterr().err
+
+
 def test_benchmark_rounds_rotate_the_order_and_ratios_never_round_up_to_a_goal():
     from benchmarks import core_bench, report
 

@@ -111,8 +111,8 @@ def _flush_subnormals(*tensors: torch.Tensor) -> None:
     A member's dead unit gets no gradient, so Adam's running mean of it decays by ``beta1`` a step, and after
     some hundred steps it and the weight it moves are subnormal. The CPU computes with subnormals through a
     slow microcode path: a long fit (thousands of steps) can take several times as long, and so does
-    every forward afterwards. Zero instead costs nothing, and is the value these entries add to any output
-    (they are far below a float's rounding of the sums they join).
+    every forward afterwards. Zero instead costs nothing and, with activations of ordinary size, is what
+    these entries add to any output: they are far below a float's rounding of the sums they join.
     """
     for x in tensors:
         x.masked_fill_(x.abs() < SMALLEST_NORMAL, 0.0)

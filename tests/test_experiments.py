@@ -204,9 +204,10 @@ def test_subnormal_benchmark_fits_both_ways_and_puts_the_fit_back():
     assert row["epochs"][0] == row["epochs"][1]
 
 
-def test_the_ppo_only_benchmark_never_overwrites_core_json(capsys):
+def test_the_ppo_only_benchmark_never_overwrites_core_json(capsys, monkeypatch):
     from benchmarks import core_bench
 
+    monkeypatch.setattr(core_bench, "ppo_overhead", lambda *a: pytest.fail("ran instead of refusing"))
     with pytest.raises(SystemExit):
         core_bench.main(["--ppo-only", "1"])
     assert "give --out" in capsys.readouterr().err

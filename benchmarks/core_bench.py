@@ -353,16 +353,13 @@ def subnormal_flush(quick: bool) -> dict[str, Any]:
             np.array_equal(x, y)
             for x, y in zip(m_on.predict_windows(probe), m_off.predict_windows(probe), strict=True)
         ) and np.array_equal(m_on.agent_reward(*steps), m_off.agent_reward(*steps))
-        tiny = trainer.SMALLEST_NORMAL
         rows.append(
             {
                 "seed": s,
                 "seconds_zeroed": on["seconds"],
                 "seconds_kept": off["seconds"],
                 "epochs": [on["epochs"], off["epochs"]],
-                "subnormal_parameters_kept": sum(
-                    int(((p.abs() > 0) & (p.abs() < tiny)).sum()) for p in m_off.parameters()
-                ),
+                "subnormal_parameters_kept": trainer.subnormal_count(*m_off.parameters()),
                 "same_outputs": bool(same),
             }
         )

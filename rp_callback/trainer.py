@@ -118,6 +118,11 @@ def _flush_subnormals(*tensors: torch.Tensor) -> None:
         x.masked_fill_(x.abs() < SMALLEST_NORMAL, 0.0)
 
 
+def subnormal_count(*tensors: torch.Tensor) -> int:
+    """How many entries of the tensors are subnormal (what ``_flush_subnormals`` sets to zero)."""
+    return sum(int(((x.abs() > 0) & (x.abs() < SMALLEST_NORMAL)).sum()) for x in tensors)
+
+
 class _FlatParameters:
     """For one fit: the model's trainable tensors become views into one flat vector, with a flat gradient.
 

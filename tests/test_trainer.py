@@ -23,6 +23,7 @@ from rp_callback.trainer import (
     _returns,
     _update_statistics,
     fit_reward_model,
+    subnormal_count,
 )
 from rp_callback.window import stack_windows
 
@@ -161,10 +162,6 @@ def test_a_model_with_other_trainable_parameters_is_refused():
         fit_reward_model(model, batch, y, np.random.default_rng(0))
 
 
-def _subnormal(x):
-    return int(((x.abs() > 0) & (x.abs() < SMALLEST_NORMAL)).sum())
-
-
 def test_a_fit_leaves_no_subnormal_and_predicts_what_keeping_them_would(monkeypatch):
     """Dead units' weights decay into subnormals, which the CPU computes with slowly: the fit zeroes them."""
     import rp_callback.trainer as trainer
@@ -176,10 +173,10 @@ def test_a_fit_leaves_no_subnormal_and_predicts_what_keeping_them_would(monkeypa
         model.net.biases[1][..., :2] = -1.0
     kept = copy.deepcopy(model)
     fit_reward_model(model, batch, y, np.random.default_rng(0))
-    assert sum(_subnormal(p) for p in model.parameters()) == 0
+    assert subnormal_count(*model.parameters()) == 0
     monkeypatch.setattr(trainer, "_flush_subnormals", lambda *tensors: None)
     fit_reward_model(kept, batch, y, np.random.default_rng(0))
-    assert sum(_subnormal(p) for p in kept.parameters()) > 0
+    assert subnormal_count(*kept.parameters()) > 0
     probe = stack_windows(random_four_rooms_windows(200, seed=9))
     for a, b in zip(model.predict_windows(probe), kept.predict_windows(probe), strict=True):
         np.testing.assert_array_equal(a, b)

@@ -27,6 +27,8 @@ from rp_callback.config import SCORE_HIGH, SCORE_LOW
 from rp_callback.faults import crash_point
 from rp_callback.window import Window
 
+_LATEST_LABEL_SQL = f"SELECT max(id) FROM {LabelRow.__tablename__}"  # see FeedbackQueue.latest_label_id
+
 
 class UnknownWindowError(KeyError):
     """No window with that id."""
@@ -303,12 +305,25 @@ class FeedbackQueue:
             )
 
     def latest_label_id(self, run_id: int | None = None) -> int:
-        """The newest label's id (0 when there is none): a cheap check before ``labels_since``."""
-        q = select(func.max(LabelRow.id))
-        if run_id is not None:
-            q = q.where(LabelRow.run_id == run_id)
-        with self.engine.connect() as conn:
-            return int(conn.execute(q).scalar() or 0)
+        """The newest label's id (0 when there is none): a cheap check before ``labels_since``.
+
+        A trainer asks this at every sync, mostly to learn that nothing changed, so it is one fixed statement
+        on the driver's connection: building and compiling it through SQLAlchemy costs about ten times the
+        query.
+        """
+        sql, params = (
+            (_LATEST_LABEL_SQL, ())
+            if run_id is None
+            else (_LATEST_LABEL_SQL + " WHERE run_id = ?", (run_id,))
+        )
+        conn = self.engine.raw_connection()
+        try:
+            cur = conn.cursor()
+            cur.execute(sql, params)
+            row = cur.fetchone()  # max() always gives one row: NULL when there is no label
+            return int(row[0] or 0) if row is not None else 0
+        finally:
+            conn.close()  # back to the pool
 
     def labels_since(self, after_label_id: int = 0, run_id: int | None = None) -> list[ScoredWindow]:
         """Labels with id > ``after_label_id``, oldest first, each with its window."""

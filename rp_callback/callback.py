@@ -48,8 +48,8 @@ class RolloutRecord:
     def record(self, pos: int, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
         if not self.arrays:
             self.arrays = [np.zeros((self.size, *x.shape), dtype=x.dtype) for x in (obs, actions, next_obs)]
-        for store, x in zip(self.arrays, (obs, actions, next_obs), strict=True):
-            store[pos] = x
+        o, a, x = self.arrays
+        o[pos], a[pos], x[pos] = obs, actions, next_obs
 
     def get(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The first ``n`` steps, flattened env by env to (n_envs * n, ...): each env's steps consecutive."""

@@ -425,8 +425,22 @@ class RewardModel(nn.Module):
         return self.f(self.feat.obs(raw[first]))[:, inverse]
 
     def _phi_of(self, raw: Tensor, optimism: float) -> Tensor:
-        """``_phi`` of raw observations (N, obs_dim), through ``f_of``."""
-        return self._phi_stats(self.f_of(raw), optimism)
+        """``_phi`` of raw observations (N, obs_dim); without autograd, the members and the spread across them
+        run once per distinct row of a batch whose rows repeat (as ``f_of``), with the same values.
+
+        torch's std over the members gives a row the same bits whatever the batch's width, so it runs on the
+        distinct rows, which spares most of its time (its cost is some 25 ns an entry); the mean does not (its
+        rounding moves with the width), and it is cheap, so it runs on every row.
+        """
+        distinct = None if torch.is_grad_enabled() else _distinct(raw)
+        if distinct is None:
+            return self._phi_stats(self.f(self.feat.obs(raw)), optimism)
+        first, inverse = distinct
+        phi = self.f(self.feat.obs(raw[first])) - self.phi_center[:, None]
+        out = phi[:, inverse].mean(0)
+        if optimism:
+            out = out + optimism * phi.std(0, unbiased=False)[inverse]
+        return out
 
     def _phi(self, feats: Tensor, optimism: float) -> Tensor:
         """The potential paid to the agent, ensemble mean (+ optimism * std) of Phi; (N, in) -> (N,)."""

@@ -234,3 +234,25 @@ def test_repeated_states_are_evaluated_once_with_the_same_values():
         every_row = m.f(m.feat.obs(o))
         assert torch.equal(m.f_of(o), every_row)
         assert torch.equal(m.step_rewards(o, o[:, 0], n), m.f(m.feat.obs(n)) - every_row)
+
+
+@pytest.mark.parametrize("k", [1, 2, 5, 10])
+def test_agents_potential_on_repeated_states_is_every_rows(k):
+    """``_phi_of`` (the potential the agent is paid) takes the members' std once per distinct state: the same
+    bits as taking it on every row of ``f_of``'s values, for batches of every width, at 1 and 2 threads."""
+    m = RewardModel(ENV.observation_space, ENV.action_space, RewardNetConfig(ensemble_size=k), seed=k)
+    m.phi_center.copy_(torch.linspace(-0.3, 0.4, k))
+    rng = np.random.default_rng(k)
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for n_cells, n in [(40, 100), (37, 257), (108, 2048), (300, 2047), (500, 10_000)]:
+                cells = rng.integers(0, 30, (n_cells, ENV.observation_space.shape[0])).astype(np.float32)
+                o = torch.as_tensor(cells[rng.integers(n_cells, size=n)])
+                for optimism in (0.0, 0.5, 2.0):
+                    with torch.no_grad():
+                        every_row = m._phi_stats(m.f_of(o), optimism)
+                        assert torch.equal(m._phi_of(o, optimism), every_row), (threads, n, optimism)
+    finally:
+        torch.set_num_threads(before)

@@ -1,18 +1,24 @@
 """Where the callback's time goes inside a PPO four-rooms run: seconds per phase, beside plain PPO's total.
 
-    python -m benchmarks.callback_profile            # frozen RP + gate, and retraining (about 2 minutes)
+    python -m benchmarks.callback_profile            # frozen RP + gate, and retraining (about 4 minutes)
     python -m benchmarks.callback_profile --quick    # smoke run
 
 Each phase is timed by wrapping the method that does it (the wrappers cost about a microsecond a call, so the
 shares are what to read). The callback's own time, the sum of its hooks, beside plain PPO's run time is the
 steadiest estimate of its cost: unlike a ratio of two runs' speeds, it does not move with the other run's luck
-on a shared machine. Writes ``benchmarks/results/callback_profile.json``.
+on a shared machine.
+
+A second part (``split``) runs plain PPO and the frozen-RP variant in turn over several rounds and splits each
+run into SB3's own phases (collecting rollouts, with the policy's forward and the envs' steps in it, and
+training), the callback's hooks and garbage collection: where a run with the callback spends its extra
+time, the hooks' own and what they leave behind. Writes ``benchmarks/results/callback_profile.json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import gc
 import json
 import tempfile
 import time
@@ -27,6 +33,9 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 import experiments  # noqa: F401  (registers FourRooms-v0)
 from benchmarks.core_bench import labelled, model
@@ -72,16 +81,28 @@ OWN = (
 )
 
 
+# SB3's own phases of a PPO run; the policy's forward and the envs' steps happen while it collects rollouts.
+SB3_PHASES: list[tuple[Any, str, str]] = [
+    (OnPolicyAlgorithm, "collect_rollouts", "collecting rollouts"),
+    (ActorCriticPolicy, "forward", "  of which the policy's forward"),
+    (DummyVecEnv, "step_wait", "  of which the envs' steps"),
+    (PPO, "train", "training (PPO.train)"),
+]
+HOOKS = "  of which the callback's hooks"
+GC = "garbage collection (inside the phases above)"
+SPLIT_ROUNDS = 5
+
+
 def own_time(run: dict[str, Any]) -> float:
     """Seconds a profiled run spent inside the callback: the sum of its outermost hooks (``OWN``)."""
     return float(sum(run["phases"].get(k, 0.0) for k in OWN))
 
 
 @contextmanager
-def timed_phases(acc: dict[str, float]) -> Iterator[None]:
-    """Wraps every method of PHASES so its calls add their seconds to ``acc[phase]``."""
+def timed_phases(acc: dict[str, float], phases: list[tuple[Any, str, str]] = PHASES) -> Iterator[None]:
+    """Wraps every method of ``phases`` so its calls add their seconds to ``acc[phase]``."""
     originals = []
-    for owner, name, phase in PHASES:
+    for owner, name, phase in phases:
         if not hasattr(owner, name):  # an older version of the callback (a before/after comparison)
             continue
         fn = getattr(owner, name)
@@ -102,7 +123,26 @@ def timed_phases(acc: dict[str, float]) -> Iterator[None]:
             setattr(owner, name, fn)
 
 
-def profile(steps: int, tmp: Path) -> dict[str, Any]:
+@contextmanager
+def timed_gc(acc: dict[str, float]) -> Iterator[None]:
+    """Adds the seconds of every garbage collection to ``acc[GC]``."""
+
+    started = [0.0]
+
+    def on_gc(phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            started[0] = time.perf_counter()
+        else:
+            acc[GC] += time.perf_counter() - started[0]
+
+    gc.callbacks.append(on_gc)
+    try:
+        yield
+    finally:
+        gc.callbacks.remove(on_gc)
+
+
+def profile(steps: int, tmp: Path, split_rounds: int = SPLIT_ROUNDS) -> dict[str, Any]:
     frozen = model()
     fit_reward_model(frozen, *labelled(200).batch(), np.random.default_rng(0))
     budget = max(10, round(200 * steps / 300_000))
@@ -110,7 +150,7 @@ def profile(steps: int, tmp: Path) -> dict[str, Any]:
 
     made = iter(range(10**6))
 
-    def run(variant: str) -> tuple[float, dict[str, float]]:
+    def run(variant: str, phases: list[tuple[Any, str, str]] = PHASES) -> tuple[float, dict[str, float]]:
         db = (
             tmp / f"{variant}-{next(made)}.sqlite"
         )  # a fresh queue each run: a reused one keeps its spent budget
@@ -128,7 +168,7 @@ def profile(steps: int, tmp: Path) -> dict[str, Any]:
                 label_budget=budget, run_name=variant, background_fit=variant == "retraining_background",
             )  # fmt: skip
         acc: dict[str, float] = defaultdict(float)
-        with timed_phases(acc):
+        with timed_phases(acc, phases), timed_gc(acc):
             t0 = time.perf_counter()
             algo.learn(steps, callback=cb)
             total = time.perf_counter() - t0
@@ -139,7 +179,45 @@ def profile(steps: int, tmp: Path) -> dict[str, Any]:
     for variant in ("plain", "frozen_gating", "retraining", "retraining_background"):
         total, phases = run(variant)
         out["runs"][variant] = {"seconds": total, "phases": phases}
+    out["split"] = split(lambda v: run(v, SB3_PHASES + _hooks()), split_rounds)
     return out
+
+
+def _hooks() -> list[tuple[Any, str, str]]:
+    """The callback's hooks that run inside ``collect_rollouts`` (all of ``OWN`` but start and training end),
+    timed into one phase."""
+    inside = ("_on_step", "_before_returns", "_on_rollout_end")
+    return [(owner, name, HOOKS) for owner, name, _ in PHASES if owner is Callback and name in inside]
+
+
+def split(run: Callable[[str], tuple[float, dict[str, float]]], rounds: int) -> dict[str, Any]:
+    """Plain PPO and the frozen-RP variant in turn (each round starts with the other), split into phases.
+
+    Returns, per variant, each phase's seconds in every round (``"run"`` is the whole ``learn``) and their
+    medians.
+    """
+    names = ("plain", "frozen_gating")
+    rounds_: dict[str, dict[str, list[float]]] = {v: defaultdict(list) for v in names}
+    for i in range(rounds):
+        for v in names[i % 2 :] + names[: i % 2]:
+            total, phases = run(v)
+            rounds_[v]["run"].append(total)
+            for _, _, phase in SB3_PHASES:
+                rounds_[v][phase].append(phases.get(phase, 0.0))
+            for phase in (HOOKS, GC):
+                rounds_[v][phase].append(phases.get(phase, 0.0))
+    return {
+        "rounds": rounds,
+        "seconds": {v: dict(r) for v, r in rounds_.items()},
+        "median": {v: {k: float(np.median(x)) for k, x in r.items()} for v, r in rounds_.items()},
+    }
+
+
+def split_rows(split: dict[str, Any]) -> list[tuple[str, float, float]]:
+    """(phase, plain's median, the frozen-RP variant's median) in table order, nested phases indented."""
+    med = split["median"]
+    order = ["run", SB3_PHASES[0][2], HOOKS, *(p for _, _, p in SB3_PHASES[1:]), GC]
+    return [(k, med["plain"][k], med["frozen_gating"][k]) for k in order]
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -164,6 +242,14 @@ def format_report(r: dict[str, Any]) -> str:
     )
     extra = [f"{runs[v]['seconds'] - plain:+.2f}" for v in names]
     lines.append("| run time beside plain PPO (s) | " + " | ".join(extra) + " |")
+    if "split" in r:
+        lines += [
+            "",
+            f"medians of {r['split']['rounds']} rounds, in turn",
+            "| phase | plain | frozen_gating | difference |",
+        ]
+        lines.append("|---|---|---|---|")
+        lines += [f"| {k} | {a:.3f} | {b:.3f} | {b - a:+.3f} |" for k, a, b in split_rows(r["split"])]
     return "\n".join(lines)
 
 
@@ -174,7 +260,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as d:
-        result = profile(4096 if a.quick else 61_440, Path(d))
+        result = profile(4096 if a.quick else 61_440, Path(d), 1 if a.quick else SPLIT_ROUNDS)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))

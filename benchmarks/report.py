@@ -37,7 +37,13 @@ TITLES = {
 
 
 # Profiles of older code (commit, file), oldest first, each run just before the next on the same machine.
-OLDER_PROFILES = [("3cedb3a", "callback_profile_before.json"), ("f522cc4", "callback_profile_f522cc4.json")]
+OLDER_PROFILES = [
+    ("3cedb3a", "callback_profile_before.json"),
+    ("f522cc4", "callback_profile_f522cc4.json"),
+    ("8e61393", "callback_profile_8e61393.json"),
+]
+# The profile before the written-out gradient, which the retraining prose compares with.
+FIT_BEFORE = "f522cc4"
 # The PPO overhead alone over more rounds (`core_bench --ppo-only 15 --out ...`), beside core.json's 7.
 LONG_PPO = "ppo_overhead_15.json"
 
@@ -208,9 +214,10 @@ def phases_table(p: dict[str, Any]) -> str:
         "|---|" + "---|" * len(names),
     ]
     for phase in [name for _, _, name in PHASES if any(name in runs[v]["phases"] for v in names)]:
-        label = "- " * ((len(phase) - len(phase.lstrip())) // 2) + phase.strip()
         lines.append(
-            f"| {label} | " + " | ".join(f"{runs[v]['phases'].get(phase, 0.0):.3f}" for v in names) + " |"
+            f"| {_nested(phase)} | "
+            + " | ".join(f"{runs[v]['phases'].get(phase, 0.0):.3f}" for v in names)
+            + " |"
         )
     plain = runs["plain"]["seconds"]
     own = [own_time(runs[v]) for v in names]
@@ -250,6 +257,47 @@ def own_time_table(profiles: list[tuple[str, dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
+def _nested(phase: str) -> str:
+    """A phase's name with its indent (two spaces a level) as one "- " a level, for a markdown table."""
+    return "- " * ((len(phase) - len(phase.lstrip())) // 2) + phase.strip()
+
+
+def split_table(p: dict[str, Any]) -> str:
+    """The plain and frozen-RP runs of ``callback_profile``'s split, phase by phase (medians over rounds)."""
+    from benchmarks.callback_profile import split_rows
+
+    sp = p["split"]
+    lines = [
+        f"| phase (seconds per {p['steps']:,} transitions, median of {sp['rounds']} rounds) "
+        f"| plain PPO | {TITLES['frozen_gating']} | difference |",
+        "|---|---|---|---|",
+    ]
+    for phase, a, b in split_rows(sp):
+        label = "whole run" if phase == "run" else _nested(phase)
+        lines.append(f"| {label} | {a:.3f} | {b:.3f} | {b - a:+.3f} |")
+    return "\n".join(lines)
+
+
+def split_figures(sp: dict[str, Any]) -> dict[str, Any]:
+    """The split's differences (frozen RP minus plain, medians) that the prose quotes."""
+    from benchmarks.callback_profile import GC, HOOKS, SB3_PHASES
+
+    diff = {k: sp["median"]["frozen_gating"][k] - sp["median"]["plain"][k] for k in sp["median"]["plain"]}
+    collect, policy, envs, train = (p for _, _, p in SB3_PHASES)
+    return {
+        "split_rounds": sp["rounds"],
+        "split_run": diff["run"],
+        "split_collect": diff[collect],
+        "split_hooks": diff[HOOKS],
+        "split_beyond": diff[collect] - diff[HOOKS],
+        "split_policy": diff[policy],
+        "split_envs": diff[envs],
+        "split_train": diff[train],
+        "split_gc": diff[GC],
+        "split_policy_share": diff[policy] / sp["median"]["plain"][policy],
+    }
+
+
 def _verdict(value: float, goal: float, higher_is_better: bool = True) -> str:
     met = value >= goal if higher_is_better else value <= goal
     return "met" if met else "missed"
@@ -281,8 +329,11 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
             return "met by one of the two and missed by the other"
         return "missed"
 
-    # The fits before the written-out gradient: the newest older profile, run just before now's.
-    fit_before = json.loads((RESULTS / OLDER_PROFILES[-1][1]).read_text())["runs"]
+    # The fits before the written-out gradient.
+    fit_before = json.loads((RESULTS / dict(OLDER_PROFILES)[FIT_BEFORE]).read_text())["runs"]
+    split = split_figures(prof["split"])
+    # The last fixes: the newest older profile, run just before now's.
+    last_before = own_time(json.loads((RESULTS / OLDER_PROFILES[-1][1]).read_text())["runs"]["frozen_gating"])
     scratch = [r for r in c["scratch_tradeoff"]["rows"] if r["min_rel_improvement"] == 0.0]
     net = RewardNetConfig()  # the scratch fits run on its defaults
     n_train = c["scratch_tradeoff"]["windows"] - round(net.val_fraction * c["scratch_tradeoff"]["windows"])
@@ -295,6 +346,7 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
     coarse = json.loads((ROOT / "results/core_coarsefit/results.json").read_text())["aggregate"]
     return {
         **tables,
+        **split,
         "success_default_fit": default["feedback-potential-b200-opt05"]["success_mean"],
         "success_coarse_fit": coarse["feedback-potential-b200-opt05-coarsefit"]["success_mean"],
         "ppo_rounds": ppo["rounds"],
@@ -310,6 +362,9 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
         "frozen_best": _r(ppo["ratio_frozen_gating_best"]),
         "frozen_verdict": verdict("frozen_gating", 0.95),
         "frozen_own": frozen_own,
+        "frozen_own_last": last_before,
+        "frozen_own_cut": 1 - frozen_own / last_before,
+        "last_before": OLDER_PROFILES[-1][0],
         "plain_s": plain,
         "frozen_own_ratio": plain / (plain + frozen_own),
         "per_sync_ms": 1000 * frozen_own / n_rollouts,
@@ -370,6 +425,7 @@ def tables() -> dict[str, str]:
     profile = RESULTS / "callback_profile.json"
     if profile.is_file():
         out["table_phases"] = phases_table(json.loads(profile.read_text()))
+        out["table_split"] = split_table(json.loads(profile.read_text()))
         older = [(label, RESULTS / name) for label, name in OLDER_PROFILES if (RESULTS / name).is_file()]
         if older:
             out["table_own_before_after"] = own_time_table(

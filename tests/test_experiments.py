@@ -223,3 +223,25 @@ def test_benchmark_rounds_rotate_the_order_and_ratios_never_round_up_to_a_goal()
     assert [name for i, name in order if i == 0][0] == "a" and [name for i, name in order if i == 1][0] == "b"
     assert [sorted(name for i, name in order if i == r) for r in range(3)] == [["a", "b", "c"]] * 3
     assert report._r(0.89997) == "0.899" and report._r(0.9) == "0.900"
+
+
+def test_callback_profile_split_alternates_and_the_report_reads_it():
+    """The split runs plain PPO and the frozen-RP variant in turn, each round starting with the other."""
+    from benchmarks import callback_profile as cp
+    from benchmarks import report
+
+    order = []
+    phases = [p for _, _, p in cp.SB3_PHASES] + [cp.HOOKS, cp.GC]
+
+    def run(variant):
+        order.append(variant)
+        extra = 1.0 if variant == "frozen_gating" else 0.0
+        return 10.0 + extra, {p: i + extra for i, p in enumerate(phases)}
+
+    sp = cp.split(run, rounds=3)
+    assert order == ["plain", "frozen_gating", "frozen_gating", "plain", "plain", "frozen_gating"]
+    assert sp["median"]["plain"]["run"] == 10.0 and sp["seconds"]["frozen_gating"]["run"] == [11.0] * 3
+    table = report.split_table({"steps": 61_440, "split": sp})
+    assert "| whole run | 10.000 | 11.000 | +1.000 |" in table
+    figures = report.split_figures(sp)
+    assert figures["split_beyond"] == 0.0 and figures["split_train"] == 1.0

@@ -418,39 +418,40 @@ class RewardModel(nn.Module):
         The members' values are spread back to every row, so the result is the same, bit for bit, as
         evaluating every row (a row's value does not depend on its batch).
         """
+        f, inverse = self._f_distinct(raw)
+        return f if inverse is None else f[:, inverse]
+
+    def _f_distinct(self, raw: Tensor) -> tuple[Tensor, Tensor | None]:
+        """``f`` of the distinct rows of ``raw`` and the index spreading them back to every row (``f_of``), or
+        of every row and None where rows do not repeat enough to pay (or autograd is on)."""
         distinct = None if torch.is_grad_enabled() else _distinct(raw)
         if distinct is None:
-            return self.f(self.feat.obs(raw))
+            return self.f(self.feat.obs(raw)), None
         first, inverse = distinct
-        return self.f(self.feat.obs(raw[first]))[:, inverse]
+        return self.f(self.feat.obs(raw[first])), inverse
 
     def _phi_of(self, raw: Tensor, optimism: float) -> Tensor:
-        """``_phi`` of raw observations (N, obs_dim); without autograd, the members and the spread across them
-        run once per distinct row of a batch whose rows repeat (as ``f_of``), with the same values.
-
-        torch's std over the members gives a row the same bits whatever the batch's width, so it runs on the
-        distinct rows, which spares most of its time (its cost is some 25 ns an entry); the mean does not (its
-        rounding moves with the width), and it is cheap, so it runs on every row.
-        """
-        distinct = None if torch.is_grad_enabled() else _distinct(raw)
-        if distinct is None:
-            return self._phi_stats(self.f(self.feat.obs(raw)), optimism)
-        first, inverse = distinct
-        phi = self.f(self.feat.obs(raw[first])) - self.phi_center[:, None]
-        out = phi[:, inverse].mean(0)
-        if optimism:
-            out = out + optimism * phi.std(0, unbiased=False)[inverse]
-        return out
+        """``_phi`` of raw observations (N, obs_dim); the members and the spread across them run once per
+        distinct row of a batch whose rows repeat (as ``f_of``), with the same values."""
+        return self._phi_stats(*self._f_distinct(raw), optimism=optimism)
 
     def _phi(self, feats: Tensor, optimism: float) -> Tensor:
         """The potential paid to the agent, ensemble mean (+ optimism * std) of Phi; (N, in) -> (N,)."""
-        return self._phi_stats(self.f(feats), optimism)
+        return self._phi_stats(self.f(feats), optimism=optimism)
 
-    def _phi_stats(self, f: Tensor, optimism: float) -> Tensor:
+    def _phi_stats(self, f: Tensor, inverse: Tensor | None = None, *, optimism: float) -> Tensor:
+        """Ensemble mean (+ optimism * std) of Phi from the members' values ``f`` (K, M), for every row, or
+        for the rows ``inverse`` spreads ``f``'s columns to (``_f_distinct``).
+
+        torch's std over the members gives a column the same bits whatever the batch's width, so it is taken
+        before the spread, which spares most of its time (some 25 ns an entry); the mean's rounding moves
+        with the width, so it is taken after (and costs little).
+        """
         phi = f - self.phi_center[:, None]
-        out = phi.mean(0)
+        out = (phi if inverse is None else phi[:, inverse]).mean(0)
         if optimism:
-            out = out + optimism * phi.std(0, unbiased=False)
+            std = phi.std(0, unbiased=False)
+            out = out + optimism * (std if inverse is None else std[inverse])
         return out
 
     # --- persistence ---------------------------------------------------------------------------------------

@@ -252,7 +252,7 @@ def test_agents_potential_on_repeated_states_is_every_rows(k):
                 o = torch.as_tensor(cells[rng.integers(n_cells, size=n)])
                 for optimism in (0.0, 0.5, 2.0):
                     with torch.no_grad():
-                        every_row = m._phi_stats(m.f_of(o), optimism)
+                        every_row = m._phi_stats(m.f_of(o), optimism=optimism)
                         assert torch.equal(m._phi_of(o, optimism), every_row), (threads, n, optimism)
     finally:
         torch.set_num_threads(before)

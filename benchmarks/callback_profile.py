@@ -38,7 +38,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import experiments  # noqa: F401  (registers FourRooms-v0)
-from benchmarks.core_bench import labelled, model
+from benchmarks.core_bench import alternate, labelled, model
 from labeller.queue import FeedbackQueue
 from labeller.scorer import SimulatedScorer
 from rp_callback import TrajectoryFeedbackCallback
@@ -196,16 +196,16 @@ def split(run: Callable[[str], tuple[float, dict[str, float]]], rounds: int) -> 
     Returns, per variant, each phase's seconds in every round (``"run"`` is the whole ``learn``) and their
     medians.
     """
-    names = ("plain", "frozen_gating")
-    rounds_: dict[str, dict[str, list[float]]] = {v: defaultdict(list) for v in names}
-    for i in range(rounds):
-        for v in names[i % 2 :] + names[: i % 2]:
-            total, phases = run(v)
-            rounds_[v]["run"].append(total)
-            for _, _, phase in SB3_PHASES:
-                rounds_[v][phase].append(phases.get(phase, 0.0))
-            for phase in (HOOKS, GC):
-                rounds_[v][phase].append(phases.get(phase, 0.0))
+    phases = ["run", *(p for _, _, p in SB3_PHASES), HOOKS, GC]
+
+    def variant(v: str) -> Callable[[int], tuple[float, dict[str, float]]]:
+        return lambda _: run(v)
+
+    runs = alternate({v: variant(v) for v in ("plain", "frozen_gating")}, rounds)
+    rounds_ = {
+        v: {k: [total if k == "run" else got.get(k, 0.0) for total, got in r] for k in phases}
+        for v, r in runs.items()
+    }
     return {
         "rounds": rounds,
         "seconds": {v: dict(r) for v, r in rounds_.items()},

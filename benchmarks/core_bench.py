@@ -18,7 +18,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -42,6 +42,7 @@ ENV = FourRoomsEnv()
 # Rounds of the PPO overhead runs: a round's ratio swings by several hundredths with plain PPO's own speed
 # on a shared machine, so the median needs more rounds than SAC's steadier one.
 PPO_ROUNDS = 7
+R = TypeVar("R")
 DEFAULT_THREADS = torch.get_num_threads()  # torch's own choice on this machine, before main() pins it to 1
 
 
@@ -67,13 +68,14 @@ def model(k: int = 5, seed: int = 0) -> RewardModel:
     return RewardModel(ENV.observation_space, ENV.action_space, RewardNetConfig(ensemble_size=k), seed=seed)
 
 
-def alternate(variants: dict[str, Callable[[int], float]], rounds: int) -> dict[str, list[float]]:
-    """Steps/s of each variant in each of ``rounds``, run in turn so drift on a shared machine hits all alike.
+def alternate(variants: dict[str, Callable[[int], R]], rounds: int) -> dict[str, list[R]]:
+    """What each variant returns (steps/s, say) in each of ``rounds``, run in turn so drift on a shared
+    machine hits all alike.
 
     Each round starts one variant further along, so no variant always runs first, or always right after
     the same other one (what a run leaves behind, in caches or in the allocator, then hits all alike too).
     """
-    rates: dict[str, list[float]] = {k: [] for k in variants}
+    rates: dict[str, list[R]] = {k: [] for k in variants}
     names = list(variants)
     for i in range(rounds):
         for j in range(len(names)):

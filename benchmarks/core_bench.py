@@ -193,9 +193,6 @@ def sac_hopper_overhead(steps: int, rounds: int) -> dict[str, Any]:
 # --- 2. reward-model costs ---------------------------------------------------------------------------------
 def rp_costs(quick: bool, hopper: bool = True) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    torch.optim.Adam(
-        [torch.zeros(1, requires_grad=True)]
-    )  # the first optimizer imports torch._dynamo (~4 s, once)
     for n in (500,) if quick else (500, 2000):
         labels, more = labelled(n, seed=n), labelled(int(n * 1.1), seed=n)  # the same windows, +10%
         fresh, warm = [], []

@@ -160,7 +160,6 @@ def main(argv: list[str]) -> None:
     torch.set_num_threads(int(argv[0]) if argv else 1)
     inp, out = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # anything printed goes to stderr: stdout carries replies only
-    torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # the first optimizer imports torch._dynamo (s)
     _send(out, READY)
     while True:
         try:

@@ -69,7 +69,7 @@ def fit_reward_model(
     # enough gradient steps before early stopping can end it.
     n_batches = max(-(-n_tr // bs), cfg.min_updates_per_epoch)
     with _FlatParameters(model) as flat:
-        opt = torch.optim.Adam([flat.param], lr=cfg.lr, weight_decay=cfg.weight_decay)
+        opt = _Adam(flat.param, lr=cfg.lr, weight_decay=cfg.weight_decay)
         inputs = _net_inputs(model, t)
         for epoch in range(cfg.max_epochs):
             epochs = epoch + 1
@@ -82,8 +82,7 @@ def fit_reward_model(
                 opt.step()
                 losses.append(loss.item() / k)
             crash_point("fit")
-            state = opt.state[flat.param]
-            _flush_subnormals(flat.param.data, state["exp_avg"], state["exp_avg_sq"])
+            _flush_subnormals(flat.param.data, opt.exp_avg, opt.exp_avg_sq)
             train_loss = float(np.mean(losses))
             monitor = _mse(model, t, y, val_idx) if n_val else train_loss
             if monitor < best_loss * (1.0 - cfg.min_rel_improvement):
@@ -121,6 +120,46 @@ def _flush_subnormals(*tensors: torch.Tensor) -> None:
 def subnormal_count(*tensors: torch.Tensor) -> int:
     """How many entries of the tensors are subnormal (what ``_flush_subnormals`` sets to zero)."""
     return sum(int(((x.abs() > 0) & (x.abs() < SMALLEST_NORMAL)).sum()) for x in tensors)
+
+
+class _Adam:
+    """``torch.optim.Adam`` (L2 weight decay, no amsgrad) for one flat parameter, op for op its single-tensor
+    update, so the same values bit for bit (``tests/test_trainer.py`` checks), in fewer ops.
+
+    At these sizes torch's step costs more in bookkeeping than in arithmetic: in a fit on 2,000 windows this
+    one takes about 0.1 ms off each 1.4 ms update. And torch's first step imports ``torch._dynamo`` (a second
+    or more), which a fit no longer waits for.
+    """
+
+    def __init__(
+        self,
+        param: torch.Tensor,
+        lr: float,
+        weight_decay: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.param, self.lr, self.weight_decay, self.betas, self.eps = param, lr, weight_decay, betas, eps
+        self.exp_avg, self.exp_avg_sq = torch.zeros_like(param), torch.zeros_like(param)
+        self._grad, self._denom = torch.empty_like(param), torch.empty_like(param)  # reused every step
+        self.steps = 0
+
+    @torch.no_grad()
+    def step(self) -> None:
+        """One update from ``param.grad``."""
+        beta1, beta2 = self.betas
+        self.steps += 1
+        p, grad = self.param.data, self.param.grad
+        if grad is None:
+            raise RuntimeError("_Adam.step needs the parameter's gradient; it has none")
+        if self.weight_decay != 0:
+            grad = torch.add(grad, p, alpha=self.weight_decay, out=self._grad)
+        self.exp_avg.lerp_(grad, 1 - beta1)
+        self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        bias_correction1 = 1 - beta1**self.steps
+        bias_correction2 = 1 - beta2**self.steps
+        denom = torch.sqrt(self.exp_avg_sq, out=self._denom).div_(bias_correction2**0.5).add_(self.eps)
+        p.addcdiv_(self.exp_avg, denom, value=-(self.lr / bias_correction1))
 
 
 class _FlatParameters:

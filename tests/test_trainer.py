@@ -15,6 +15,7 @@ from rp_callback.reward_net import RewardModel, _to_tensors, window_endpoints
 from rp_callback.trainer import (
     SMALLEST_NORMAL,
     LabelSet,
+    _Adam,
     _FlatParameters,
     _flush_subnormals,
     _loss_and_gradients,
@@ -145,6 +146,27 @@ def test_a_fit_is_the_autograd_fit_bit_for_bit(env, form, extra):
         theirs = ref.state_dict()
         for name, value in ours.state_dict().items():
             assert torch.equal(value, theirs[name]), name
+
+
+@pytest.mark.parametrize("weight_decay", [0.0, 1e-4, 0.1])
+def test_the_written_out_adam_is_torchs(weight_decay):
+    """Steps on gradients from 1e-3 to 1e3 in size: the same parameters and moments as torch's Adam, every step."""
+    gen = torch.Generator().manual_seed(0)
+    ours = torch.nn.Parameter(torch.randn(1000, generator=gen))
+    theirs = torch.nn.Parameter(ours.detach().clone())
+    opt = _Adam(ours, lr=3e-3, weight_decay=weight_decay)
+    ref = torch.optim.Adam([theirs], lr=3e-3, weight_decay=weight_decay)
+    for i in range(300):
+        grad = torch.randn(1000, generator=gen) * 10.0 ** (i % 7 - 3)
+        ours.grad, theirs.grad = grad.clone(), grad.clone()
+        opt.step()
+        ref.step()
+        assert torch.equal(ours, theirs), i
+    assert torch.equal(opt.exp_avg, ref.state[theirs]["exp_avg"])
+    assert torch.equal(opt.exp_avg_sq, ref.state[theirs]["exp_avg_sq"])
+    ours.grad = None
+    with pytest.raises(RuntimeError, match="needs the parameter's gradient"):
+        opt.step()
 
 
 def test_a_fit_gives_the_parameters_their_own_storage_back():

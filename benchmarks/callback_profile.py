@@ -175,6 +175,9 @@ def profile(steps: int, tmp: Path, split_rounds: int = SPLIT_ROUNDS) -> dict[str
         return total, dict(acc)
 
     run("frozen_gating")  # unmeasured: a first run in a process pays one-off costs (imports, caches)
+    # ... and so does the process's first full garbage collection (about 0.13 s, over everything torch and
+    # SB3 import), which would otherwise land in whichever phase of a measured run crosses its threshold.
+    gc.collect()
     out: dict[str, Any] = {"steps": steps, "runs": {}}
     for variant in ("plain", "frozen_gating", "retraining", "retraining_background"):
         total, phases = run(variant)

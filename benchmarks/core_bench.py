@@ -12,6 +12,7 @@ and writes ``benchmarks/results/core.json``.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import tempfile
@@ -142,6 +143,7 @@ def ppo_overhead(steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     FitWorker.shared().wait_ready(60)
     start_s = time.perf_counter() - t0
+    gc.collect()  # a full collection now (the first in a process takes about 0.13 s), not inside a round
     rates = alternate(
         {
             v: (lambda i, v=v: learn(v, i))
@@ -272,6 +274,102 @@ def scratch_tradeoff(quick: bool) -> dict[str, Any]:
                 }
             )
     return {"windows": n, "rows": rows}
+
+
+def fit_matmul_floor(quick: bool) -> dict[str, Any]:
+    """The matmuls alone of one update of a fit (default net, potential form, four-rooms inputs).
+
+    The 20 an update runs, on tensors of its shapes: per end state, the net's three layers and the prior's
+    two products forward, and the net's five backward. No saving on the update's other ops removes them.
+    """
+    cfg = RewardNetConfig()
+    k, b, f = cfg.ensemble_size, cfg.batch_size, cfg.prior_features
+    dims = [ENV.observation_space.shape[0], *cfg.hidden, 1]
+    gen = torch.Generator().manual_seed(0)
+
+    def randn(*shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=gen)
+
+    x = randn(k, b, dims[0])
+    weights = [randn(k, i, o) for i, o in zip(dims[:-1], dims[1:], strict=True)]
+    biases = [randn(k, 1, o) for o in dims[1:]]
+    prior_w, prior_b, prior_a = randn(k, dims[0], f), randn(k, 1, f), randn(k, f, 1)
+
+    def matmuls() -> None:
+        for _ in range(2):  # the window's two end states
+            kept = [x]
+            for w, bias in zip(weights, biases, strict=True):
+                kept.append(torch.baddbmm(bias, kept[-1], w))
+            torch.bmm(torch.baddbmm(prior_b, x, prior_w), prior_a)
+            g = kept.pop()
+            for i in range(len(weights) - 1, -1, -1):
+                torch.bmm(kept[i].transpose(1, 2), g)
+                if i > 0:
+                    g = torch.bmm(g, weights[i].transpose(1, 2))
+
+    reps = 50 if quick else 500
+
+    def many() -> None:
+        for _ in range(reps):
+            matmuls()
+
+    per = [t / reps for t in timed(many, 5)]
+    ops = update_ops(b)
+    counted = sum(v for op, v in ops.items() if op in ("bmm", "baddbmm", "mm"))
+    if counted != 20:
+        raise RuntimeError(
+            f"a fit's update now runs {counted} matmuls, not the 20 timed here: update matmuls()"
+        )
+    return {
+        "ms_per_update": 1000 * float(np.median(per)),
+        "matmuls_per_update": counted,
+        "ops_per_update": ops,
+    }
+
+
+VIEW_OPS = {
+    "transpose",
+    "unsqueeze",
+    "squeeze",
+    "view",
+    "expand",
+    "detach",
+    "slice",
+    "select",
+    "_unsafe_view",
+}
+
+
+def update_ops(batch: int) -> dict[str, int]:
+    """The torch ops one update of a real fit runs (four rooms, default net), by name, views apart."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from rp_callback.reward_net import _to_tensors, window_endpoints
+    from rp_callback.trainer import _Adam, _FlatParameters, _loss_and_gradients, _net_inputs
+
+    class Count(TorchDispatchMode):
+        def __init__(self) -> None:
+            super().__init__()
+            self.ops: dict[str, int] = {}
+
+        def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+            name = str(func.overloadpacket.__name__)
+            name = "(views)" if name in VIEW_OPS else name
+            self.ops[name] = self.ops.get(name, 0) + 1
+            return func(*args, **(kwargs or {}))
+
+    m, (stacked, targets) = model(), labelled(2 * batch, seed=1).batch()
+    y = torch.as_tensor(targets)
+    t = _to_tensors(stacked)
+    t["start"], t["end"] = window_endpoints(t["obs"], t["next_obs"], t["mask"])
+    idx = torch.as_tensor(np.random.default_rng(0).integers(len(y), size=(m.config.ensemble_size, batch)))
+    with _FlatParameters(m) as flat:
+        opt = _Adam(flat.param, lr=m.config.lr, weight_decay=m.config.weight_decay)
+        inputs = _net_inputs(m, t)
+        with Count() as count:
+            _loss_and_gradients(m, inputs, y, idx, flat)
+            opt.step()
+    return dict(sorted(count.ops.items(), key=lambda kv: -kv[1]))
 
 
 def relabel_100k_hopper(form: str, repeat: int = 5) -> float:
@@ -453,6 +551,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "queue": queue_costs(tmp, a.quick),
             "scaling": scaling(a.quick),
             "scratch_tradeoff": scratch_tradeoff(a.quick),
+            "fit_matmul_floor": fit_matmul_floor(a.quick),
             "subnormal_flush": subnormal_flush(a.quick),
             "ppo_overhead": ppo_overhead(4096 if a.quick else 61_440, 1 if a.quick else PPO_ROUNDS, tmp),
         }
@@ -492,6 +591,10 @@ def format_report(r: dict[str, Any]) -> str:
         if k != "goal" and not isinstance(v, list):  # per-seed lists: in the JSON only
             goal = rp["goal"].get(k, "")
             lines.append(f"| {k} | {v:.3g} | {'<= ' + str(goal) if goal != '' else ''} |")
+    if "fit_matmul_floor" in r:
+        lines.append(
+            f"| a fit update's {r['fit_matmul_floor']['matmuls_per_update']} matmuls alone (ms) | {r['fit_matmul_floor']['ms_per_update']:.2f} | |"
+        )
     lines.append(f"| queue enqueue (windows/s) | {q['enqueue_windows_per_s']:.0f} | |")
     lines.append(
         f"| label write p50 / p99 (ms) | {q['label_write_ms_p50']:.2f} / {q['label_write_ms_p99']:.2f} | |"

@@ -41,7 +41,10 @@ OLDER_PROFILES = [
     ("3cedb3a", "callback_profile_before.json"),
     ("f522cc4", "callback_profile_f522cc4.json"),
     ("8e61393", "callback_profile_8e61393.json"),
+    ("71426d3", "callback_profile_71426d3.json"),
 ]
+# The last fixes to the callback's own steps: the profiles of the code before and after them.
+STEP_FIXES = ("8e61393", "71426d3")
 # The profile before the written-out gradient, which the retraining prose compares with.
 FIT_BEFORE = "f522cc4"
 # The PPO overhead alone over more rounds (`core_bench --ppo-only 15 --out ...`), beside core.json's 7.
@@ -97,6 +100,15 @@ def core_table(c: dict[str, Any]) -> str:
     ]
     if "scratch_tradeoff" in c:
         rows.append(_tradeoff_row(c["scratch_tradeoff"]))
+    if "fit_matmul_floor" in c:
+        floor = c["fit_matmul_floor"]
+        rows.append(
+            (
+                f"one update of a fit: its {floor['matmuls_per_update']} matmuls alone, on its shapes",
+                f"{floor['ms_per_update']:.2f} ms",
+                "",
+            )
+        )
     rows += [
         ("gate scoring of 5000 windows", f"{rp['gate_5000_windows_ms']:.1f} ms", "<= 50 ms"),
     ]
@@ -298,6 +310,30 @@ def split_figures(sp: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _floor_figures(
+    c: dict[str, Any], scratch: list[dict[str, Any]], updates_per_epoch: int
+) -> dict[str, Any]:
+    """The fit from scratch against its matmuls alone: what the rest of an update would need for 1 s."""
+    floor_ms = c["fit_matmul_floor"]["ms_per_update"]
+    mid = sorted(scratch, key=lambda r: r["seconds"])[len(scratch) // 2]  # the median seed's fit
+    updates = mid["epochs"] * updates_per_epoch
+    floor_s = floor_ms * updates / 1000
+    ops = c["fit_matmul_floor"]["ops_per_update"]
+    views, matmuls = ops.get("(views)", 0), c["fit_matmul_floor"]["matmuls_per_update"]
+    return {
+        "floor_matmuls": matmuls,
+        "floor_other_ops": sum(ops.values()) - views - matmuls,
+        "floor_views": views,
+        "floor_ms": floor_ms,
+        "floor_updates": f"{updates:,.0f}",
+        "floor_s": floor_s,
+        "floor_fit_s": mid["seconds"],
+        "floor_rest_now_us": 1e6 * (mid["seconds"] - floor_s) / updates,
+        "floor_rest_budget_us": 1e6 * (1.0 - floor_s) / updates,
+        "floor_budget_per_op": 1e6 * (1.0 - floor_s) / updates / (sum(ops.values()) - matmuls),
+    }
+
+
 def _verdict(value: float, goal: float, higher_is_better: bool = True) -> str:
     met = value >= goal if higher_is_better else value <= goal
     return "met" if met else "missed"
@@ -329,11 +365,11 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
             return "met by one of the two and missed by the other"
         return "missed"
 
-    # The fits before the written-out gradient.
-    fit_before = json.loads((RESULTS / dict(OLDER_PROFILES)[FIT_BEFORE]).read_text())["runs"]
     split = split_figures(prof["split"])
-    # The last fixes: the newest older profile, run just before now's.
-    last_before = own_time(json.loads((RESULTS / OLDER_PROFILES[-1][1]).read_text())["runs"]["frozen_gating"])
+    older = {label: json.loads((RESULTS / name).read_text())["runs"] for label, name in OLDER_PROFILES}
+    fit_before = older[FIT_BEFORE]  # the fits before the written-out gradient
+    step_before, step_after = (own_time(older[label]["frozen_gating"]) for label in STEP_FIXES)
+    newest = OLDER_PROFILES[-1][0]  # run just before now's profile
     scratch = [r for r in c["scratch_tradeoff"]["rows"] if r["min_rel_improvement"] == 0.0]
     net = RewardNetConfig()  # the scratch fits run on its defaults
     n_train = c["scratch_tradeoff"]["windows"] - round(net.val_fraction * c["scratch_tradeoff"]["windows"])
@@ -362,9 +398,13 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
         "frozen_best": _r(ppo["ratio_frozen_gating_best"]),
         "frozen_verdict": verdict("frozen_gating", 0.95),
         "frozen_own": frozen_own,
-        "frozen_own_last": last_before,
-        "frozen_own_cut": 1 - frozen_own / last_before,
-        "last_before": OLDER_PROFILES[-1][0],
+        "step_fixes_before": STEP_FIXES[0],
+        "step_fixes_after": STEP_FIXES[1],
+        "frozen_own_step_before": step_before,
+        "frozen_own_step_after": step_after,
+        "frozen_own_cut": 1 - step_after / step_before,
+        "newest_before": newest,
+        "fit_inline_newest_before": older[newest]["retraining"]["phases"]["  sync: fit inline"],
         "plain_s": plain,
         "frozen_own_ratio": plain / (plain + frozen_own),
         "per_sync_ms": 1000 * frozen_own / n_rollouts,
@@ -386,6 +426,7 @@ def cost_values(c: dict[str, Any], prof: dict[str, Any], tables: dict[str, str])
         "scratch_ms_per_update": statistics.median(
             1000 * r["seconds"] / (r["epochs"] * updates_per_epoch) for r in scratch
         ),
+        **_floor_figures(c, scratch, updates_per_epoch),
         "warm_2000": rp["warm_retrain_2000_windows_s"],
         "warm_verdict": _verdict(rp["warm_retrain_2000_windows_s"], 1.0, higher_is_better=False),
         "scratch_2000": rp["retrain_2000_windows_s"],

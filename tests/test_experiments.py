@@ -204,6 +204,15 @@ def test_subnormal_benchmark_fits_both_ways_and_puts_the_fit_back():
     assert row["epochs"][0] == row["epochs"][1]
 
 
+def test_the_matmul_floor_times_the_matmuls_a_real_update_runs():
+    from benchmarks import core_bench
+
+    t = core_bench.fit_matmul_floor(quick=True)
+    assert t["ms_per_update"] > 0 and t["matmuls_per_update"] == 20
+    ops = t["ops_per_update"]
+    assert ops["bmm"] + ops["baddbmm"] == 20 and ops["addcdiv_"] == 1  # the update, Adam's step included
+
+
 def test_the_ppo_only_benchmark_never_overwrites_core_json(capsys, monkeypatch):
     from benchmarks import core_bench
 

@@ -320,9 +320,10 @@ def _floor_figures(
     floor_s = floor_ms * updates / 1000
     ops = c["fit_matmul_floor"]["ops_per_update"]
     views, matmuls = ops.get("(views)", 0), c["fit_matmul_floor"]["matmuls_per_update"]
+    rest = sum(ops.values()) - matmuls  # the update's other ops, views included
     return {
         "floor_matmuls": matmuls,
-        "floor_other_ops": sum(ops.values()) - views - matmuls,
+        "floor_other_ops": rest - views,
         "floor_views": views,
         "floor_ms": floor_ms,
         "floor_updates": f"{updates:,.0f}",
@@ -330,7 +331,7 @@ def _floor_figures(
         "floor_fit_s": mid["seconds"],
         "floor_rest_now_us": 1e6 * (mid["seconds"] - floor_s) / updates,
         "floor_rest_budget_us": 1e6 * (1.0 - floor_s) / updates,
-        "floor_budget_per_op": 1e6 * (1.0 - floor_s) / updates / (sum(ops.values()) - matmuls),
+        "floor_budget_per_op": 1e6 * (1.0 - floor_s) / updates / rest,
     }
 
 

@@ -127,8 +127,8 @@ class _Adam:
     update, so the same values bit for bit (``tests/test_trainer.py`` checks), in fewer ops.
 
     At these sizes torch's step costs more in bookkeeping than in arithmetic: in a fit on 2,000 windows this
-    one takes about 0.1 ms off each 1.4 ms update. And torch's first step imports ``torch._dynamo`` (a second
-    or more), which a fit no longer waits for.
+    one takes about 0.1 ms off each 1.4 ms update. And making a process's first torch optimiser imports
+    ``torch._dynamo`` (a second or so), which a fit no longer waits for.
     """
 
     def __init__(

@@ -14,11 +14,13 @@ PYTEST_ARGS ?=
 
 venv: $(VENV)/.installed
 
+# The library with every extra: web (the page), mujoco (Hopper), studies (what experiments/ and benchmarks/
+# add: figures, progress bars; they run from this checkout and are not installed), dev (tests, lint).
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
-	$(PY) -m pip install -q -e ".[web,dev,mujoco]"
+	$(PY) -m pip install -q -e ".[web,dev,mujoco,studies]"
 	touch $@
 
 # Four-rooms PPO with the callback. SCORER=human (default) also serves the labelling page;
@@ -31,6 +33,7 @@ test: venv
 
 lint: venv
 	$(PY) -m ruff check rp_callback labeller webui experiments benchmarks tests
+	$(PY) -m ruff format --check rp_callback labeller webui experiments benchmarks tests
 	$(PY) -m mypy
 
 bench: venv

@@ -20,6 +20,7 @@ from typing import Any
 
 from rp_callback.config import RewardNetConfig
 
+# The checkout: this module is not installed (the wheel is the library only); it runs from the repo root.
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 TEMPLATE = ROOT / "docs" / "COST.template.md"

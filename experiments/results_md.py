@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+# The checkout: this module is not installed (the wheel is the library only); it runs from the repo root.
 ROOT = Path(__file__).resolve().parent.parent
 TEMPLATE = ROOT / "docs" / "RESULTS.template.md"
 OUT = ROOT / "RESULTS.md"

@@ -1,23 +1,25 @@
 """Serve the labelling page: ``python -m webui --db runs/rooms/feedback.sqlite [--host 127.0.0.1] [--port 8000]``.
 
-The token can come from the environment (``WEBUI_TOKEN``) instead of ``--token``, which keeps it out of ``ps``.
+Installed, the same is ``trajectory-feedback serve --db ...`` (``trajectory-feedback --version`` prints the
+package's version). The token can come from the environment (``WEBUI_TOKEN``) instead of ``--token``, which
+keeps it out of ``ps``.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from importlib.metadata import version
 
-import uvicorn
-from pydantic import ValidationError
+WEB_MODULES = {"fastapi", "jinja2", "pydantic", "pydantic_settings", "starlette", "uvicorn"}
+WEB_EXTRA = (
+    'the labelling page needs the web extra: pip install "trajectory-feedback[web]" (".[web]" in a checkout)'
+)
 
-from webui.app import create_app
-from webui.settings import Settings
 
-
-def parse_args(argv: list[str] | None = None) -> dict[str, object]:
+def parse_args(argv: list[str] | None = None, prog: str = "python -m webui") -> dict[str, object]:
     """The command line as ``Settings`` fields (only those given, so ``WEBUI_*`` variables fill the rest)."""
-    p = argparse.ArgumentParser(prog="python -m webui", description=__doc__)
+    p = argparse.ArgumentParser(prog=prog, description=__doc__)
     p.add_argument("--db", required=True, help="the SQLite queue file the trainer writes")
     p.add_argument("--host", help="address to bind (default 127.0.0.1; anything else needs --token)")
     p.add_argument("--port", type=int, help="TCP port (default 8000)")
@@ -30,21 +32,51 @@ def parse_args(argv: list[str] | None = None) -> dict[str, object]:
     return {k: v for k, v in args.items() if v is not None}
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
     """Builds the settings, refuses an unsafe exposure, and runs uvicorn until interrupted."""
-    args = parse_args(argv)
+    args = parse_args(argv, prog)
+    try:  # the web extra is optional: a trainer-only install has none of these
+        import uvicorn
+        from pydantic import ValidationError
+
+        from webui.app import create_app
+        from webui.settings import Settings
+    except ModuleNotFoundError as e:
+        if (e.name or "").split(".")[0] not in WEB_MODULES:
+            raise
+        print(f"{prog}: {WEB_EXTRA} ({e})", file=sys.stderr)
+        return 2
     log_level = str(args.pop("log_level"))
     try:
         settings = Settings(**args)  # type: ignore[arg-type]
     except ValidationError as e:
         msgs = "; ".join(str(err["msg"]).removeprefix("Value error, ") for err in e.errors())
-        print(f"python -m webui: {msgs}", file=sys.stderr)
+        print(f"{prog}: {msgs}", file=sys.stderr)
         return 2
     app = create_app(settings)
     print(f"labelling page: http://{settings.host}:{settings.port}/  (queue {settings.db})", flush=True)
     access_log = log_level in ("info", "debug", "trace")
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level, access_log=access_log)
     return 0
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """The ``trajectory-feedback`` console script: ``serve`` takes the options of ``python -m webui``."""
+    p = argparse.ArgumentParser(
+        prog="trajectory-feedback",
+        description="Trajectory feedback for Stable-Baselines3. Training runs in your own script "
+        "(rp_callback.TrajectoryFeedbackCallback); this command serves the page where people score.",
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {version('trajectory-feedback')}")
+    commands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    commands.add_parser(
+        "serve",
+        add_help=False,  # its options, --help included, are parsed by main()
+        help="serve the labelling page over a queue file (serve --help lists the options)",
+    )
+    known, rest = p.parse_known_args(argv)
+    assert known.command == "serve"  # the only command; argparse refuses any other
+    return main(rest, prog="trajectory-feedback serve")
 
 
 if __name__ == "__main__":

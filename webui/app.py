@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from fastapi import FastAPI, Request
@@ -23,6 +24,10 @@ from webui.settings import Settings
 
 HERE = Path(__file__).parent
 MAX_BODY_BYTES = 64 * 1024  # a label or a skip is a few dozen bytes
+try:
+    VERSION = version("trajectory-feedback")  # one version, pyproject.toml's, through the installed metadata
+except PackageNotFoundError:  # imported from a checkout that was never installed
+    VERSION = "0+unknown"
 
 
 class BodyLimit:
@@ -106,7 +111,7 @@ def create_app(settings: Settings) -> FastAPI:
     app = FastAPI(
         title="Trajectory feedback labeller",
         summary="Score short windows of an agent's behaviour 1..10 while it trains.",
-        version="0.1.0",
+        version=VERSION,
         lifespan=lifespan,
     )
     app.state.settings = settings

@@ -10,7 +10,7 @@ SEED ?= 0
 PORT ?= 8000
 PYTEST_ARGS ?=
 
-.PHONY: demo test lint bench venv clean
+.PHONY: demo test lint bench docs venv clean
 
 venv: $(VENV)/.installed
 
@@ -32,12 +32,18 @@ test: venv
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 lint: venv
-	$(PY) -m ruff check rp_callback labeller webui experiments benchmarks tests
-	$(PY) -m ruff format --check rp_callback labeller webui experiments benchmarks tests
+	$(PY) -m ruff check rp_callback labeller webui experiments benchmarks tools tests
+	$(PY) -m ruff format --check rp_callback labeller webui experiments benchmarks tools tests
 	$(PY) -m mypy
 
 bench: venv
 	$(PY) -m benchmarks
+
+# The generated pages, from the committed outputs and sources (nothing is run or measured); a test checks each.
+docs: venv
+	$(PY) -m experiments.results_md
+	$(PY) -m benchmarks.report --write
+	$(PY) -m tools.config_doc
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -1,7 +1,8 @@
 """Every benchmark, one after another: ``python -m benchmarks`` (or ``make bench``); ``--quick`` for a smoke run.
 
-Each writes its JSON under ``benchmarks/results/`` and prints its table; a full run then writes the README's
-cost section from them (``benchmarks.report --readme``).
+Each writes its JSON under ``benchmarks/results/`` and prints its table; a full run then writes
+``docs/performance.md`` and the reliability table of ``docs/operations.md`` from them (``benchmarks.report
+--write``).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def main(argv: list[str]) -> None:
         + out("reliability.json")
     )
     if not quick:
-        report.main(["--readme"])
+        report.main(["--write"])
 
 
 if __name__ == "__main__":

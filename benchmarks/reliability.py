@@ -1,6 +1,6 @@
 """Crash and load checks: kill the trainer and the web server with SIGKILL, load the page with 16 labellers.
 
-    python -m benchmarks.reliability                   # all three, the figures the README quotes (~4 min)
+    python -m benchmarks.reliability                   # all three, the figures docs/operations.md quotes (~4 min)
     python -m benchmarks.reliability --kills 4 --load-seconds 10    # shorter
 
 1. **Trainer kills** (``kill_trainer``): four-rooms PPO in human mode (``experiments.four_rooms --resume``)

@@ -36,7 +36,7 @@ CONDITIONS: dict[str, dict[str, Any]] = {
     "feedback-potential-b100-random": {**FEEDBACK, "uniform_fraction": 1.0},
     "feedback-potential-b100-opt05": {**FEEDBACK, "optimism": 0.5},
     "feedback-potential-b200-opt05": {**FEEDBACK, "budget": 200, "optimism": 0.5},
-    # The same with a coarser early stop for every fit: what cheaper fits cost in learning (README, cost).
+    # The same with a coarser early stop for every fit: what cheaper fits cost in learning (docs/performance.md).
     "feedback-potential-b200-opt05-coarsefit": {
         **FEEDBACK,
         "budget": 200,

@@ -171,17 +171,6 @@ def test_benchmark_report_renders_the_committed_outputs(capsys):
     assert "| PPO four rooms (8 envs)" in out and "| run time beside plain PPO |" in out
 
 
-def test_the_readme_cost_section_is_the_committed_outputs_rendered(tmp_path):
-    """Every number in the README's cost section comes from benchmarks/results through the template."""
-    from benchmarks import report
-
-    copy = tmp_path / "README.md"
-    copy.write_text(report.README.read_text())
-    section = report.write_readme(copy)
-    assert copy.read_text() == report.README.read_text(), "run `python -m benchmarks.report --readme`"
-    assert "{" not in section  # every field filled
-
-
 def test_scratch_tradeoff_times_both_stopping_rules_and_the_report_reads_it():
     from benchmarks import core_bench, report
 

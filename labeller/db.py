@@ -77,8 +77,22 @@ def _create_schema(engine: Engine) -> None:
     with engine.connect() as conn:
         conn.exec_driver_sql("BEGIN IMMEDIATE")
         SQLModel.metadata.create_all(conn)
+        _migrate(conn)
         conn.exec_driver_sql(f"PRAGMA user_version = {SCHEMA_VERSION}")
         conn.commit()
+
+
+def _migrate(conn: Any) -> None:
+    """Brings a file of an older schema up to this one, inside ``_create_schema``'s transaction.
+
+    Schema 1 had no ``runs.asked``: it is added and set to the windows each run has queued.
+    """
+    columns = {row[1] for row in conn.exec_driver_sql("PRAGMA table_info(runs)")}
+    if "asked" not in columns:
+        conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN asked INTEGER NOT NULL DEFAULT 0")
+        conn.exec_driver_sql(
+            "UPDATE runs SET asked = (SELECT count(*) FROM windows WHERE windows.run_id = runs.id)"
+        )
 
 
 def _on_connect(dbapi_conn: Any, _record: Any, synchronous: str = "FULL") -> None:

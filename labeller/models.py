@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from sqlmodel import Field, SQLModel
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: runs.asked, the run's spent label budget
 STATUSES = ("pending", "leased", "labelled", "skipped", "expired")
 
 
@@ -16,6 +16,7 @@ class RunRow(SQLModel, table=True):
     name: str = Field(index=True, unique=True)
     env_id: str = ""
     label_budget: int | None = None
+    asked: int = 0  # windows queued for the run so far: its spent budget, shared by all its trainers
     config_json: str = "{}"
     created_at: float = 0.0
 

@@ -34,6 +34,14 @@ class UnknownWindowError(KeyError):
     """No window with that id."""
 
 
+class UnknownRunError(KeyError):
+    """No run with that id."""
+
+
+class RunExistsError(ValueError):
+    """A run of that name is already in the queue."""
+
+
 class AlreadyLabelledError(ValueError):
     """The window already holds a score (one score per window)."""
 
@@ -96,65 +104,111 @@ class FeedbackQueue:
         label_budget: int | None = None,
         config: dict[str, Any] | None = None,
     ) -> int:
-        """The id of run ``name``, created if new (a resumed run finds its own)."""
+        """The id of run ``name``, created if new (a resumed run finds its own, as stored)."""
+        try:
+            return self.create_run(name, env_id, label_budget, config)
+        except RunExistsError:
+            row = self.run(name)
+            assert row is not None and row.id is not None
+            return row.id
+
+    def create_run(
+        self,
+        name: str,
+        env_id: str = "",
+        label_budget: int | None = None,
+        config: dict[str, Any] | None = None,
+    ) -> int:
+        """Creates run ``name`` and returns its id; raises RunExistsError when the queue already has it.
+
+        The run's ``label_budget`` is enforced by ``enqueue`` for every trainer that writes into the run.
+        """
+        row = RunRow(
+            name=name,
+            env_id=env_id,
+            label_budget=label_budget,
+            config_json=json.dumps(config or {}, default=str),
+            created_at=time.time(),
+        )
         with Session(self.engine) as s:
-            row = s.exec(select(RunRow).where(RunRow.name == name)).first()
-            if row is None:
-                row = RunRow(
-                    name=name,
-                    env_id=env_id,
-                    label_budget=label_budget,
-                    config_json=json.dumps(config or {}, default=str),
-                    created_at=time.time(),
-                )
-                s.add(row)
-                try:
-                    s.commit()
-                    s.refresh(row)
-                except IntegrityError:  # another process created it between the read and the write
-                    s.rollback()
-                    row = s.exec(select(RunRow).where(RunRow.name == name)).one()
+            s.add(row)
+            try:
+                s.commit()  # one INSERT: of two processes creating the same name, one wins
+            except IntegrityError as e:
+                raise RunExistsError(f"the queue already holds a run named {name!r}") from e
+            s.refresh(row)
             assert row.id is not None
             return row.id
+
+    def run(self, name: str) -> RunRow | None:
+        """The run named ``name``, or None."""
+        with Session(self.engine) as s:
+            return s.exec(select(RunRow).where(RunRow.name == name)).first()
 
     def runs(self) -> list[RunRow]:
         """Every run, oldest first."""
         with Session(self.engine) as s:
             return list(s.exec(select(RunRow).order_by(RunRow.id)))  # type: ignore[arg-type]
 
+    def asked(self, run_id: int) -> int:
+        """How many windows the run has queued so far (its spent label budget), over all its trainers."""
+        with Session(self.engine) as s:
+            row = s.get(RunRow, run_id)
+            if row is None:
+                raise UnknownRunError(f"no run with id {run_id}")
+            return int(row.asked)
+
     # --- windows -------------------------------------------------------------------------------------------
     def enqueue(
         self, run_id: int, windows: Sequence[Window], priorities: Sequence[float], env_id: str = ""
     ) -> list[int]:
-        """Adds windows as ``pending`` in one transaction; returns their ids in order."""
+        """Adds windows as ``pending`` in one transaction, within the run's label budget; returns their ids.
+
+        Where the run has a ``label_budget``, only as many windows as it has left are added (the first ones
+        given), atomically: several trainers writing into one run together never queue more than its budget.
+        """
         if len(windows) != len(priorities):
             raise ValueError(f"{len(windows)} windows but {len(priorities)} priorities")
         if not windows:
             return []
         now = time.time()
-        rows = [
-            {
-                "run_id": run_id,
-                "env_id": env_id,
-                "env_index": w.env_index,
-                "start_step": w.start_step,
-                "length": w.length,
-                "priority": float(p),
-                "status": "pending",
-                "created_at": now,
-                "obs": to_npy(w.obs),
-                "actions": to_npy(w.actions),
-                "next_obs": to_npy(w.next_obs),
-                "mask": to_npy(w.mask),
-                "render_states": None if w.render_states is None else to_npy(w.render_states),
-                "truth": None if w.truth is None else to_npy(w.truth),
-            }
-            for w, p in zip(windows, priorities, strict=True)
-        ]
         with self.fast_engine.begin() as conn:
+            # The first statement writes, so the transaction holds the write lock before it reads the budget.
+            spent = conn.execute(
+                text("UPDATE runs SET asked = asked WHERE id = :r RETURNING asked, label_budget"),
+                {"r": run_id},
+            ).one_or_none()
+            if spent is None:
+                raise UnknownRunError(f"no run with id {run_id}; create it with ensure_run first")
+            asked, budget = int(spent[0]), spent[1]
+            room = len(windows) if budget is None else max(0, min(len(windows), int(budget) - asked))
+            if room == 0:
+                return []
+            rows = [
+                {
+                    "run_id": run_id,
+                    "env_id": env_id,
+                    "env_index": w.env_index,
+                    "start_step": w.start_step,
+                    "length": w.length,
+                    "priority": float(p),
+                    "status": "pending",
+                    "created_at": now,
+                    "obs": to_npy(w.obs),
+                    "actions": to_npy(w.actions),
+                    "next_obs": to_npy(w.next_obs),
+                    "mask": to_npy(w.mask),
+                    "render_states": None if w.render_states is None else to_npy(w.render_states),
+                    "truth": None if w.truth is None else to_npy(w.truth),
+                }
+                for w, p in zip(windows[:room], priorities[:room], strict=True)
+            ]
             conn.execute(insert(WindowRow), rows)
             # The batch holds the write lock from its first row on, so its rowids are consecutive.
             last = int(conn.execute(text("SELECT last_insert_rowid()")).scalar_one())
+            conn.execute(
+                text("UPDATE runs SET asked = asked + :n WHERE id = :r"), {"n": len(rows), "r": run_id}
+            )
             crash_point("enqueue")  # inside the transaction: a crash here must leave no half batch
         return list(range(last - len(rows) + 1, last + 1))
 

@@ -216,3 +216,36 @@ def test_switching_to_wal_retries_while_another_process_holds_the_lock():
     assert cur.calls == 3
     with pytest.raises(sqlite3.OperationalError, match="disk I/O"):
         _set_wal(Cursor([sqlite3.OperationalError("disk I/O error")]))
+
+
+def test_a_run_name_is_created_once_and_its_budget_is_enforced_in_the_queue(queue):
+    from labeller.queue import RunExistsError, UnknownRunError
+
+    run = queue.create_run("r", label_budget=7)
+    with pytest.raises(RunExistsError):
+        queue.create_run("r")
+    assert queue.ensure_run("r") == run and queue.run("r").label_budget == 7
+    windows = random_four_rooms_windows(5)
+    assert len(queue.enqueue(run, windows, [0.0] * 5)) == 5
+    ids = queue.enqueue(run, windows, [1.0, 2.0, 3.0, 4.0, 5.0])
+    assert len(ids) == 2 and queue.asked(run) == 7  # the first two given, then the budget is spent
+    assert queue.enqueue(run, windows, [0.0] * 5) == [] and queue.counts(run)["pending"] == 7
+    with pytest.raises(UnknownRunError):
+        queue.enqueue(999, windows, [0.0] * 5)
+
+
+def test_a_schema_1_file_gets_each_runs_spent_budget(tmp_path):
+    path = tmp_path / "old.sqlite"
+    queue = FeedbackQueue(path)
+    run = queue.ensure_run("r", label_budget=10)
+    queue.enqueue(run, random_four_rooms_windows(4), [0.0] * 4)
+    queue.engine.dispose()
+    queue.fast_engine.dispose()
+    con = sqlite3.connect(path)
+    con.execute("ALTER TABLE runs DROP COLUMN asked")  # as schema 1 wrote it
+    con.execute("PRAGMA user_version = 1")
+    con.commit()
+    con.close()
+    reopened = FeedbackQueue(path)
+    assert reopened.asked(run) == 4
+    assert len(reopened.enqueue(run, random_four_rooms_windows(8), [0.0] * 8)) == 6

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import types
 import warnings
@@ -12,11 +13,11 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from rp_callback.checkpoint import load_env_rewards
+from rp_callback.checkpoint import load_env_rewards, load_terminal_next
 from rp_callback.config import FeedbackConfig
 from rp_callback.fit_worker import FitWorker
 from rp_callback.relabel import relabel_replay_buffer
-from rp_callback.reward_net import RewardModel, check_spaces
+from rp_callback.reward_net import RewardModel, check_spaces, space_to_dict
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.uncertainty import UncertaintyGate
 from rp_callback.window import Window, WindowBuffer, real_next_obs, stack_windows
@@ -36,6 +37,7 @@ def _env_id(venv: Any) -> str:
 
 
 RELABEL_EVERY = 64  # off-policy: steps between shaping the newest stored transitions in one batch
+TerminalNext = dict[int, tuple[np.ndarray, np.ndarray]]  # replay slot -> (dones (n_envs,), next obs)
 
 
 class RolloutRecord:
@@ -76,12 +78,15 @@ class TrajectoryFeedbackCallback(BaseCallback):
         truth_key: info key of the per-step truth; required by a simulated scorer, optional otherwise.
         reward_model: a model (or a path to one) to start from; frozen unless ``train_reward_model=True``.
         train_reward_model: whether to collect windows and retrain (default: True unless a model is given).
-        run_name: the run's name in the queue (a resumed run with the same name continues its labels).
-        checkpoint_path: where the model is saved after each fit (default: ``rp.pt`` beside the db file).
-        resume: continue a killed run from its run directory (the db's folder, ``rp_callback.checkpoint``):
-            the reward model from ``checkpoint_path`` when it exists, every stored label, the spent budget,
-            and for off-policy agents the env's own rewards saved with the latest agent checkpoint (load the
-            agent itself with ``rp_callback.checkpoint.load_agent``).
+        run_name: the run's name in the queue. A fresh run (``resume=False``) refuses a name the queue
+            already holds; several trainers may write into one run with ``resume=True``, sharing its budget.
+        checkpoint_path: where the model is saved after each fit (default: ``rp.pt`` beside the db file); a
+            fresh run refuses to overwrite an existing file.
+        resume: continue run ``run_name`` (or start it if the queue does not hold it yet) from its run
+            directory (the db's folder, ``rp_callback.checkpoint``): the reward model from
+            ``checkpoint_path`` when it exists, every stored label, the spent budget, and for off-policy
+            agents the env's own rewards saved with the latest agent checkpoint (load the agent itself with
+            ``rp_callback.checkpoint.load_agent``). The run's window length, env and spaces must match.
         config: a full ``FeedbackConfig``; keyword ``options`` override its fields (and ``RewardNetConfig``'s).
     """
 
@@ -127,8 +132,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.resume = resume
         if resume and self.reward_model is None and self.checkpoint_path and self.checkpoint_path.is_file():
             self.reward_model = RewardModel.load(self.checkpoint_path)  # refit once the labels are read
+        if self.queue is not None and self.train_reward_model and not resume:
+            self._refuse_a_used_run()
         self.rng = np.random.default_rng(self.config.seed)
-        self.labels = LabelSet()
+        self.labels = LabelSet(self.config.net.val_fraction, self.config.seed)
         self.stats: dict[str, float] = {
             "windows_seen": 0,
             "windows_queued": 0,
@@ -137,19 +144,39 @@ class TrajectoryFeedbackCallback(BaseCallback):
         }
         self.figures: dict[str, float] = {}  # the latest value of every figure a sync logged (feedback/*)
         self._candidates: list[Window] = []
+        self._run_id: int | None = None  # the run's id in the queue, once the first learn() opened it
         self._last_label_id = 0
         self._labels_at_fit = 0
         self._last_sync = 0
         self._truth_checked = False
         self._corr_due = True
         self._env_rewards = np.zeros(0, dtype=np.float32)  # off-policy: the env's own reward per buffer slot
+        # off-policy with optimize_memory_usage: the real next obs of each slot where an episode ended
+        self._terminal_next: TerminalNext | None = None
         self.background_fit = False  # config.background_fit, once a fit process is up
         self._worker: FitWorker | None = None  # background_fit: the child process that fits
         self._fit: dict[str, np.ndarray] | None = None  # the labelled batch of the fit in progress
         self._fit_figures: dict[str, float] = {}
-        # On-policy: the rollout buffer whose returns are computed after shaping, and whether this rollout was.
+        # On-policy: the rollout buffer whose returns are computed after shaping, and the step count at which
+        # the last rollout was shaped (a rollout is shaped once, whichever path reaches it first).
         self._hooked_buffer: Any = None
-        self._rollout_shaped = False
+        self._shaped_at = -1
+        self._raw_obs: np.ndarray | None = None  # on-policy under VecNormalize: the raw pre-step obs
+
+    def _refuse_a_used_run(self) -> None:
+        """A fresh run never continues another run's labels and budget, nor overwrites its reward model."""
+        assert self.queue is not None
+        row = self.queue.run(self.run_name)
+        if row is not None:
+            raise ValueError(
+                f"{self.queue.path} already holds a run named {self.run_name!r} ({row.asked} windows queued): "
+                f"pass resume=True to continue it, or a new run_name=... (or another db) to start a fresh run"
+            )
+        if self.checkpoint_path is not None and self.checkpoint_path.exists():
+            raise ValueError(
+                f"{self.checkpoint_path} already holds a reward model, which this fresh run would overwrite: "
+                "pass resume=True to continue the run that wrote it, or checkpoint_path=... for this run"
+            )
 
     def _open_queue(self, db: str | Path | FeedbackQueue | None) -> FeedbackQueue | None:
         if db is None:
@@ -167,10 +194,24 @@ class TrajectoryFeedbackCallback(BaseCallback):
         """Off-policy: the env's own reward of every replay-buffer slot (what relabelling adds r_hat to)."""
         return self._env_rewards
 
+    @property
+    def run_id(self) -> int:
+        """The run's id in the queue (opened by the first ``learn()``)."""
+        if self._run_id is None:
+            raise RuntimeError("the callback has no run yet: it opens one when learn() starts with it")
+        return self._run_id
+
+    @property
+    def terminal_next(self) -> TerminalNext | None:
+        """Off-policy with ``optimize_memory_usage``: the real next obs of each slot where an episode ended."""
+        return self._terminal_next
+
     # --- SB3 hooks -----------------------------------------------------------------------------------------
     def _init_callback(self) -> None:
         check_spaces(self.model.observation_space, self.model.action_space)
         n_envs = self.training_env.num_envs
+        if self.reward_model is not None:
+            self._check_model_spaces(self.reward_model)
         if self.reward_model is None:
             self.reward_model = RewardModel(
                 self.model.observation_space,  # type: ignore[arg-type]
@@ -181,19 +222,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
             )
         self.off_policy = isinstance(self.model, OffPolicyAlgorithm)
         self.sync_every = self.config.sync_every or (1000 if self.off_policy else 1)
+        # Under VecNormalize the reward model sees raw observations, as a person and a replay buffer do.
+        self._vec_normalize = self.model.get_vec_normalize_env()
         if self.off_policy:
-            rb = self.model.replay_buffer  # type: ignore[attr-defined]
-            # Kept across learn() calls; transitions stored before the callback count as env reward.
-            saved = (
-                load_env_rewards(self.checkpoint_path.parent)
-                if self.resume and self.checkpoint_path
-                else None
-            )
-            if saved is not None and saved.shape == rb.rewards.shape and not self._env_rewards.size:
-                self._env_rewards = saved.astype(np.float32)
-            elif self._env_rewards.shape != rb.rewards.shape:
-                self._env_rewards = rb.rewards.copy()
-            self._unshaped_from, self._steps_since_flush = rb.pos, 0
+            self._init_replay_shaping()
         else:
             self._rollout = RolloutRecord(self.model.rollout_buffer.buffer_size)  # type: ignore[attr-defined]
         if self.config.reset_agent and not (self.off_policy and self.train_reward_model):
@@ -220,25 +252,91 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 warnings.warn(f"no fit process ({e}); the reward model is fit inline", stacklevel=2)
                 self.background_fit = False
         assert self.queue is not None
-        self.env_id = env_id = _env_id(self.training_env)
-        self.run_id = self.queue.ensure_run(
-            self.run_name,
-            env_id=env_id,
-            label_budget=self.config.label_budget,
-            config={"window_len": self.config.window_len},
-        )
-        counts = self.queue.counts(self.run_id)
-        self.gate.asked = sum(
-            v for k, v in counts.items() if k != "labels"
-        )  # a resumed run keeps its spent budget
+        self.env_id = _env_id(self.training_env)
+        if self._run_id is None:  # a later learn() with this callback goes on in the run it opened
+            self._run_id = self._open_run()
+        self.gate.asked = self.queue.asked(self.run_id)  # a resumed run keeps its spent budget
         if self.config.reset_agent:  # a resumed run that already reset its agent does not reset it again
             done = self.queue.latest_metrics(self.run_id).get("agent_resets", 0.0) if self.resume else 0.0
             self.stats["agent_resets"] = max(self.stats.get("agent_resets", 0.0), done)
+
+    def _check_model_spaces(self, model: RewardModel) -> None:
+        """A reward model given to the callback must take the agent's observations and actions."""
+        mine = (space_to_dict(model.observation_space), space_to_dict(model.action_space))
+        agent = (space_to_dict(self.model.observation_space), space_to_dict(self.model.action_space))
+        if mine != agent:
+            raise ValueError(
+                f"the reward model was made for observation space {model.observation_space} and action space "
+                f"{model.action_space}, but the agent has {self.model.observation_space} and "
+                f"{self.model.action_space}: pass a model fit on this env, or none to learn one"
+            )
+
+    def _init_replay_shaping(self) -> None:
+        """Off-policy: the env's own reward per replay slot, and shaping for what the buffer already holds."""
+        rb = self.model.replay_buffer  # type: ignore[attr-defined]
+        run_dir = self.checkpoint_path.parent if self.resume and self.checkpoint_path else None
+        # Kept across learn() calls; transitions stored before the callback count as env reward.
+        saved = load_env_rewards(run_dir) if run_dir else None
+        if saved is not None and saved.shape == rb.rewards.shape and not self._env_rewards.size:
+            self._env_rewards = saved.astype(np.float32)
+        elif self._env_rewards.shape != rb.rewards.shape:
+            self._env_rewards = rb.rewards.copy()
+        if rb.optimize_memory_usage and self._terminal_next is None:
+            self._terminal_next = (load_terminal_next(run_dir) if run_dir else None) or {}
+        # A flush shapes what was stored since the last one, so it comes before the buffer wraps round: it
+        # runs before its own step is stored, so up to one more than the steps counted await the next one.
+        self._flush_every = max(1, min(RELABEL_EVERY, rb.buffer_size - 1))
+        self._unshaped_from, self._steps_since_flush = rb.pos, 0
+        assert self.reward_model is not None
+        if self.reward_model.trained and (rb.full or rb.pos):  # stored before this callback was attached
+            relabel_replay_buffer(
+                self.model,  # type: ignore[arg-type]
+                self._env_rewards,
+                self.reward_model,
+                self.config,
+                terminal_next=self._terminal_next,
+            )
+
+    def _open_run(self) -> int:
+        """The run's id in the queue: created, or for ``resume`` found and checked against this callback."""
+        from labeller.queue import RunExistsError
+
+        assert self.queue is not None
+        config = {
+            "window_len": self.config.window_len,
+            "observation_space": space_to_dict(self.model.observation_space),
+            "action_space": space_to_dict(self.model.action_space),
+        }
+        row = self.queue.run(self.run_name) if self.resume else None
+        if row is None:
+            try:
+                return self.queue.create_run(
+                    self.run_name, env_id=self.env_id, label_budget=self.config.label_budget, config=config
+                )
+            except RunExistsError:
+                if not self.resume:
+                    self._refuse_a_used_run()
+                row = self.queue.run(self.run_name)  # another trainer of this run created it just now
+                assert row is not None
+        stored = {"env_id": row.env_id, "label_budget": row.label_budget, **json.loads(row.config_json)}
+        names = {"observation_space": "observation space", "action_space": "action space"}
+        for key, mine in {**config, "env_id": self.env_id, "label_budget": self.config.label_budget}.items():
+            if key in stored and stored[key] != mine and not (key == "env_id" and not (mine and stored[key])):
+                raise ValueError(
+                    f"run {self.run_name!r} in {self.queue.path} was recorded with {names.get(key, key)} "
+                    f"{stored[key]}, but this callback has {mine}: resume it with the same settings and env, "
+                    "or start a fresh run under a new run_name"
+                )
+        assert row.id is not None
+        return row.id
 
     def _on_training_start(self) -> None:
         self.total_timesteps = int(
             self.locals.get("total_timesteps", getattr(self.model, "_total_timesteps", 1))
         )
+        self._shaped_at = -1
+        if self._vec_normalize is not None and not self.off_policy:
+            self._raw_obs = np.array(self._vec_normalize.get_original_obs())  # a copy
         if not self.off_policy:
             self._hook_returns()
 
@@ -256,7 +354,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
 
         def compute_returns_and_advantage(buffer: Any, last_values: Any, dones: np.ndarray) -> None:
             # A copy of the buffer (deepcopy rebinds the method to the copy) is not shaped.
-            if buffer is self._hooked_buffer:
+            if buffer is self._hooked_buffer and self._shaped_at != self.num_timesteps:
                 self._before_returns(recompute=False)
             sb3_compute(buffer, last_values=last_values, dones=dones)
 
@@ -269,28 +367,30 @@ class TrajectoryFeedbackCallback(BaseCallback):
             del rb.compute_returns_and_advantage
 
     def _before_returns(self, recompute: bool) -> None:
-        """On-policy, once a rollout is complete: joins a background fit, then shapes the rollout."""
+        """On-policy, once a rollout is complete: joins a background fit, then shapes the rollout (once)."""
         if self._fit is not None:
             self._finish_fit()  # before shaping: the rollout is shaped by the same model as without a thread
+        self._shaped_at = self.num_timesteps
         self._shape_rollout(recompute)
-        self._rollout_shaped = True
 
     def _on_step(self) -> bool:
         assert self.reward_model is not None
         loc = self.locals
-        obs: np.ndarray = self.model._last_obs  # type: ignore[assignment]  # pre-step obs: SB3 replaces it after this hook
         actions = np.asarray(loc.get("clipped_actions", loc["actions"]))
         dones, infos, rewards = loc["dones"], loc["infos"], loc["rewards"]
-        next_obs = (
-            real_next_obs(loc["new_obs"], dones, infos)
-            if self.train_reward_model or not self.off_policy
-            else None
-        )
+        obs, next_obs = self._step_observations(dones, infos)
         if self.off_policy:
             rb = self.model.replay_buffer  # type: ignore[attr-defined]
-            self._env_rewards[rb.pos] = rewards  # this step's env reward, where the buffer will store it
+            # This step's env reward, where the buffer will store it (raw under VecNormalize, as SB3 stores).
+            vn = self._vec_normalize
+            self._env_rewards[rb.pos] = rewards if vn is None else vn.get_original_reward()
+            if self._terminal_next is not None:
+                self._terminal_next.pop(rb.pos, None)  # the slot is about to be overwritten
+                if np.any(dones):
+                    assert next_obs is not None
+                    self._terminal_next[rb.pos] = (np.array(dones, dtype=bool), next_obs.copy())
             self._steps_since_flush += 1
-            if self._steps_since_flush >= RELABEL_EVERY:
+            if self._steps_since_flush >= self._flush_every:
                 self._shape_new_transitions()
         else:
             # Kept until rollout end, where the whole rollout is shaped in one batch (see _shape_rollout).
@@ -301,10 +401,38 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._collect(obs, actions, next_obs, dones, infos)
         return True
 
+    def _step_observations(
+        self, dones: np.ndarray, infos: list[dict[str, Any]]
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The step's pre-step and real next observations, raw under VecNormalize (next: None where unused).
+
+        SB3 stores raw observations in a replay buffer under VecNormalize (``_last_original_obs``, and the
+        terminal observation unnormalised), so the reward model is fit and evaluated on raw ones everywhere.
+        """
+        vn, loc = self._vec_normalize, self.locals
+        needed = self.train_reward_model or not self.off_policy or self._terminal_next is not None
+        if vn is None:
+            obs: np.ndarray = self.model._last_obs  # type: ignore[assignment]  # pre-step: SB3 replaces it after this hook
+            return obs, real_next_obs(loc["new_obs"], dones, infos) if needed else None
+        if self.off_policy:
+            obs = self.model._last_original_obs  # type: ignore[assignment]
+        else:
+            assert self._raw_obs is not None
+            obs = self._raw_obs
+        new_raw = np.array(vn.get_original_obs())  # a copy: VecNormalize reuses its array
+        if not self.off_policy:
+            self._raw_obs = new_raw  # the next step's pre-step obs (the reset one where done)
+        if not needed:
+            return obs, None
+        nxt = new_raw.copy()
+        for i in np.asarray(dones).reshape(-1).nonzero()[0].tolist():
+            if "terminal_observation" in infos[i]:  # VecNormalize normalised it in place
+                nxt[i] = vn.unnormalize_obs(infos[i]["terminal_observation"])
+        return obs, nxt
+
     def _on_rollout_end(self) -> None:
-        if not self.off_policy and not self._rollout_shaped:  # SB3 did not call the hooked method
+        if not self.off_policy and self._shaped_at != self.num_timesteps:  # SB3 did not call the hook
             self._before_returns(recompute=True)
-        self._rollout_shaped = False
         if self._fit is not None:  # off-policy: the fit started at the last sync
             self._finish_fit()
         if self.train_reward_model and self.num_timesteps - self._last_sync >= self.sync_every:
@@ -364,7 +492,14 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._unshaped_from, self._steps_since_flush = end, 0
         if self.reward_model.trained and start != end:
             positions = np.arange(start, end if end > start else end + rb.buffer_size) % rb.buffer_size
-            relabel_replay_buffer(self.model, self._env_rewards, self.reward_model, self.config, positions)  # type: ignore[arg-type]
+            relabel_replay_buffer(
+                self.model,  # type: ignore[arg-type]
+                self._env_rewards,
+                self.reward_model,
+                self.config,
+                positions,
+                terminal_next=self._terminal_next,
+            )
 
     # --- the work, handed to the parts ---------------------------------------------------------------------
     def _collect(
@@ -406,8 +541,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._take_windows()
         if self._candidates:
             figures.update(self._gate_candidates())
-        if self.scorer is not None and hasattr(self.scorer, "label_pending"):
-            self.scorer.label_pending(self.queue, self.run_id)
+        if self.scorer is not None:
+            self._score_pending()
         if self.queue.latest_label_id(self.run_id) > self._last_label_id:  # often none, with people
             for scored in self.queue.labels_since(self._last_label_id, self.run_id):
                 self._last_label_id = scored.label_id
@@ -431,6 +566,23 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self.logger.record(f"feedback/{k}", v)
         self.queue.record_metrics(self.run_id, self.num_timesteps, figures)
         return figures
+
+    def _score_pending(self) -> None:
+        """An in-process scorer scores the run's pending windows: its own ``label_pending`` where it has one,
+        else ``score(window)`` for each. A window another labeller scored first keeps their score."""
+        from labeller.queue import AlreadyLabelledError
+        from labeller.scorer import score_pending
+
+        assert self.queue is not None and self.scorer is not None
+        try:
+            label_pending = getattr(self.scorer, "label_pending", None)
+            if label_pending is not None:
+                label_pending(self.queue, self.run_id)
+            else:
+                score_pending(self.scorer, self.queue, self.run_id)
+        except AlreadyLabelledError as e:  # raced another process; the rest are scored at the next sync
+            if self.verbose:
+                print(f"feedback: {e}; another labeller scored it first")
 
     def _refit_due(self) -> bool:
         """Whether enough labels arrived since the last fit (fits cost more as the label set grows)."""
@@ -474,8 +626,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
         _, var = self.reward_model.predict_windows(batch)
         decision = self.gate.select(var, self.num_timesteps, self.total_timesteps)
         picked = [cands[i] for i in decision.picked]
-        self.queue.enqueue(self.run_id, picked, var[decision.picked].tolist(), env_id=self.env_id)
-        self.stats["windows_queued"] += len(picked)
+        if picked:  # within the run's budget, which the queue enforces for every trainer of the run
+            ids = self.queue.enqueue(self.run_id, picked, var[decision.picked].tolist(), env_id=self.env_id)
+            self.stats["windows_queued"] += len(ids)
+            self.gate.asked = self.queue.asked(self.run_id)
         out = {"gate_threshold": decision.threshold, "candidate_var_mean": float(var.mean())}
         # Diagnostic, once per model: how the freshly fit model's per-step reward tracks the truth on new windows.
         if self._corr_due and self.reward_model.trained and all(w.truth is not None for w in cands):
@@ -493,7 +647,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         """Refits the ensemble on every label so far, saves it, relabels the replay buffer, re-prioritises."""
         assert self.reward_model is not None and self.queue is not None
         batch, targets = self.labels.batch()
-        metrics = fit_reward_model(self.reward_model, batch, targets, self.rng)
+        metrics = fit_reward_model(self.reward_model, batch, targets, self.rng, self.labels.held_out())
         self._labels_at_fit = len(self.labels)
         return self._after_fit(metrics, batch)
 
@@ -508,7 +662,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._worker = FitWorker.shared()
         # The generator goes with the fit and its state comes back at the join; nothing draws from it in
         # between (the next gate runs after the join), so the run is the inline run, bit for bit.
-        if not self._worker.submit(self.reward_model, batch, targets, self.rng):
+        if not self._worker.submit(self.reward_model, batch, targets, self.rng, self.labels.held_out()):
             return self.update_reward_model()  # the child is still starting: fit here
         self._labels_at_fit = len(self.labels)
         self._fit = batch
@@ -540,6 +694,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 self._env_rewards,
                 self.reward_model,
                 self.config,
+                terminal_next=self._terminal_next,
             )
         pending = self.queue.pending(self.run_id)
         if pending:

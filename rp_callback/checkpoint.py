@@ -6,7 +6,9 @@ A run directory holds everything a killed run needs to continue::
     <run_dir>/rp.pt               the reward model, rewritten after every fit (temp file + rename)
     <run_dir>/agent.json          names the latest complete agent checkpoint (replaced atomically)
     <run_dir>/agent-<step>/       model.zip; for off-policy algorithms also replay_buffer.pkl and
-                                  env_rewards.npy (the env's own reward per replay slot, for relabelling)
+                                  env_rewards.npy (the env's own reward per replay slot, for relabelling),
+                                  with optimize_memory_usage terminal_next.npz (each episode end's real
+                                  next observation, which such a buffer does not keep)
 
 A checkpoint is written into ``agent-<step>.tmp/``, renamed to ``agent-<step>/``, and only then named by
 ``agent.json``; older ones are deleted afterwards. A crash at any point leaves the previous checkpoint
@@ -65,6 +67,15 @@ def save_agent(
         model.save_replay_buffer(tmp / "replay_buffer.pkl")
         if feedback is not None and feedback.env_rewards.size:
             np.save(tmp / "env_rewards.npy", feedback.env_rewards)
+        if feedback is not None and feedback.terminal_next is not None:
+            ends = sorted(feedback.terminal_next)
+            pairs = [feedback.terminal_next[p] for p in ends]
+            np.savez(
+                tmp / "terminal_next.npz",
+                positions=np.array(ends, dtype=np.int64),
+                dones=np.array([d for d, _ in pairs], dtype=bool).reshape(len(ends), -1),
+                next_obs=np.array([x for _, x in pairs]),
+            )
     _fsync_dir_files(tmp)
     crash_point("agent_save")
     shutil.rmtree(final, ignore_errors=True)  # the same step saved twice: the new one wins
@@ -95,6 +106,16 @@ def load_env_rewards(run_dir: str | Path) -> np.ndarray | None:
     if path is None or not (path / "env_rewards.npy").is_file():
         return None
     return np.load(path / "env_rewards.npy", allow_pickle=False)
+
+
+def load_terminal_next(run_dir: str | Path) -> dict[int, tuple[np.ndarray, np.ndarray]] | None:
+    """The real next observations of the episode ends in a memory-optimised replay buffer, saved with the
+    latest checkpoint (``TrajectoryFeedbackCallback.terminal_next``), or None."""
+    path = latest_checkpoint(run_dir)
+    if path is None or not (path / "terminal_next.npz").is_file():
+        return None
+    with np.load(path / "terminal_next.npz", allow_pickle=False) as f:
+        return {int(p): (d, x) for p, d, x in zip(f["positions"], f["dones"], f["next_obs"], strict=True)}
 
 
 class AgentCheckpoint(BaseCallback):

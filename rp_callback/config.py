@@ -87,7 +87,6 @@ class FeedbackConfig:
     optimism: float = 0.5  # potential form: Phi + optimism * ensemble std(Phi), a pull toward unknown states
     truth_key: str | None = "dense_reward"  # info key of the per-step truth (simulated scorers, diagnostics)
     nonfinite: Literal["skip", "raise"] = "skip"  # NaN/inf in a window: drop it (counted) or raise
-    lease_seconds: float = 120.0  # how long a window shown to one labeller stays theirs
     seed: int = 0  # seeds the ensemble's initialisation, bootstraps and the gate's uniform picks
     net: RewardNetConfig = field(default_factory=RewardNetConfig)
 

@@ -18,6 +18,7 @@ def relabel_replay_buffer(
     reward_model: RewardModel,
     config: FeedbackConfig,
     positions: np.ndarray | None = None,
+    terminal_next: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> float:
     """Sets stored rewards to ``env_reward + reward_scale * r_hat(s, a, s')``; returns milliseconds taken.
 
@@ -27,6 +28,9 @@ def relabel_replay_buffer(
         reward_model: the current model.
         config: ``reward_scale``, ``normalize_reward`` and ``optimism`` as used for new transitions.
         positions: buffer positions to rewrite; None: every stored transition (after a model update).
+        terminal_next: ``optimize_memory_usage`` buffers: for each position where an episode ended, (dones
+            (n_envs,) bool, next obs (n_envs, *obs_shape)). Such a buffer keeps a slot's next observation
+            only as the next slot's observation, which the reset observation overwrites at an episode's end.
     """
     t0 = time.perf_counter()
     rb = model.replay_buffer
@@ -42,7 +46,12 @@ def relabel_replay_buffer(
     obs = rb.observations[where]
     if rb.optimize_memory_usage:
         rows = np.arange(n) if positions is None else positions
-        next_obs = rb.observations[(rows + 1) % rb.buffer_size]
+        next_obs = rb.observations[(rows + 1) % rb.buffer_size]  # a copy: patched below
+        if terminal_next:
+            ends = np.fromiter(terminal_next, dtype=np.int64, count=len(terminal_next))
+            for i in np.flatnonzero(np.isin(rows, ends)).tolist():
+                done, real = terminal_next[int(rows[i])]
+                next_obs[i][done] = real[done]
     else:
         next_obs = rb.next_observations[where]
     actions = rb.actions[where]

@@ -37,10 +37,19 @@ MIN_DISTINCT = 32
 
 def check_spaces(observation_space: spaces.Space[Any], action_space: spaces.Space[Any]) -> None:
     """Raises a ValueError that says what to change when the MLP reward model cannot take these spaces."""
+    if isinstance(observation_space, spaces.Dict) and {"achieved_goal", "desired_goal"} <= set(
+        observation_space.spaces
+    ):
+        raise ValueError(
+            "goal-conditioned Dict observations (achieved_goal/desired_goal, as HER uses) are not supported: "
+            "the reward model takes one flat Box observation, and flattening the env would break HER's goal "
+            "relabelling; train without HerReplayBuffer on a flat observation, or use the env's own reward"
+        )
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(
             f"the reward model needs a Box observation space, got {type(observation_space).__name__}; "
-            "flatten Dict/Tuple observations (gymnasium.wrappers.FlattenObservation) first"
+            "flatten Dict/Tuple observations (gymnasium.wrappers.FlattenObservation) first, for an agent "
+            "that does not need the Dict itself"
         )
     if len(observation_space.shape) != 1:
         raise ValueError(
@@ -313,6 +322,30 @@ class RewardModel(nn.Module):
                 out = out.add_(self.prior(x, wide[1]).mul_(self.prior_scale))
         return out
 
+    @torch.no_grad()
+    def restandardize(self, obs: np.ndarray, carry: bool = True) -> None:
+        """Refits the observation standardisation on (N, obs_dim) labelled observations (unbounded spaces).
+
+        With ``carry`` the first layer of every member and of its prior absorb the change, so each member
+        computes the same function of the raw observation as before: a warm-started model keeps what it
+        learned, and the fixed prior stays fixed, however the statistics move as labels arrive.
+        """
+        feat = self.feat
+        old_center, old_half = feat.obs_center.clone(), feat.obs_half.clone()
+        feat.fit(obs)
+        if not carry or torch.equal(old_center, feat.obs_center) and torch.equal(old_half, feat.obs_half):
+            return
+        # z_old = (x - c_old) / h_old = z_new * ratio + shift
+        ratio = feat.obs_half / old_half
+        shift = (feat.obs_center - old_center) / old_half
+        do, da = feat.obs_dim, feat.act_dim
+        blocks = [slice(0, do)] if self.config.form != "sas" else [slice(0, do), slice(do + da, 2 * do + da)]
+        for w, b in ((self.net.weights[0], self.net.biases[0]), (self.prior.w, self.prior.b)):
+            for block in blocks:
+                rows = w[:, block, :]  # (K, obs_dim, out)
+                b += torch.einsum("d,kdo->ko", shift, rows)[:, None, :]
+                w[:, block, :] = rows * ratio[None, :, None]
+
     @property
     def trained(self) -> bool:
         """True once the model has been fit on at least one label."""
@@ -461,8 +494,8 @@ class RewardModel(nn.Module):
         path.parent.mkdir(parents=True, exist_ok=True)
         payload = {
             "config": asdict(self.config),
-            "observation_space": _space_to_dict(self.observation_space),
-            "action_space": _space_to_dict(self.action_space),
+            "observation_space": space_to_dict(self.observation_space),
+            "action_space": space_to_dict(self.action_space),
             "state_dict": self.state_dict(),
             "label_scale": "target = (score - 5.5) / 4.5",
         }
@@ -547,7 +580,7 @@ def _to_tensors(batch: dict[str, np.ndarray]) -> dict[str, Tensor]:
     return {"obs": o, "actions": a, "next_obs": n, "mask": torch.as_tensor(batch["mask"])}
 
 
-def _space_to_dict(space: spaces.Space[Any]) -> dict[str, Any]:
+def space_to_dict(space: spaces.Space[Any]) -> dict[str, Any]:
     if isinstance(space, spaces.Discrete):
         return {"type": "discrete", "n": int(space.n)}
     assert isinstance(space, spaces.Box)

@@ -21,6 +21,7 @@ def fit_reward_model(
     batch: dict[str, np.ndarray],
     targets: np.ndarray,
     rng: np.random.Generator,
+    held_out: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Fits every member on its own bootstrap of the training split; returns metrics.
 
@@ -28,7 +29,11 @@ def fit_reward_model(
         model: the ensemble, updated in place (warm start unless ``config.reinit``).
         batch: stacked windows, obs (N, W, obs_dim), actions (N, W, ...), next_obs, mask (N, W).
         targets: (N,) window-return targets in label units (``score_to_target``).
-        rng: source of the split, the bootstraps and the minibatch order.
+        rng: source of the bootstraps and the minibatch order (and of the split, without ``held_out``).
+        held_out: (N,) bool, the validation windows. A warm-started model refit as labels arrive must keep
+            each window on one side for the whole run (``LabelSet.held_out``), or a window validating this
+            fit trained the last one. None: a fresh random split of ``val_fraction`` (none below 10
+            windows), for a single fit.
 
     Returns:
         ``train_loss`` and ``val_loss`` (MSE in label units^2; val is NaN without a held-out split), ``epochs``,
@@ -43,11 +48,20 @@ def fit_reward_model(
         fresh = RewardModel(model.observation_space, model.action_space, cfg, seed=int(rng.integers(2**31)))
         fresh.prior_scale.copy_(model.prior_scale)
         model.load_state_dict(fresh.state_dict())
-    order = rng.permutation(n)
-    n_val = int(round(n * cfg.val_fraction)) if n >= 10 else 0
-    val_idx, train_idx = order[:n_val], order[n_val:]
+    if held_out is None:
+        order = rng.permutation(n)
+        n_val = int(round(n * cfg.val_fraction)) if n >= 10 else 0
+        val_idx, train_idx = order[:n_val], order[n_val:]
+    else:
+        held = np.asarray(held_out, dtype=bool)
+        if held.shape != (n,):
+            raise ValueError(f"held_out must be ({n},) bool, one per window, got shape {held.shape}")
+        if held.all():  # nothing to train on: the few first windows are all trained on, none validates
+            held = np.zeros(n, dtype=bool)
+        val_idx, train_idx = np.flatnonzero(held), np.flatnonzero(~held)
+        n_val = len(val_idx)
     mask_np = batch["mask"].astype(bool)
-    model.feat.fit(batch["obs"][train_idx][mask_np[train_idx]])
+    model.restandardize(batch["obs"][train_idx][mask_np[train_idx]], carry=not cfg.reinit)
 
     t = _to_tensors(batch)
     if cfg.form == "potential":  # a window's return needs only its two end states: gather those once
@@ -283,11 +297,23 @@ def _update_statistics(model: RewardModel, t: dict[str, torch.Tensor], mask: np.
 
 
 class LabelSet:
-    """The scored windows the ensemble is fit on, with targets in label units."""
+    """The scored windows the ensemble is fit on, with targets in label units.
 
-    def __init__(self) -> None:
+    Each window is put on the validation side with probability ``val_fraction`` when it is added, and stays
+    there for the run (``held_out``), so refits of a warm-started model never validate on what an earlier
+    fit trained on.
+
+    Args:
+        val_fraction: the share of windows held out for validation.
+        seed: seeds the side each window is put on.
+    """
+
+    def __init__(self, val_fraction: float = 0.2, seed: int = 0) -> None:
         self.windows: list[Window] = []
         self.targets: list[float] = []
+        self.val_fraction = val_fraction
+        self._side = np.random.default_rng([seed, 0x5EED])  # its own stream: the fit's generator is untouched
+        self._held_out: list[bool] = []
         self.dropped = 0  # windows refused for NaN/inf
 
     def __len__(self) -> int:
@@ -300,8 +326,13 @@ class LabelSet:
             return False
         self.windows.append(window)
         self.targets.append(score_to_target(score))
+        self._held_out.append(bool(self._side.random() < self.val_fraction))
         return True
 
     def batch(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """Stacked windows and (N,) targets."""
         return stack_windows(self.windows), np.asarray(self.targets, dtype=np.float32)
+
+    def held_out(self) -> np.ndarray:
+        """(N,) bool: the windows that validate fits and are never trained on."""
+        return np.asarray(self._held_out, dtype=bool)

@@ -319,7 +319,7 @@ def _ppo_run(db, seed=0, steps=4096, **kw):
 
 
 def test_same_seed_same_labels_and_reward_model(tmp_path):
-    runs = [_ppo_run(tmp_path / f"{i}.sqlite") for i in range(2)]
+    runs = [_ppo_run(tmp_path / f"{i}" / "q.sqlite") for i in range(2)]  # each its own rp.pt
     labels = [
         [(s.score, s.window.start_step, s.window.env_index) for s in fb.queue.labels_since(0)]
         for _, fb in runs
@@ -328,7 +328,7 @@ def test_same_seed_same_labels_and_reward_model(tmp_path):
     sd = [fb.reward_model.state_dict() for _, fb in runs]
     for k in sd[0]:
         torch.testing.assert_close(sd[0][k], sd[1][k])
-    other = _ppo_run(tmp_path / "other.sqlite", seed=1)[1]
+    other = _ppo_run(tmp_path / "other" / "q.sqlite", seed=1)[1]
     assert [s.score for s in other.queue.labels_since(0)] != [s for s, *_ in labels[0]]
 
 

@@ -71,7 +71,7 @@ def _autograd_fit(model, batch, targets, rng):
     order = rng.permutation(n)
     n_val = int(round(n * cfg.val_fraction)) if n >= 10 else 0
     val_idx, train_idx = order[:n_val], order[n_val:]
-    model.feat.fit(batch["obs"][train_idx][batch["mask"][train_idx]])
+    model.restandardize(batch["obs"][train_idx][batch["mask"][train_idx]])  # as the fit does
     t = _to_tensors(batch)
     if cfg.form == "potential":
         t["start"], t["end"] = window_endpoints(t["obs"], t["next_obs"], t["mask"])

@@ -473,3 +473,29 @@ def test_two_trainers_on_one_run_ask_for_one_budget_between_them(tmp_path):
     counts = queue.counts(run.id)
     asked = sum(v for k, v in counts.items() if k != "labels")
     assert asked == 30, (counts, outs)
+
+
+def test_subprocess_envs_carry_the_truth_and_render_states_into_the_windows(tmp_path):
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    def make() -> gym.Env:  # runs in the child, which must register the env itself
+        import experiments  # noqa: F401
+
+        return gym.make("FourRooms-v0")
+
+    env = make_vec_env(make, n_envs=2, seed=0, vec_env_cls=SubprocVecEnv)
+    try:
+        model = PPO("MlpPolicy", env, n_steps=256, batch_size=128, n_epochs=1, seed=0)
+        fb = TrajectoryFeedbackCallback(
+            db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -10, 10), truth_key="progress",
+            label_budget=20, max_epochs=5,
+        )  # fmt: skip
+        model.learn(1024, callback=fb)
+    finally:
+        env.close()
+    scored = FeedbackQueue(tmp_path / "q.sqlite").labels_since(0)
+    assert len(scored) >= 5 and fb.stats["fits"] >= 1
+    for s in scored:
+        assert s.window.truth is not None and s.window.render_states is not None
+        cells = np.rint(s.window.next_obs[s.window.mask][:, :2] * 30)  # (row, col) / 30 in the obs
+        np.testing.assert_array_equal(s.window.render_states[s.window.mask], cells)

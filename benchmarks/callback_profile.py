@@ -39,11 +39,11 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import experiments  # noqa: F401  (registers FourRooms-v0)
 from benchmarks.core_bench import alternate, labelled, model
-from labeller.queue import FeedbackQueue
 from labeller.scorer import SimulatedScorer
 from rp_callback import TrajectoryFeedbackCallback
 from rp_callback.callback import TrajectoryFeedbackCallback as Callback
 from rp_callback.fit_worker import FitWorker
+from rp_callback.queue import FeedbackQueue
 from rp_callback.reward_net import RewardModel
 from rp_callback.trainer import fit_reward_model
 from rp_callback.window import WindowBuffer
@@ -67,7 +67,7 @@ PHASES: list[tuple[Any, str, str]] = [
     (FeedbackQueue, "labels_since", "  sync: read new labels"),
     (Callback, "update_reward_model", "  sync: fit inline"),
     (Callback, "_start_fit", "  sync: hand the fit to the worker"),
-    (FeedbackQueue, "record_metrics", "  sync: record the figures in the queue"),
+    (FeedbackQueue, "record_figures", "  sync: record the figures in the queue"),
     (Callback, "sync", "sync, all of it (rollout end's, and training end's)"),
     (Callback, "_on_training_end", "training end: the last sync"),
 ]

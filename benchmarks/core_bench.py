@@ -30,11 +30,11 @@ import experiments  # noqa: F401  (registers FourRooms-v0)
 from benchmarks.report import _ratio
 from experiments.envs import FourRoomsEnv
 from experiments.envs import random_walk_windows as random_windows
-from labeller.queue import FeedbackQueue
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
 from rp_callback.config import FeedbackConfig
 from rp_callback.fit_worker import FitWorker
+from rp_callback.queue import FeedbackQueue
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.uncertainty import UncertaintyGate
 from rp_callback.window import stack_windows
@@ -377,7 +377,7 @@ def relabel_100k_hopper(form: str, repeat: int = 5) -> float:
     import gymnasium as gym
     from stable_baselines3 import SAC
 
-    from rp_callback.relabel import relabel_replay_buffer
+    from rp_callback.replay import shape_replay_buffer
 
     env = gym.make("SparseHopper-v0")
     algo = SAC("MlpPolicy", env, buffer_size=100_000, policy_kwargs={"net_arch": [8]}, seed=0)
@@ -394,7 +394,7 @@ def relabel_100k_hopper(form: str, repeat: int = 5) -> float:
     return float(
         np.median(
             [
-                relabel_replay_buffer(algo, np.zeros_like(rb.rewards), rm, FeedbackConfig())
+                shape_replay_buffer(algo, np.zeros_like(rb.rewards), rm, FeedbackConfig())
                 for _ in range(repeat)
             ]
         )
@@ -405,7 +405,7 @@ def relabel_100k(m: RewardModel) -> float:
     """Milliseconds to relabel a full 100K-transition DQN replay buffer of four-rooms random walks."""
     from stable_baselines3 import DQN
 
-    from rp_callback.relabel import relabel_replay_buffer
+    from rp_callback.replay import shape_replay_buffer
 
     algo = DQN("MlpPolicy", FourRoomsEnv(), buffer_size=100_000, policy_kwargs={"net_arch": [8]}, seed=0)
     rb = algo.replay_buffer
@@ -418,7 +418,7 @@ def relabel_100k(m: RewardModel) -> float:
         rb.observations[i, 0], rb.next_observations[i, 0], rb.actions[i, 0, 0] = o, n, a
         o = env.reset()[0] if term or trunc else n
     rb.full, rb.pos = True, 0
-    return relabel_replay_buffer(algo, np.zeros_like(rb.rewards), m, FeedbackConfig())
+    return shape_replay_buffer(algo, np.zeros_like(rb.rewards), m, FeedbackConfig())
 
 
 def subnormal_flush(quick: bool) -> dict[str, Any]:

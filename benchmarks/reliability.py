@@ -44,10 +44,10 @@ import numpy as np
 
 from benchmarks.web_bench import save, start_server, summary
 from experiments.envs import random_walk_windows
-from labeller.queue import AlreadyLabelledError, FeedbackQueue
 from labeller.scorer import SimulatedScorer
 from rp_callback.checkpoint import latest_checkpoint
 from rp_callback.faults import ENV_VAR
+from rp_callback.queue import AlreadyLabelledError, FeedbackQueue
 
 RESULTS = Path(__file__).parent / "results" / "reliability.json"
 CRASH_POINTS = ("enqueue", "fit", "rp_save", "agent_save")

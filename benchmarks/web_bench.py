@@ -35,8 +35,8 @@ import httpx
 import numpy as np
 
 from experiments.envs import random_walk_windows
-from labeller.queue import FeedbackQueue
 from labeller.render import default_renderers, real_states
+from rp_callback.queue import FeedbackQueue
 from rp_callback.window import Window
 from webui.gifs import GifStore
 

@@ -279,7 +279,7 @@ def main(a: Args, extra_callbacks: typing.Sequence[BaseCallback] = ()) -> dict[s
         "eval_episodes": max(a.eval_episodes, 20),
         "transitions": int(model.num_timesteps),
         "labels_used": len(feedback.labels) if feedback is not None and feedback.train_reward_model else 0,
-        "windows_queued": int(feedback.stats["windows_queued"])
+        "windows_queued": int(feedback.figures["windows_queued"])
         if feedback is not None and feedback.train_reward_model
         else 0,
         "seconds": seconds,

@@ -68,6 +68,7 @@ from stable_baselines3.common.utils import set_random_seed
 from experiments.hopper_env import MILESTONE, WINDOW_LEN, RewardMode, SparseHopperEnv, score_range
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback, Window
+from rp_callback.callback import COUNTERS
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.window import WindowBuffer, stack_windows
 
@@ -296,7 +297,7 @@ def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
         out["labels"] = (
             len(feedback.labels) if feedback.train_reward_model or rm is None else int(rm.n_labels)
         )
-        out["feedback"] = {k: float(v) for k, v in feedback.stats.items()}
+        out["feedback"] = {k: float(feedback.figures[k]) for k in COUNTERS}
         if "agent_reset_step" in feedback.figures:
             out["agent_reset_step"] = int(feedback.figures["agent_reset_step"])
     return out

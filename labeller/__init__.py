@@ -1,6 +1,6 @@
-"""The label queue (SQLite), simulated scorers and window rendering."""
+"""People and simulated scorers around the queue: simulated scorers and window rendering."""
 
-from labeller.queue import FeedbackQueue
-from labeller.scorer import Scorer, SimulatedScorer
+from labeller.scorer import SimulatedScorer
+from rp_callback.scoring import Scorer
 
-__all__ = ["FeedbackQueue", "Scorer", "SimulatedScorer"]
+__all__ = ["Scorer", "SimulatedScorer"]

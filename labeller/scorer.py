@@ -2,24 +2,18 @@
 
 from __future__ import annotations
 
-import contextlib
-from typing import Literal, Protocol
+from typing import Literal
 
 import numpy as np
 
-from labeller.queue import AlreadyLabelledError, FeedbackQueue
 from rp_callback.config import SCORE_HIGH, SCORE_LOW
+from rp_callback.queue import FeedbackQueue
+from rp_callback.scoring import Scorer, score_pending
 from rp_callback.window import Window
 
+__all__ = ["Scorer", "SimulatedScorer", "score_pending"]
+
 ScorerMode = Literal["continuous", "discrete", "noisy"]
-
-
-class Scorer(Protocol):
-    """Anything that gives a window a 1..10 score (or None: "can't tell")."""
-
-    name: str
-
-    def score(self, window: Window) -> float | None: ...
 
 
 class SimulatedScorer:
@@ -84,30 +78,3 @@ class SimulatedScorer:
     def label_pending(self, queue: FeedbackQueue, run_id: int | None = None) -> int:
         """Scores every pending window of the run through the queue; returns how many it labelled."""
         return score_pending(self, queue, run_id)
-
-
-def score_pending(scorer: Scorer, queue: FeedbackQueue, run_id: int | None = None) -> int:
-    """Has ``scorer`` score every pending window of the run, writing through the queue; returns the count.
-
-    The scores go in one transaction. Where another labeller scored or skipped one of the windows between
-    the read and the write (another process on the same queue), that window keeps their answer and the
-    others are written one by one.
-    """
-    pending = queue.pending(run_id=run_id)
-    scored = [(wid, scorer.score(w)) for wid, w in pending]
-    labels = [(wid, s) for wid, s in scored if s is not None]
-    skips = [wid for wid, s in scored if s is None]
-    done = 0
-    if labels:
-        try:
-            queue.label_many(labels, scorer.name)
-            done = len(labels)
-        except AlreadyLabelledError:
-            for wid, s in labels:
-                with contextlib.suppress(AlreadyLabelledError):
-                    queue.label(wid, s, scorer.name)
-                    done += 1
-    for wid in skips:
-        with contextlib.suppress(AlreadyLabelledError):
-            queue.skip(wid, scorer.name)
-    return done

@@ -7,7 +7,7 @@ import os
 import types
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
@@ -16,15 +16,13 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from rp_callback.checkpoint import load_env_rewards, load_terminal_next
 from rp_callback.config import FeedbackConfig
 from rp_callback.fit_worker import FitWorker
-from rp_callback.relabel import relabel_replay_buffer
+from rp_callback.queue import AlreadyLabelledError, FeedbackQueue, RunExistsError
+from rp_callback.replay import shape_replay_buffer
 from rp_callback.reward_net import RewardModel, check_spaces, space_to_dict
+from rp_callback.scoring import Scorer, score_pending
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.uncertainty import UncertaintyGate
 from rp_callback.window import Window, WindowBuffer, real_next_obs, stack_windows
-
-if TYPE_CHECKING:
-    from labeller.queue import FeedbackQueue
-    from labeller.scorer import Scorer
 
 
 def _env_id(venv: Any) -> str:
@@ -37,6 +35,7 @@ def _env_id(venv: Any) -> str:
 
 
 RELABEL_EVERY = 64  # off-policy: steps between shaping the newest stored transitions in one batch
+COUNTERS = ("windows_seen", "windows_queued", "nonfinite_dropped", "fits", "agent_resets")
 TerminalNext = dict[int, tuple[np.ndarray, np.ndarray]]  # replay slot -> (dones (n_envs,), next obs)
 
 
@@ -66,7 +65,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
     rollout is shaped in one batch when it is complete, just before SB3 computes its returns and advantages,
     added to the stored rewards (so SB3's time-out bootstrap is kept, never overwritten). For
     off-policy algorithms (SAC, DQN) the newest stored transitions are shaped every 64 steps in one batch and
-    the whole replay buffer is relabelled after every reward-model update.
+    the whole replay buffer is re-shaped after every reward-model update.
 
     Args:
         db: path of the SQLite queue (created if missing), or an open ``FeedbackQueue``. None only with a
@@ -136,13 +135,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._refuse_a_used_run()
         self.rng = np.random.default_rng(self.config.seed)
         self.labels = LabelSet(self.config.net.val_fraction, self.config.seed)
-        self.stats: dict[str, float] = {
-            "windows_seen": 0,
-            "windows_queued": 0,
-            "nonfinite_dropped": 0,
-            "fits": 0,
-        }
-        self.figures: dict[str, float] = {}  # the latest value of every figure a sync logged (feedback/*)
+        # The latest value of every figure a sync logged (feedback/*), the run's counters among them.
+        self.figures: dict[str, float] = dict.fromkeys(COUNTERS, 0.0)
         self._candidates: list[Window] = []
         self._run_id: int | None = None  # the run's id in the queue, once the first learn() opened it
         self._last_label_id = 0
@@ -184,14 +178,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 raise ValueError("db=None is only for a frozen reward_model; pass a path for the label queue")
             return None
         if isinstance(db, (str, Path)):
-            from labeller.queue import FeedbackQueue  # the core depends on the queue only through this path
-
             return FeedbackQueue(db)
         return db
 
     @property
     def env_rewards(self) -> np.ndarray:
-        """Off-policy: the env's own reward of every replay-buffer slot (what relabelling adds r_hat to)."""
+        """Off-policy: the env's own reward of every replay-buffer slot (what re-shaping adds r_hat to)."""
         return self._env_rewards
 
     @property
@@ -257,8 +249,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._run_id = self._open_run()
         self.gate.asked = self.queue.asked(self.run_id)  # a resumed run keeps its spent budget
         if self.config.reset_agent:  # a resumed run that already reset its agent does not reset it again
-            done = self.queue.latest_metrics(self.run_id).get("agent_resets", 0.0) if self.resume else 0.0
-            self.stats["agent_resets"] = max(self.stats.get("agent_resets", 0.0), done)
+            done = self.queue.latest_figures(self.run_id).get("agent_resets", 0.0) if self.resume else 0.0
+            self.figures["agent_resets"] = max(self.figures["agent_resets"], done)
 
     def _check_model_spaces(self, model: RewardModel) -> None:
         """A reward model given to the callback must take the agent's observations and actions."""
@@ -289,7 +281,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._unshaped_from, self._steps_since_flush = rb.pos, 0
         assert self.reward_model is not None
         if self.reward_model.trained and (rb.full or rb.pos):  # stored before this callback was attached
-            relabel_replay_buffer(
+            shape_replay_buffer(
                 self.model,  # type: ignore[arg-type]
                 self._env_rewards,
                 self.reward_model,
@@ -299,8 +291,6 @@ class TrajectoryFeedbackCallback(BaseCallback):
 
     def _open_run(self) -> int:
         """The run's id in the queue: created, or for ``resume`` found and checked against this callback."""
-        from labeller.queue import RunExistsError
-
         assert self.queue is not None
         config = {
             "window_len": self.config.window_len,
@@ -448,7 +438,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self.train_reward_model:
             self.sync()
             if self._fit is not None:
-                self._finish_fit()  # the run's last model is complete, saved and used for relabelling
+                self._finish_fit()  # the run's last model is complete, saved and used to re-shape the replay buffer
                 self.figures.update(self._fit_figures)
                 self._fit_figures = {}
         self._worker = None  # the process's worker stays up for later runs
@@ -462,7 +452,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         )
         bad = ~np.isfinite(r_hat)
         if bad.any():
-            self.stats["nonfinite_dropped"] += int(bad.sum())
+            self.figures["nonfinite_dropped"] += int(bad.sum())
             r_hat[bad] = 0.0
         return r_hat
 
@@ -492,7 +482,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._unshaped_from, self._steps_since_flush = end, 0
         if self.reward_model.trained and start != end:
             positions = np.arange(start, end if end > start else end + rb.buffer_size) % rb.buffer_size
-            relabel_replay_buffer(
+            shape_replay_buffer(
                 self.model,  # type: ignore[arg-type]
                 self._env_rewards,
                 self.reward_model,
@@ -530,49 +520,64 @@ class TrajectoryFeedbackCallback(BaseCallback):
             elif self.config.nonfinite == "raise":
                 raise ValueError(f"NaN or inf in a window from sub-env {w.env_index} at step {w.start_step}")
             else:
-                self.stats["nonfinite_dropped"] += 1
-        self.stats["windows_seen"] += len(windows)
+                self.figures["nonfinite_dropped"] += 1
+        self.figures["windows_seen"] += len(windows)
 
     def sync(self) -> dict[str, float]:
-        """Gates and enqueues the candidate windows, lets the scorer label, reads new labels, maybe refits."""
-        assert self.queue is not None and self.reward_model is not None
+        """One round trip with the people (or the scorer): ask about new windows, take the labels that came
+        back, refit when enough did, and log the run's figures. Returns this sync's figures."""
+        assert self.queue is not None
         self._last_sync = self.num_timesteps
-        figures: dict[str, float] = {}
-        self._take_windows()
-        if self._candidates:
-            figures.update(self._gate_candidates())
+        figures = self._ask_for_labels()
         if self.scorer is not None:
             self._score_pending()
+        self._read_new_labels()
+        figures.update(self._fit_if_due())
+        if self.config.reset_agent and not self.figures["agent_resets"] and self._labels_complete():
+            figures.update(self._reset_agent())
+        figures.update(self._run_figures())
+        self.figures.update(figures)
+        for k, v in figures.items():
+            self.logger.record(f"feedback/{k}", v)
+        self.queue.record_figures(self.run_id, self.num_timesteps, figures)
+        return figures
+
+    def _ask_for_labels(self) -> dict[str, float]:
+        """Cuts the windows completed since the last sync and queues the ones the gate picks."""
+        self._take_windows()
+        return self._gate_candidates() if self._candidates else {}
+
+    def _read_new_labels(self) -> None:
+        """Adds the labels that arrived since the last sync to the training set."""
+        assert self.queue is not None
         if self.queue.latest_label_id(self.run_id) > self._last_label_id:  # often none, with people
             for scored in self.queue.labels_since(self._last_label_id, self.run_id):
                 self._last_label_id = scored.label_id
                 self.labels.add(scored.window, scored.score)
-        figures.update(self._fit_figures)  # a background fit joined since the last sync
-        self._fit_figures = {}
+
+    def _fit_if_due(self) -> dict[str, float]:
+        """The figures of a background fit joined since the last sync, and of a fit started now if one is due
+        (inline: its figures; in the fit process: none until it is joined)."""
+        figures, self._fit_figures = self._fit_figures, {}
         if self._refit_due():
             figures.update(self._start_fit() if self.background_fit else self.update_reward_model())
-        if self.config.reset_agent and not self.stats["agent_resets"] and self._labels_complete():
-            figures.update(self._reset_agent())
-        figures.update({k: float(v) for k, v in self.stats.items()})
+        return figures
+
+    def _run_figures(self) -> dict[str, float]:
+        """The run's counters, the label set's size, and the agent's own figures on the env's reward
+        (``Monitor`` sits inside the shaping), for the logger and the page."""
+        figures = {k: float(self.figures[k]) for k in COUNTERS}
         figures["labels_used"] = float(len(self.labels))
         figures["labels_dropped"] = float(self.labels.dropped)
-        # The agent's own figures on the env's reward (Monitor sits inside the shaping), for the page.
         if self.model.ep_info_buffer:
             figures["ep_rew_mean"] = float(np.mean([ep["r"] for ep in self.model.ep_info_buffer]))
         if self.model.ep_success_buffer:
             figures["success"] = float(np.mean(self.model.ep_success_buffer))
-        self.figures.update(figures)
-        for k, v in figures.items():
-            self.logger.record(f"feedback/{k}", v)
-        self.queue.record_metrics(self.run_id, self.num_timesteps, figures)
         return figures
 
     def _score_pending(self) -> None:
         """An in-process scorer scores the run's pending windows: its own ``label_pending`` where it has one,
         else ``score(window)`` for each. A window another labeller scored first keeps their score."""
-        from labeller.queue import AlreadyLabelledError
-        from labeller.scorer import score_pending
-
         assert self.queue is not None and self.scorer is not None
         try:
             label_pending = getattr(self.scorer, "label_pending", None)
@@ -613,7 +618,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self._fit is not None:
             return figures
         self.model._setup_model()
-        self.stats["agent_resets"] += 1
+        self.figures["agent_resets"] += 1
         figures["agent_reset_step"] = float(self.num_timesteps)
         if self.verbose:
             print(f"feedback: budget spent and fitted; agent re-initialised at step {self.num_timesteps}")
@@ -628,7 +633,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         picked = [cands[i] for i in decision.picked]
         if picked:  # within the run's budget, which the queue enforces for every trainer of the run
             ids = self.queue.enqueue(self.run_id, picked, var[decision.picked].tolist(), env_id=self.env_id)
-            self.stats["windows_queued"] += len(ids)
+            self.figures["windows_queued"] += len(ids)
             self.gate.asked = self.queue.asked(self.run_id)
         out = {"gate_threshold": decision.threshold, "candidate_var_mean": float(var.mean())}
         # Diagnostic, once per model: how the freshly fit model's per-step reward tracks the truth on new windows.
@@ -644,12 +649,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
         return out
 
     def update_reward_model(self) -> dict[str, float]:
-        """Refits the ensemble on every label so far, saves it, relabels the replay buffer, re-prioritises."""
+        """Refits the ensemble on every label so far, saves it, re-shapes the replay buffer, re-prioritises."""
         assert self.reward_model is not None and self.queue is not None
         batch, targets = self.labels.batch()
-        metrics = fit_reward_model(self.reward_model, batch, targets, self.rng, self.labels.held_out())
+        figures = fit_reward_model(self.reward_model, batch, targets, self.rng, self.labels.held_out())
         self._labels_at_fit = len(self.labels)
-        return self._after_fit(metrics, batch)
+        return self._after_fit(figures, batch)
 
     def _start_fit(self) -> dict[str, float]:
         """``background_fit``: the worker process fits a copy of the model on every label so far.
@@ -672,24 +677,24 @@ class TrajectoryFeedbackCallback(BaseCallback):
         """Waits for the worker's fit (usually long done), swaps the new model in and does what follows a fit."""
         assert self._fit is not None and self._worker is not None
         batch, self._fit = self._fit, None
-        model, metrics, rng = self._worker.result()
+        model, figures, rng = self._worker.result()
         self.rng.bit_generator.state = rng.bit_generator.state  # in place: the gate holds this generator
         self.reward_model = model
-        self._fit_figures = self._after_fit(metrics, batch)
+        self._fit_figures = self._after_fit(figures, batch)
 
-    def _after_fit(self, metrics: dict[str, float], batch: dict[str, np.ndarray]) -> dict[str, float]:
+    def _after_fit(self, figures: dict[str, float], batch: dict[str, np.ndarray]) -> dict[str, float]:
         assert self.reward_model is not None and self.queue is not None
-        self.stats["fits"] += 1
+        self.figures["fits"] += 1
         self._corr_due = True
         _, var = self.reward_model.predict_windows(batch)
-        out = {f"rp_{k}": v for k, v in metrics.items()}
+        out = {f"rp_{k}": v for k, v in figures.items()}
         out["labelled_var_mean"] = float(var.mean())
         out["reward_sigma"] = float(self.reward_model.r_std)
         if self.checkpoint_path is not None:
             self.reward_model.save(self.checkpoint_path)
         if self.off_policy:
             self._unshaped_from, self._steps_since_flush = self.model.replay_buffer.pos, 0  # type: ignore[attr-defined]
-            out["relabel_ms"] = relabel_replay_buffer(
+            out["replay_shaping_ms"] = shape_replay_buffer(
                 self.model,  # type: ignore[arg-type]
                 self._env_rewards,
                 self.reward_model,

@@ -6,7 +6,7 @@ A run directory holds everything a killed run needs to continue::
     <run_dir>/rp.pt               the reward model, rewritten after every fit (temp file + rename)
     <run_dir>/agent.json          names the latest complete agent checkpoint (replaced atomically)
     <run_dir>/agent-<step>/       model.zip; for off-policy algorithms also replay_buffer.pkl and
-                                  env_rewards.npy (the env's own reward per replay slot, for relabelling),
+                                  env_rewards.npy (the env's own reward per replay slot, for re-shaping),
                                   with optimize_memory_usage terminal_next.npz (each episode end's real
                                   next observation, which such a buffer does not keep)
 

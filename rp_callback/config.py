@@ -77,7 +77,7 @@ class FeedbackConfig:
     # next rollout is shaped: the inline run bit for bit. None: on for on-policy agents (PPO, A2C) with 2+
     # CPU cores; off-policy agents would join at their next step, so it cannot pay there
     reset_agent: bool = False  # off-policy: once the budget is spent and every label is in and fitted,
-    # re-initialise the agent's networks and optimisers once, keeping its (relabelled) replay buffer, so it
+    # re-initialise the agent's networks and optimisers once, keeping its (re-shaped) replay buffer, so it
     # learns from the finished reward rather than carrying what it learned while the reward was changing
     sync_every: int | None = (
         None  # env transitions between gate/label syncs; None: every rollout (PPO) or 1000

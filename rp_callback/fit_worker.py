@@ -111,7 +111,7 @@ class FitWorker:
             pass  # the child is gone: the reader reports it, and result() fits here
 
     def result(self) -> Result:
-        """The fitted model, the fit's metrics and the generator as the fit left it."""
+        """The fitted model, the fit's figures and the generator as the fit left it."""
         if self._job is None:
             raise RuntimeError("FitWorker.result() without a submitted fit")
         job, self._job = self._job, None
@@ -119,8 +119,8 @@ class FitWorker:
         if reply is not None:
             status, *payload = pickle.loads(reply)
             if status == "ok":
-                model, metrics, rng = payload
-                return model, metrics, rng
+                model, figures, rng = payload
+                return model, figures, rng
             why = payload[0]
         else:
             why = f"the fit process ended (exit code {self._proc.poll()})"
@@ -138,8 +138,8 @@ class FitWorker:
 
 def _fit(job: Job) -> Result:
     model, batch, targets, rng, held_out = job
-    metrics = fit_reward_model(model, batch, targets, rng, held_out=held_out)
-    return model, metrics, rng
+    figures = fit_reward_model(model, batch, targets, rng, held_out=held_out)
+    return model, figures, rng
 
 
 def _send(pipe: IO[bytes], data: bytes) -> None:

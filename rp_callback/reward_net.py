@@ -27,7 +27,7 @@ Tensor = torch.Tensor
 # (64 KB) stay in cache and come from memory the allocator reuses; a 100K-row forward needs fresh pages every
 # call, and their faults cost more than the arithmetic. With more threads a chunk grows with them, so each
 # thread's share stays this size and an op's start-up across threads is paid once per share (a 100K-row
-# Hopper relabel at 2 threads: 105 ms against 127 ms with 256-row chunks). Chunks are balanced, never under
+# Hopper replay re-shaping at 2 threads: 105 ms against 127 ms with 256-row chunks). Chunks are balanced, never under
 # half this size: below about 8 rows the matmul takes another kernel whose rounding differs, and a row's
 # value should not depend on its batch.
 EVAL_CHUNK = 256

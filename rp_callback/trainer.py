@@ -23,7 +23,7 @@ def fit_reward_model(
     rng: np.random.Generator,
     held_out: np.ndarray | None = None,
 ) -> dict[str, float]:
-    """Fits every member on its own bootstrap of the training split; returns metrics.
+    """Fits every member on its own bootstrap of the training split; returns its figures.
 
     Args:
         model: the ensemble, updated in place (warm start unless ``config.reinit``).

@@ -14,7 +14,7 @@ import uvicorn
 from conftest import random_four_rooms_windows
 from PIL import Image
 
-from labeller.queue import FeedbackQueue
+from rp_callback.queue import FeedbackQueue
 from webui.app import create_app
 from webui.settings import Settings
 
@@ -59,7 +59,7 @@ def served(tmp_path):
     windows = random_four_rooms_windows(5, seed=1)
     short = random_four_rooms_windows(1, window_len=6, seed=2)  # a 6-step window
     queue.enqueue(run, windows + short, priorities=[0.2, 0.3, 0.1, 0.4, 0.05, 0.9])
-    queue.record_metrics(
+    queue.record_figures(
         run, 4096, {"rp_val_loss": 0.183, "labels_used": 30.0, "fits": 3.0, "rp_truth_corr": 0.777}
     )
     server = uvicorn.Server(

@@ -13,7 +13,7 @@ from experiments.envs import FourRoomsEnv
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
 from rp_callback.config import FeedbackConfig
-from rp_callback.relabel import relabel_replay_buffer
+from rp_callback.replay import shape_replay_buffer
 from rp_callback.trainer import LabelSet, fit_reward_model
 
 
@@ -168,12 +168,12 @@ def _sac(env, **kw):
     )
 
 
-def test_off_policy_replay_buffer_is_relabelled_after_each_update(tmp_path):
+def test_off_policy_replay_buffer_is_reshaped_after_each_update(tmp_path):
     env = make_vec_env(PointEnv, n_envs=2, seed=0)
     model = _sac(env)
     fb = sac_feedback(tmp_path / "q.sqlite", initial_fraction=0.3)
     model.learn(600, callback=fb)
-    assert fb.stats["fits"] >= 2
+    assert fb.figures["fits"] >= 2
     rb = model.replay_buffer
     n = rb.pos
     obs, nxt = rb.observations[:n].reshape(-1, 2), rb.next_observations[:n].reshape(-1, 2)
@@ -192,8 +192,8 @@ def test_off_policy_replay_buffer_is_relabelled_after_each_update(tmp_path):
 @pytest.mark.parametrize("n_envs", [1, 2])
 @pytest.mark.parametrize("optimize_memory_usage", [False, True])
 @pytest.mark.parametrize("full", [False, True])
-def test_relabelling_every_row_rewrites_rewards_only(n_envs, optimize_memory_usage, full):
-    """A full relabel reads the buffer without copying it: same rewards as by position, nothing else moved."""
+def test_reshaping_every_row_rewrites_rewards_only(n_envs, optimize_memory_usage, full):
+    """A full re-shaping reads the buffer without copying it: same rewards as by position, nothing else moved."""
     kw = {"optimize_memory_usage": True, "replay_buffer_kwargs": {"handle_timeout_termination": False}}
     env = make_vec_env(PointEnv, n_envs=n_envs, seed=0)
     model = _sac(env, buffer_size=64, **(kw if optimize_memory_usage else {}))
@@ -209,10 +209,10 @@ def test_relabelling_every_row_rewrites_rewards_only(n_envs, optimize_memory_usa
     config, env_rewards = FeedbackConfig(), rng.normal(size=(rb.buffer_size, n_envs)).astype(np.float32)
     keys = ("observations", "next_observations", "actions")
     stored = {k: copy.deepcopy(getattr(rb, k, None)) for k in keys}
-    relabel_replay_buffer(model, env_rewards, rm, config)
+    shape_replay_buffer(model, env_rewards, rm, config)
     every = rb.rewards.copy()
     rb.rewards[:] = 0.0
-    relabel_replay_buffer(model, env_rewards, rm, config, positions=np.arange(n))
+    shape_replay_buffer(model, env_rewards, rm, config, positions=np.arange(n))
     np.testing.assert_array_equal(rb.rewards, every)
     assert (every[n:] == 0).all() and np.abs(every[:n]).sum() > 0
     rows = np.arange(n)
@@ -252,8 +252,8 @@ def test_reset_agent_starts_sac_over_once_every_label_is_fitted_and_keeps_the_bu
     settings = dict(label_budget=20, retrain_every=15, initial_fraction=0.5, budget_horizon=0.3)
     fb, spy = sac_feedback(tmp_path / "feedback.sqlite", reset_agent=True, **settings), _PolicySpy()
     model.learn(1000, callback=[fb, spy])
-    assert fb.stats["agent_resets"] == 1 and len(spy.policies) == 2
-    reset_step = fb.queue.latest_metrics(fb.run_id)["agent_reset_step"]
+    assert fb.figures["agent_resets"] == 1 and len(spy.policies) == 2
+    reset_step = fb.queue.latest_figures(fb.run_id)["agent_reset_step"]
     assert spy.policies[1][0] == reset_step + 2 and reset_step < 1000  # the next step acts with the new one
     assert fb._labels_at_fit == len(fb.labels) == 20  # the budget was spent and its last labels fit first
     assert model.replay_buffer is buffer and buffer.pos == 500
@@ -270,7 +270,7 @@ def test_reset_agent_starts_sac_over_once_every_label_is_fitted_and_keeps_the_bu
         _PolicySpy(),
     )
     model.learn(300, callback=[fb2, spy2], reset_num_timesteps=False)
-    assert fb2.stats["agent_resets"] == 1 and len(spy2.policies) == 1
+    assert fb2.figures["agent_resets"] == 1 and len(spy2.policies) == 1
 
 
 def test_reset_agent_is_refused_where_it_cannot_help(tmp_path):
@@ -300,7 +300,7 @@ def test_dqn_discrete_off_policy_works(tmp_path):
         max_epochs=10,
     )
     model.learn(1600, callback=fb)
-    assert fb.stats["fits"] >= 1 and 0 < len(fb.labels) <= 30
+    assert fb.figures["fits"] >= 1 and 0 < len(fb.labels) <= 30
 
 
 def _ppo_run(db, seed=0, steps=4096, **kw):
@@ -335,7 +335,7 @@ def test_same_seed_same_labels_and_reward_model(tmp_path):
 def test_background_fit_is_the_inline_run_bit_for_bit(tmp_path):
     inline_model, inline = _ppo_run(tmp_path / "inline" / "q.sqlite")
     bg_model, bg = _ppo_run(tmp_path / "bg" / "q.sqlite", background_fit=True)
-    assert bg.stats["fits"] == inline.stats["fits"] >= 2 and bg._fit is None and bg._worker is None
+    assert bg.figures["fits"] == inline.figures["fits"] >= 2 and bg._fit is None and bg._worker is None
     for k, v in inline.reward_model.state_dict().items():
         assert torch.equal(v, bg.reward_model.state_dict()[k]), k
     assert [w.start_step for w in inline.labels.windows] == [w.start_step for w in bg.labels.windows]
@@ -392,7 +392,7 @@ def test_budget_is_never_exceeded_and_figures_are_logged(tmp_path):
         "rp_val_loss",
         "rp_truth_corr",
     ):
-        assert f"feedback/{key}" in logged or key in fb.queue.latest_metrics(fb.run_id), key
+        assert f"feedback/{key}" in logged or key in fb.queue.latest_figures(fb.run_id), key
     assert (tmp_path / "rp.pt").exists() and RewardModel.load(tmp_path / "rp.pt").trained
     assert fb.queue.runs()[0].env_id == "FourRooms-v0"  # the page picks its renderer by it
 
@@ -436,7 +436,7 @@ def test_nan_truth_never_reaches_the_training_set(tmp_path):
         max_epochs=5,
     )
     model.learn(300, callback=fb)
-    assert fb.stats["nonfinite_dropped"] > 0
+    assert fb.figures["nonfinite_dropped"] > 0
     assert len(fb.labels) > 0 and all(w.is_finite() for w in fb.labels.windows)
 
 
@@ -445,7 +445,7 @@ def test_bad_input_errors_say_what_to_change(tmp_path):
         TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", window_len=0)
     with pytest.raises(ValueError, match="label_budget"):
         TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", label_budget=0)
-    from labeller.db import QueueFileError
+    from rp_callback.db import QueueFileError
 
     with pytest.raises(QueueFileError, match="writable"):
         TrajectoryFeedbackCallback(db="/proc/nope/q.sqlite")

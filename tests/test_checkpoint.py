@@ -10,8 +10,8 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 
 import rp_callback.checkpoint as ckpt
-from labeller.queue import FeedbackQueue
 from rp_callback.checkpoint import AgentCheckpoint, latest_checkpoint, load_agent, save_agent
+from rp_callback.queue import FeedbackQueue
 
 
 class PaidPointEnv(PointEnv):

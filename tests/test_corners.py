@@ -24,9 +24,9 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize
 
 from experiments.envs import FourRoomsEnv
-from labeller.queue import FeedbackQueue
 from labeller.scorer import SimulatedScorer
 from rp_callback import FeedbackConfig, RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
+from rp_callback.queue import FeedbackQueue
 from rp_callback.trainer import LabelSet, fit_reward_model
 
 
@@ -127,7 +127,7 @@ def test_memory_optimised_replay_shapes_episode_ends_against_the_terminal_state_
 
 
 # --- 2. VecNormalize: one space (raw) for the reward model, the env reward as SB3 stores it ------------------
-def test_sac_under_vec_normalize_relabels_raw_env_reward_plus_prediction_on_raw_observations(tmp_path):
+def test_sac_under_vec_normalize_reshapes_raw_env_reward_plus_prediction_on_raw_observations(tmp_path):
     env = VecNormalize(make_vec_env(RewardPointEnv, n_envs=2, seed=0), gamma=0.99)
     model = SAC(
         "MlpPolicy", env, learning_starts=50, batch_size=32, policy_kwargs={"net_arch": [16, 16]}, seed=0
@@ -135,7 +135,7 @@ def test_sac_under_vec_normalize_relabels_raw_env_reward_plus_prediction_on_raw_
     fb = sac_feedback(tmp_path / "q.sqlite", initial_fraction=0.3)
     rec = OffPolicySteps()
     model.learn(500, callback=CallbackList([fb, rec]))
-    assert fb.stats["fits"] >= 2 and fb.stats["windows_queued"] > 0
+    assert fb.figures["fits"] >= 2 and fb.figures["windows_queued"] > 0
     stored, expected, _ = _expected_replay_rewards(model, fb, rec.steps)
     np.testing.assert_allclose(stored, expected, rtol=1e-4, atol=1e-4)
     # the queued windows hold raw observations: PointEnv's second feature is exactly t / 20
@@ -189,7 +189,7 @@ def test_frame_stacked_flat_observations_are_windows_of_the_stacked_vector(tmp_p
         label_budget=30, max_epochs=5,
     )  # fmt: skip
     model.learn(2048, callback=fb)
-    assert fb.stats["fits"] >= 1 and fb.reward_model.observation_space.shape == (12,)
+    assert fb.figures["fits"] >= 1 and fb.reward_model.observation_space.shape == (12,)
     for s in FeedbackQueue(tmp_path / "q.sqlite").labels_since(0):
         w = s.window
         assert w.obs.shape == (10, 12)
@@ -210,11 +210,11 @@ def _ppo_four_rooms(db, steps=1024, **kw):
 def test_a_fresh_run_on_a_used_queue_refuses_instead_of_resuming_the_old_run(tmp_path):
     db = tmp_path / "feedback.sqlite"
     first = _ppo_four_rooms(db)
-    assert first.stats["windows_queued"] > 0
+    assert first.figures["windows_queued"] > 0
     with pytest.raises(ValueError, match=r"resume=True.*run_name"):
         _ppo_four_rooms(db)
     other = _ppo_four_rooms(db, run_name="second", checkpoint_path=tmp_path / "second.pt")
-    assert other.run_id != first.run_id and other.stats["windows_queued"] > 0  # a budget of its own
+    assert other.run_id != first.run_id and other.figures["windows_queued"] > 0  # a budget of its own
     resumed = _ppo_four_rooms(db, resume=True)
     assert resumed.run_id == first.run_id
 
@@ -455,7 +455,7 @@ TRAINER = textwrap.dedent(
                                     run_name="shared", resume=True, budget_horizon=0.2,
                                     checkpoint_path=sys.argv[1] + sys.argv[2] + ".pt")
     PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0).learn(3072, callback=CallbackList([fb, Together()]))
-    print("asked", fb.stats["windows_queued"])
+    print("asked", fb.figures["windows_queued"])
     """
 )
 
@@ -494,8 +494,29 @@ def test_subprocess_envs_carry_the_truth_and_render_states_into_the_windows(tmp_
     finally:
         env.close()
     scored = FeedbackQueue(tmp_path / "q.sqlite").labels_since(0)
-    assert len(scored) >= 5 and fb.stats["fits"] >= 1
+    assert len(scored) >= 5 and fb.figures["fits"] >= 1
     for s in scored:
         assert s.window.truth is not None and s.window.render_states is not None
         cells = np.rint(s.window.next_obs[s.window.mask][:, :2] * 30)  # (row, col) / 30 in the obs
         np.testing.assert_array_equal(s.window.render_states[s.window.mask], cells)
+
+
+class HalfwayScorer:
+    """A scorer as the docs define one (a name and ``score``), nothing else: the truth's sign, as 3 or 8."""
+
+    name = "halfway"
+
+    def score(self, window):
+        return 8.0 if window.true_return > 0 else 3.0
+
+
+def test_a_scorer_with_only_name_and_score_labels_the_run(tmp_path):
+    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=128, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite", scorer=HalfwayScorer(), truth_key="progress", label_budget=20, max_epochs=5
+    )
+    model.learn(1024, callback=fb)
+    scored = FeedbackQueue(tmp_path / "q.sqlite").labels_since(0)
+    assert len(scored) >= 5 and fb.figures["fits"] >= 1
+    assert {s.labeller for s in scored} == {"halfway"} and {s.score for s in scored} <= {3.0, 8.0}

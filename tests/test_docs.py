@@ -88,7 +88,7 @@ def _readme_snippet(name: str) -> str:
 @pytest.mark.parametrize("scorer", ["people", "simulated"])
 def test_the_readme_own_env_snippet_runs(tmp_path, monkeypatch, scorer) -> None:
     """The README's snippet as written, shortened to two rollouts (and with the CI section's scorer)."""
-    from labeller.queue import FeedbackQueue
+    from rp_callback.queue import FeedbackQueue
 
     code = (
         _readme_snippet("class Corridor")

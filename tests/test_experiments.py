@@ -67,7 +67,7 @@ def test_unknown_condition_is_refused(tmp_path):
 
 def test_a_run_resumes_with_its_agent_labels_and_spent_budget(tmp_path):
     four_rooms.main(_tiny(tmp_path, "r", steps=2048, budget=30, checkpoint_every=1024))
-    from labeller.queue import FeedbackQueue
+    from rp_callback.queue import FeedbackQueue
 
     queue = FeedbackQueue(tmp_path / "r" / "feedback.sqlite", create=False)
     before = queue.counts()["labels"]

@@ -8,7 +8,7 @@ import schemathesis
 from conftest import random_four_rooms_windows
 from hypothesis import HealthCheck, settings
 
-from labeller.queue import FeedbackQueue
+from rp_callback.queue import FeedbackQueue
 from webui.app import create_app
 from webui.settings import Settings
 

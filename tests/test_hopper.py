@@ -156,7 +156,7 @@ def test_gif_is_slowed_loops_and_holds_the_last_frame():
 
 
 @pytest.mark.slow
-def test_sac_on_sparse_hopper_relabels_the_replay_buffer_and_windows_render(tmp_path):
+def test_sac_on_sparse_hopper_reshapes_the_replay_buffer_and_windows_render(tmp_path):
     w = 25
     env = make_vec_env("SparseHopper-v0", n_envs=1, seed=0, env_kwargs={"max_episode_steps": 190})
     model = SAC(
@@ -182,7 +182,7 @@ def test_sac_on_sparse_hopper_relabels_the_replay_buffer_and_windows_render(tmp_
         max_epochs=20,
     )
     model.learn(3000, callback=cb)
-    assert cb.stats["fits"] >= 1 and len(cb.labels) > 10
+    assert cb.figures["fits"] >= 1 and len(cb.labels) > 10
     rb = model.replay_buffer
     n = rb.pos
     obs, nxt = rb.observations[:n].reshape(n, -1), rb.next_observations[:n].reshape(n, -1)

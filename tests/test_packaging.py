@@ -52,7 +52,7 @@ def test_the_wheel_ships_the_library_with_its_page_and_types_and_no_studies(whee
         "rp_callback/__init__.py",
         "rp_callback/callback.py",
         "rp_callback/fit_worker.py",  # the background fit's child process imports it from the install
-        "labeller/queue.py",
+        "rp_callback/queue.py",
         "webui/app.py",
         "webui/templates/index.html",
         "webui/static/labeller.js",

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from conftest import random_four_rooms_windows
 
-from labeller.db import QueueFileError
-from labeller.queue import (
+from rp_callback.db import QueueFileError
+from rp_callback.queue import (
     AlreadyLabelledError,
     FeedbackQueue,
     InvalidScoreError,
@@ -123,9 +123,9 @@ def test_priorities_metrics_and_expiry(queue):
     assert queue.next_window("a") == ids[0]
     queue.expire([ids[1]])
     assert queue.window_row(ids[1]).status == "expired"
-    queue.record_metrics(run, 100, {"rp_val_loss": 0.5, "nan": float("nan")})
-    queue.record_metrics(run, 200, {"rp_val_loss": 0.25})
-    assert queue.latest_metrics(run) == {"rp_val_loss": 0.25}
+    queue.record_figures(run, 100, {"rp_val_loss": 0.5, "nan": float("nan")})
+    queue.record_figures(run, 200, {"rp_val_loss": 0.25})
+    assert queue.latest_figures(run) == {"rp_val_loss": 0.25}
 
 
 def test_unwritable_newer_and_corrupt_files_are_refused_untouched(tmp_path):
@@ -164,7 +164,7 @@ def test_processes_opening_a_fresh_file_at_once_all_get_the_schema(tmp_path):
 
     code = (
         "import pathlib, sys, time\n"
-        "from labeller.queue import FeedbackQueue\n"
+        "from rp_callback.queue import FeedbackQueue\n"
         "pathlib.Path(sys.argv[2]).touch()\n"
         "go = pathlib.Path(sys.argv[3])\n"
         "while not go.exists(): pass\n"
@@ -199,7 +199,7 @@ def test_switching_to_wal_retries_while_another_process_holds_the_lock():
     errors still surface."""
     import sqlite3
 
-    from labeller.db import _set_wal
+    from rp_callback.db import _set_wal
 
     class Cursor:
         def __init__(self, errors):
@@ -219,7 +219,7 @@ def test_switching_to_wal_retries_while_another_process_holds_the_lock():
 
 
 def test_a_run_name_is_created_once_and_its_budget_is_enforced_in_the_queue(queue):
-    from labeller.queue import RunExistsError, UnknownRunError
+    from rp_callback.queue import RunExistsError, UnknownRunError
 
     run = queue.create_run("r", label_budget=7)
     with pytest.raises(RunExistsError):

@@ -203,7 +203,7 @@ def test_distinct_rows_shortcut_is_checked():
 
 @pytest.mark.parametrize("form", ["sas", "potential"])
 def test_more_torch_threads_give_the_same_rewards(form):
-    """The relabel may run on every core (benchmarks.core_bench); a row's reward must not depend on it."""
+    """The replay re-shaping may run on every core (benchmarks.core_bench); a row's reward must not depend on it."""
     space = spaces.Box(-np.inf, np.inf, (11,), np.float32)
     acts = spaces.Box(-1.0, 1.0, (3,), np.float32)
     m = RewardModel(space, acts, RewardNetConfig(form=form), window_len=25)

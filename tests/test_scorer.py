@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from conftest import random_four_rooms_windows
 
-from labeller.queue import FeedbackQueue
 from labeller.scorer import SimulatedScorer
+from rp_callback.queue import FeedbackQueue
 from rp_callback.window import Window
 
 

@@ -14,7 +14,7 @@ import httpx
 import pytest
 
 from experiments.demo import DemoArgs, trainer_command, web_command
-from labeller.queue import FeedbackQueue
+from rp_callback.queue import FeedbackQueue
 
 ROOT = Path(__file__).resolve().parents[1]
 

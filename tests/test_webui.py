@@ -9,7 +9,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 from pydantic import ValidationError
 
-from labeller.queue import FeedbackQueue
+from rp_callback.queue import FeedbackQueue
 from rp_callback.window import Window
 from webui.app import create_app
 from webui.settings import Settings
@@ -190,7 +190,7 @@ def test_window_without_render_states_is_404_with_a_reason(client, queue):
 
 
 def test_stats_show_progress_and_rp_figures_but_never_ground_truth(client, queue):
-    queue.record_metrics(1, 1000, {"rp_val_loss": 0.25, "labels_used": 1.0, "rp_truth_corr": 0.9})
+    queue.record_figures(1, 1000, {"rp_val_loss": 0.25, "labels_used": 1.0, "rp_truth_corr": 0.9})
     _label(client, 4, 8)
     s = client.get("/api/stats").json()
     assert (s["labelled"], s["pending"], s["label_budget"]) == (1, 5, 40)

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from importlib.metadata import version
+
+from rp_callback import __version__
 
 WEB_MODULES = {"fastapi", "jinja2", "pydantic", "pydantic_settings", "starlette", "uvicorn"}
 WEB_EXTRA = (
@@ -67,7 +68,7 @@ def cli(argv: list[str] | None = None) -> int:
         description="Trajectory feedback for Stable-Baselines3. Training runs in your own script "
         "(rp_callback.TrajectoryFeedbackCallback); this command serves the page where people score.",
     )
-    p.add_argument("--version", action="version", version=f"%(prog)s {version('trajectory-feedback')}")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     commands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     commands.add_parser(
         "serve",

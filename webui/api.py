@@ -8,8 +8,8 @@ from typing import Any
 from fastapi import APIRouter, Depends, HTTPException, Response
 from starlette.concurrency import run_in_threadpool
 
-from labeller.queue import AlreadyLabelledError, InvalidScoreError, UnknownWindowError
 from labeller.render import NoRendererError
+from rp_callback.queue import AlreadyLabelledError, InvalidScoreError, UnknownWindowError
 from webui.deps import GifsDep, QueueDep, RunDep, SettingsDep, WriteLockDep, require_token
 from webui.schemas import (
     ErrorOut,

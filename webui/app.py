@@ -5,7 +5,6 @@ from __future__ import annotations
 import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from fastapi import FastAPI, Request
@@ -15,8 +14,9 @@ from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from labeller.queue import FeedbackQueue
 from labeller.render import default_renderers
+from rp_callback import __version__
+from rp_callback.queue import FeedbackQueue
 from webui.api import router
 from webui.deps import SettingsDep
 from webui.gifs import GifStore
@@ -24,10 +24,7 @@ from webui.settings import Settings
 
 HERE = Path(__file__).parent
 MAX_BODY_BYTES = 64 * 1024  # a label or a skip is a few dozen bytes
-try:
-    VERSION = version("trajectory-feedback")  # one version, pyproject.toml's, through the installed metadata
-except PackageNotFoundError:  # imported from a checkout that was never installed
-    VERSION = "0+unknown"
+VERSION = __version__  # one version, read once from the package metadata
 
 
 class BodyLimit:

@@ -13,7 +13,7 @@ from typing import Annotated
 from fastapi import Depends, Header, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
-from labeller.queue import FeedbackQueue
+from rp_callback.queue import FeedbackQueue
 from webui.gifs import GifStore
 from webui.settings import Settings
 

@@ -14,9 +14,9 @@ import numpy as np
 from sqlalchemy import text
 from sqlalchemy.dialects.sqlite import insert
 
-from labeller.models import GifRow
-from labeller.queue import FeedbackQueue, UnknownWindowError, from_npy
 from labeller.render import NoRendererError, RendererRegistry, real_states
+from rp_callback.queue import FeedbackQueue, UnknownWindowError, from_npy
+from rp_callback.tables import GifRow
 
 CACHED_GIF = text("SELECT gif FROM gifs WHERE window_id = :id AND key = :key")
 # Only the columns a GIF or the page needs; the window's truth is never read here.

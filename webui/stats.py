@@ -10,8 +10,8 @@ import time
 
 from sqlalchemy import func, select
 
-from labeller.models import LabelRow
-from labeller.queue import FeedbackQueue
+from rp_callback.queue import FeedbackQueue
+from rp_callback.tables import LabelRow
 from webui.schemas import Metric, StatsOut
 
 PAGE_METRICS: dict[str, str] = {
@@ -45,7 +45,7 @@ def page_stats(queue: FeedbackQueue, run_id: int | None, run_name: str | None) -
     counts = queue.counts(run_id)
     runs = [r for r in queue.runs() if run_id is None or r.id == run_id]
     budgets = [r.label_budget for r in runs if r.label_budget is not None]
-    latest = queue.latest_metrics(run_id)
+    latest = queue.latest_figures(run_id)
     return StatsOut(
         run=run_name,
         labelled=counts["labelled"],

@@ -21,10 +21,10 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session, col, select
 
-from labeller.db import make_engine
-from labeller.models import LabelRow, MetricRow, RunRow, SkipRow, WindowRow
 from rp_callback.config import SCORE_HIGH, SCORE_LOW
+from rp_callback.db import make_engine
 from rp_callback.faults import crash_point
+from rp_callback.tables import FigureRow, LabelRow, RunRow, SkipRow, WindowRow
 from rp_callback.window import Window
 
 _LATEST_LABEL_SQL = f"SELECT max(id) FROM {LabelRow.__tablename__}"  # see FeedbackQueue.latest_label_id
@@ -52,12 +52,14 @@ class InvalidScoreError(ValueError):
 
 @dataclass(frozen=True)
 class ScoredWindow:
-    """A label read back from the queue: its id (for ``labels_since``), the window and the 1..10 score."""
+    """A label read back from the queue: its id (for ``labels_since``), the window, the 1..10 score and who
+    gave it."""
 
     label_id: int
     window_id: int
     score: float
     window: Window
+    labeller: str = ""
 
 
 def to_npy(x: np.ndarray) -> bytes:
@@ -389,7 +391,9 @@ class FeedbackQueue:
                 q = q.where(LabelRow.run_id == run_id)
             q = q.order_by(col(LabelRow.id))
             return [
-                ScoredWindow(int(lab.id or 0), int(win.id or 0), float(lab.score), _row_to_window(win))
+                ScoredWindow(
+                    int(lab.id or 0), int(win.id or 0), float(lab.score), _row_to_window(win), lab.labeller
+                )
                 for lab, win in s.exec(q)
             ]
 
@@ -407,26 +411,26 @@ class FeedbackQueue:
             return out
 
     # --- trainer figures -----------------------------------------------------------------------------------
-    def record_metrics(self, run_id: int, step: int, metrics: dict[str, float]) -> None:
+    def record_figures(self, run_id: int, step: int, figures: dict[str, float]) -> None:
         """Stores finite trainer figures for the page (one transaction)."""
         now = time.time()
         rows = [
             {"run_id": run_id, "step": step, "key": k, "value": float(v), "created_at": now}
-            for k, v in metrics.items()
+            for k, v in figures.items()
             if math.isfinite(float(v))
         ]
         if rows:
             with self.fast_engine.begin() as conn:
-                conn.execute(insert(MetricRow), rows)
+                conn.execute(insert(FigureRow), rows)
 
-    def latest_metrics(self, run_id: int | None = None) -> dict[str, float]:
+    def latest_figures(self, run_id: int | None = None) -> dict[str, float]:
         """The most recent value of each trainer figure."""
         with Session(self.engine) as s:
-            sub = select(MetricRow.key, func.max(MetricRow.id).label("mid")).group_by(MetricRow.key)
+            sub = select(FigureRow.key, func.max(FigureRow.id).label("mid")).group_by(FigureRow.key)
             if run_id is not None:
-                sub = sub.where(MetricRow.run_id == run_id)
+                sub = sub.where(FigureRow.run_id == run_id)
             subq = sub.subquery()
-            rows = s.exec(select(MetricRow).join(subq, MetricRow.id == subq.c.mid))  # type: ignore[arg-type]
+            rows = s.exec(select(FigureRow).join(subq, FigureRow.id == subq.c.mid))  # type: ignore[arg-type]
             return {r.key: r.value for r in rows}
 
 

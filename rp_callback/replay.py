@@ -12,7 +12,7 @@ from rp_callback.config import FeedbackConfig
 from rp_callback.reward_net import RewardModel
 
 
-def relabel_replay_buffer(
+def shape_replay_buffer(
     model: OffPolicyAlgorithm,
     env_rewards: np.ndarray,
     reward_model: RewardModel,

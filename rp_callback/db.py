@@ -12,7 +12,7 @@ from sqlalchemy import event
 from sqlalchemy.engine import Engine
 from sqlmodel import SQLModel, create_engine
 
-from labeller.models import SCHEMA_VERSION
+from rp_callback.tables import SCHEMA_VERSION
 
 BUSY_TIMEOUT_MS = 15_000
 

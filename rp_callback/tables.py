@@ -67,7 +67,7 @@ class SkipRow(SQLModel, table=True):
     created_at: float = 0.0
 
 
-class MetricRow(SQLModel, table=True):
+class FigureRow(SQLModel, table=True):
     """A trainer figure (RP loss, agent return, ...) that the labelling page can show."""
 
     __tablename__ = "metrics"

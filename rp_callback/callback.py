@@ -553,7 +553,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self.queue.latest_label_id(self.run_id) > self._last_label_id:  # often none, with people
             for scored in self.queue.labels_since(self._last_label_id, self.run_id):
                 self._last_label_id = scored.label_id
-                self.labels.add(scored.window, scored.score)
+                self.labels.add(scored.window, scored.score, scored.labeller)
 
     def _fit_if_due(self) -> dict[str, float]:
         """The figures of a background fit joined since the last sync, and of a fit started now if one is due
@@ -652,7 +652,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         """Refits the ensemble on every label so far, saves it, re-shapes the replay buffer, re-prioritises."""
         assert self.reward_model is not None and self.queue is not None
         batch, targets = self.labels.batch()
-        figures = fit_reward_model(self.reward_model, batch, targets, self.rng, self.labels.held_out())
+        figures = fit_reward_model(
+            self.reward_model, batch, targets, self.rng, self.labels.held_out(), self.labels.labellers()
+        )
         self._labels_at_fit = len(self.labels)
         return self._after_fit(figures, batch)
 
@@ -667,7 +669,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._worker = FitWorker.shared()
         # The generator goes with the fit and its state comes back at the join; nothing draws from it in
         # between (the next gate runs after the join), so the run is the inline run, bit for bit.
-        if not self._worker.submit(self.reward_model, batch, targets, self.rng, self.labels.held_out()):
+        held_out, labellers = self.labels.held_out(), self.labels.labellers()
+        if not self._worker.submit(self.reward_model, batch, targets, self.rng, held_out, labellers):
             return self.update_reward_model()  # the child is still starting: fit here
         self._labels_at_fit = len(self.labels)
         self._fit = batch

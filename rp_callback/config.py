@@ -7,6 +7,8 @@ from typing import Any, Literal
 
 StepForm = Literal["potential", "free", "sas"]
 GateMode = Literal["budget", "threshold"]
+LossName = Literal["mse", "student_t"]
+Calibration = Literal["none", "affine"]
 
 SCORE_LOW = 1.0
 SCORE_HIGH = 10.0
@@ -42,8 +44,27 @@ class RewardNetConfig:
     val_fraction: float = 0.2  # held-out share of the labelled windows (none below 10 windows)
     bootstrap: bool = True  # resample each member's training split with replacement
     reinit: bool = False  # re-initialise the members before every fit instead of warm-starting
+    loss: LossName = (
+        "mse"  # per-window regression loss: "mse", or "student_t" (a few random scores can't drag it)
+    )
+    student_t_nu: float = 3.0  # "student_t": degrees of freedom (small: heavier tails, more robust)
+    student_t_scale: float = 0.2  # "student_t": the error scale in label units (1 score point = 0.22)
+    rank_weight: float = 0.0  # share of a pairwise ranking loss over each labeller's own windows (scale-free)
+    rank_temperature: float = 0.1  # ranking loss: the return difference (label units) of a confident pair
+    calibration: Calibration = "none"  # "affine": fit each labeller's own use of the scale with the model
+    calibration_prior: float = 10.0  # "affine": pseudo-labels pulling each labeller's map to the pooled one
 
     def __post_init__(self) -> None:
+        if self.loss not in ("mse", "student_t"):
+            raise ValueError(f"loss must be 'mse' or 'student_t', got {self.loss!r}")
+        if not 0.0 <= self.rank_weight <= 1.0:
+            raise ValueError(f"rank_weight must be in [0, 1], got {self.rank_weight}")
+        if self.calibration not in ("none", "affine"):
+            raise ValueError(f"calibration must be 'none' or 'affine', got {self.calibration!r}")
+        if self.student_t_nu <= 0 or self.student_t_scale <= 0 or self.rank_temperature <= 0:
+            raise ValueError("student_t_nu, student_t_scale and rank_temperature must be > 0")
+        if self.calibration_prior < 0:
+            raise ValueError(f"calibration_prior must be >= 0, got {self.calibration_prior}")
         if self.form not in ("potential", "free", "sas"):
             raise ValueError(f"form must be 'potential', 'free' or 'sas', got {self.form!r}")
         if self.ensemble_size < 1:

@@ -27,7 +27,9 @@ from rp_callback.trainer import fit_reward_model
 
 READY = b"ready"
 _CHILD = "import sys; from rp_callback.fit_worker import main; main(sys.argv[1:])"
-Job = tuple[RewardModel, dict[str, np.ndarray], np.ndarray, np.random.Generator, np.ndarray | None]
+Job = tuple[
+    RewardModel, dict[str, np.ndarray], np.ndarray, np.random.Generator, np.ndarray | None, list[str] | None
+]
 Result = tuple[RewardModel, dict[str, float], np.random.Generator]
 
 
@@ -91,13 +93,14 @@ class FitWorker:
         targets: np.ndarray,
         rng: np.random.Generator,
         held_out: np.ndarray | None = None,
+        labellers: list[str] | None = None,
     ) -> bool:
         """Starts fitting a copy of ``model`` in the child (``fit_reward_model``'s arguments); False (nothing
         started) while it is not ready or still busy with another caller's fit."""
         if self._job is not None or not self.ready:
             return False
         self._job = job = pickle.dumps(
-            (model, batch, targets, rng, held_out), protocol=pickle.HIGHEST_PROTOCOL
+            (model, batch, targets, rng, held_out, labellers), protocol=pickle.HIGHEST_PROTOCOL
         )
         # A writer thread, so a job bigger than the pipe's buffer never holds up training.
         threading.Thread(target=self._write, args=(job,), name="reward-fit-writer", daemon=True).start()
@@ -137,8 +140,8 @@ class FitWorker:
 
 
 def _fit(job: Job) -> Result:
-    model, batch, targets, rng, held_out = job
-    figures = fit_reward_model(model, batch, targets, rng, held_out=held_out)
+    model, batch, targets, rng, held_out, labellers = job
+    figures = fit_reward_model(model, batch, targets, rng, held_out=held_out, labellers=labellers)
     return model, figures, rng
 
 

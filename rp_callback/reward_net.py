@@ -291,6 +291,8 @@ class RewardModel(nn.Module):
         # Per-member centre of Phi on labelled states (potential form), so ensemble spread of Phi is meaningful.
         self.register_buffer("phi_center", torch.zeros(self.config.ensemble_size))
         self.register_buffer("n_labels", torch.zeros((), dtype=torch.long))
+        # calibration="affine": each labeller's map from the pooled window-return scale to their targets
+        self.calibration: dict[str, tuple[float, float]] = {}
 
     def f(self, x: Tensor) -> Tensor:
         """The members' scalar function (Phi, or r): trained net plus scaled fixed prior; (K?, N, in) -> (K, N).
@@ -498,6 +500,7 @@ class RewardModel(nn.Module):
             "action_space": space_to_dict(self.action_space),
             "state_dict": self.state_dict(),
             "label_scale": "target = (score - 5.5) / 4.5",
+            "calibration": {name: list(ab) for name, ab in self.calibration.items()},
         }
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
         try:
@@ -528,6 +531,9 @@ class RewardModel(nn.Module):
             RewardNetConfig(**cfg),
         )
         model.load_state_dict(payload["state_dict"])
+        model.calibration = {
+            name: (float(a), float(b)) for name, (a, b) in payload.get("calibration", {}).items()
+        }
         return model
 
 

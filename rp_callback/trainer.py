@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -10,6 +11,7 @@ from torch import nn
 
 from rp_callback.config import score_to_target
 from rp_callback.faults import crash_point
+from rp_callback.objective import Objective, calibrated_targets, fit_calibration, labeller_groups
 from rp_callback.reward_net import RewardModel, _to_tensors, window_endpoints
 from rp_callback.window import Window, stack_windows
 
@@ -22,6 +24,7 @@ def fit_reward_model(
     targets: np.ndarray,
     rng: np.random.Generator,
     held_out: np.ndarray | None = None,
+    labellers: Sequence[str] | None = None,
 ) -> dict[str, float]:
     """Fits every member on its own bootstrap of the training split; returns its figures.
 
@@ -34,6 +37,10 @@ def fit_reward_model(
             each window on one side for the whole run (``LabelSet.held_out``), or a window validating this
             fit trained the last one. None: a fresh random split of ``val_fraction`` (none below 10
             windows), for a single fit.
+        labellers: (N,) who scored each window, for the ranking loss (pairs within one labeller) and the
+            per-labeller calibration (``rp_callback.objective``); None: one labeller. With
+            ``calibration="affine"`` the fit starts from ``model.calibration`` and stores the maps it
+            re-estimates there after fitting.
 
     Returns:
         ``train_loss`` and ``val_loss`` (MSE in label units^2; val is NaN without a held-out split), ``epochs``,
@@ -66,7 +73,8 @@ def fit_reward_model(
     t = _to_tensors(batch)
     if cfg.form == "potential":  # a window's return needs only its two end states: gather those once
         t["start"], t["end"] = window_endpoints(t["obs"], t["next_obs"], t["mask"])
-    y = torch.as_tensor(targets, dtype=torch.float32)
+    groups, names = labeller_groups(labellers, n)
+    objective, y = _objective(model, targets, groups, names)
     k = cfg.ensemble_size
     n_tr = len(train_idx)
     members = np.stack(
@@ -92,13 +100,13 @@ def fit_reward_model(
                 idx = torch.as_tensor(
                     np.take_along_axis(members, rng.integers(n_tr, size=(k, bs)), axis=1)
                 )  # (K, bs)
-                loss = _loss_and_gradients(model, inputs, y, idx, flat)
+                loss = _loss_and_gradients(model, inputs, y, idx, flat, objective)
                 opt.step()
                 losses.append(loss.item() / k)
             crash_point("fit")
             _flush_subnormals(flat.param.data, opt.exp_avg, opt.exp_avg_sq)
             train_loss = float(np.mean(losses))
-            monitor = _mse(model, t, y, val_idx) if n_val else train_loss
+            monitor = _monitor(model, t, y, val_idx, objective) if n_val else train_loss
             if monitor < best_loss * (1.0 - cfg.min_rel_improvement):
                 best_loss, best, bad = monitor, flat.param.detach().clone(), 0
             else:
@@ -108,6 +116,14 @@ def fit_reward_model(
         if best is not None:
             flat.param.data.copy_(best)
     _update_statistics(model, t, mask_np, n)
+    if cfg.calibration == "affine":
+        with torch.no_grad():
+            returns = _returns(model, t, torch.arange(n)).mean(0).numpy()
+        model.calibration.update(
+            fit_calibration(
+                returns[train_idx], targets[train_idx], groups[train_idx], names, cfg.calibration_prior
+            )
+        )
     return {
         "train_loss": _mse(model, t, y, train_idx),
         "val_loss": _mse(model, t, y, val_idx) if n_val else float("nan"),
@@ -226,6 +242,23 @@ def _net_inputs(model: RewardModel, t: dict[str, torch.Tensor]) -> dict[str, tor
     }
 
 
+def _objective(
+    model: RewardModel, targets: np.ndarray, groups: np.ndarray, names: list[str]
+) -> tuple[Objective | None, torch.Tensor]:
+    """The fit's objective (None: plain MSE, the fast path) and the targets it regresses onto."""
+    cfg = model.config
+    if cfg.loss == "mse" and cfg.rank_weight == 0 and cfg.calibration == "none":
+        return None, torch.as_tensor(targets, dtype=torch.float32)
+    weights = None
+    y = targets.astype(np.float32)
+    if cfg.calibration == "affine":
+        y, w = calibrated_targets(targets, groups, names, model.calibration)
+        weights = torch.as_tensor(w)
+    scores = torch.as_tensor(targets, dtype=torch.float32)
+    objective = Objective(cfg, torch.as_tensor(groups), scores, weights)
+    return objective, torch.as_tensor(y, dtype=torch.float32)
+
+
 @torch.no_grad()
 def _loss_and_gradients(
     model: RewardModel,
@@ -233,6 +266,7 @@ def _loss_and_gradients(
     y: torch.Tensor,
     idx: torch.Tensor,
     flat: _FlatParameters,
+    objective: Objective | None = None,
 ) -> torch.Tensor:
     """The minibatch loss ``sum_k mean_b (return - target)^2``, its gradient written into ``flat``'s.
 
@@ -253,9 +287,12 @@ def _loss_and_gradients(
         r = model._f(x.reshape(k, b * w, -1), kept).reshape(k, b, w)
         mask = inputs["mask"][idx]
         pred = (r * mask).sum(-1)
-    err = pred + offset[:, None] - y[idx]
-    loss = (err**2).mean(1).sum()
-    grad = torch.ones_like(err) / b * (2 * err)  # of the mean over the batch, then of the square
+    if objective is None:
+        err = pred + offset[:, None] - y[idx]
+        loss = (err**2).mean(1).sum()
+        grad = torch.ones_like(err) / b * (2 * err)  # of the mean over the batch, then of the square
+    else:
+        loss, grad = objective(pred + offset[:, None], y[idx], idx)
     torch.sum(grad, 1, out=flat.offset_grad)
     if "start" in inputs:
         net.backward(grad, kept_end, flat.w_grads, flat.b_grads)
@@ -271,6 +308,23 @@ def _returns(model: RewardModel, t: dict[str, torch.Tensor], idx: torch.Tensor) 
     if "start" in t:
         return model.endpoint_returns(t["start"][idx], t["end"][idx])
     return model.window_returns(t["obs"][idx], t["actions"][idx], t["next_obs"][idx], t["mask"][idx])
+
+
+@torch.no_grad()
+def _monitor(
+    model: RewardModel,
+    t: dict[str, torch.Tensor],
+    y: torch.Tensor,
+    idx: np.ndarray,
+    objective: Objective | None,
+) -> float:
+    """The early-stopping figure on ``idx``: MSE of the ensemble mean, or the fit's own objective."""
+    if objective is None:
+        return _mse(model, t, y, idx)
+    i = torch.as_tensor(idx)
+    k = model.config.ensemble_size
+    rows = i.expand(k, -1)
+    return float(objective(_returns(model, t, i), y[rows], rows)[0]) / k
 
 
 @torch.no_grad()
@@ -314,12 +368,13 @@ class LabelSet:
         self.val_fraction = val_fraction
         self._side = np.random.default_rng([seed, 0x5EED])  # its own stream: the fit's generator is untouched
         self._held_out: list[bool] = []
+        self._labellers: list[str] = []
         self.dropped = 0  # windows refused for NaN/inf
 
     def __len__(self) -> int:
         return len(self.windows)
 
-    def add(self, window: Window, score: float) -> bool:
+    def add(self, window: Window, score: float, labeller: str = "") -> bool:
         """Adds a scored window; refuses (and counts) one holding NaN/inf. Returns whether it was added."""
         if not window.is_finite() or not np.isfinite(score):
             self.dropped += 1
@@ -327,11 +382,16 @@ class LabelSet:
         self.windows.append(window)
         self.targets.append(score_to_target(score))
         self._held_out.append(bool(self._side.random() < self.val_fraction))
+        self._labellers.append(labeller)
         return True
 
     def batch(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """Stacked windows and (N,) targets."""
         return stack_windows(self.windows), np.asarray(self.targets, dtype=np.float32)
+
+    def labellers(self) -> list[str]:
+        """(N,) who scored each window ("" where unknown)."""
+        return list(self._labellers)
 
     def held_out(self) -> np.ndarray:
         """(N,) bool: the windows that validate fits and are never trained on."""

@@ -1,0 +1,132 @@
+"""What a fit minimises when labellers are people: robust regression, a scale-free ranking term, and each
+labeller's own use of the 1..10 scale.
+
+People differ from a perfect scorer in three ways this module answers (``RewardNetConfig``):
+
+- each uses the scale their own way (a harsh one gives 1-5, a generous one 5-10): ``calibration="affine"``
+  fits, with the model, a map ``target = a_p * return + b_p`` per labeller p, pulled toward the pooled map
+  (a = 1, b = 0) by ``calibration_prior`` pseudo-labels so a labeller with few labels stays near it;
+- they are inconsistent and sometimes press a random key: ``loss="student_t"`` is a heavy-tailed loss whose
+  pull on the model stops growing with the error, so a few random scores cannot drag it;
+- only the order of one person's scores may be trustworthy: ``rank_weight`` mixes in a pairwise logistic loss
+  over each labeller's own windows, which is unchanged by any increasing relabelling of their scores.
+
+The fit reaches these through ``Objective``: given the members' predicted window returns it gives the loss and
+its gradient with respect to those returns, which the fit then carries back through the net.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from rp_callback.config import RewardNetConfig
+
+MIN_SLOPE = 0.05  # a labeller's map stays increasing: a higher return never means a lower score
+
+
+def labeller_groups(labellers: Sequence[str] | None, n: int) -> tuple[np.ndarray, list[str]]:
+    """(N,) int labeller index per window and the names in index order; one anonymous group without names."""
+    if labellers is None:
+        return np.zeros(n, dtype=np.int64), [""]
+    if len(labellers) != n:
+        raise ValueError(f"{len(labellers)} labellers for {n} windows: pass one name per window")
+    names = sorted(set(labellers))
+    index = {name: i for i, name in enumerate(names)}
+    return np.array([index[name] for name in labellers], dtype=np.int64), names
+
+
+@dataclass(frozen=True)
+class Objective:
+    """The per-window loss of a fit beyond plain MSE (see the module docstring).
+
+    Attributes:
+        config: the loss settings.
+        groups: (N,) labeller index of each window (ranking pairs and calibration are within a labeller).
+        scores: (N,) the targets as given (before calibration): the ranking term uses only their order.
+        weights: (N,) per-window weights (calibration: a_p^2, normalised to mean 1), or None.
+    """
+
+    config: RewardNetConfig
+    groups: Tensor
+    scores: Tensor
+    weights: Tensor | None = None
+
+    def __call__(self, returns: Tensor, targets: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+        """Loss summed over members (mean over each member's windows) and its gradient w.r.t. ``returns``.
+
+        Args:
+            returns: (K, B) the members' predicted window returns.
+            targets: (K, B) the (calibrated) targets of those windows.
+            idx: (K, B) the windows' indices into the labelled set.
+        """
+        cfg, b = self.config, returns.shape[1]
+        err = returns - targets
+        if cfg.loss == "student_t":
+            nu, s2 = cfg.student_t_nu, cfg.student_t_scale**2
+            per = (nu + 1) / 2 * torch.log1p(err**2 / (nu * s2))
+            d_err = (nu + 1) * err / (nu * s2 + err**2)
+        else:
+            per, d_err = err**2, 2 * err
+        if self.weights is not None:
+            w = self.weights[idx]
+            per, d_err = per * w, d_err * w
+        loss, grad = per.mean(1).sum(), d_err / b
+        beta = cfg.rank_weight
+        if beta == 0:
+            return loss, grad
+        rank_loss, rank_grad = self._ranking(returns, idx)
+        return (1 - beta) * loss + beta * rank_loss, (1 - beta) * grad + beta * rank_grad
+
+    def _ranking(self, returns: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+        """Pairwise logistic loss over the pairs of one labeller's windows with different scores."""
+        g, y = self.groups[idx], self.scores[idx]
+        pairs = ((g[:, :, None] == g[:, None, :]) & (y[:, :, None] > y[:, None, :])).to(returns.dtype)
+        n_pairs = pairs.sum((1, 2)).clamp_min(1.0)
+        tau = self.config.rank_temperature
+        margin = (returns[:, :, None] - returns[:, None, :]) / tau  # i ranked above j: should be > 0
+        loss = (torch.nn.functional.softplus(-margin) * pairs).sum((1, 2)) / n_pairs
+        d_margin = -torch.sigmoid(-margin) * pairs / n_pairs[:, None, None] / tau
+        return loss.sum(), d_margin.sum(2) - d_margin.sum(1)
+
+
+def calibrated_targets(
+    targets: np.ndarray, groups: np.ndarray, names: list[str], calibration: dict[str, tuple[float, float]]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each window's target on the pooled scale, ``(y - b_p) / a_p``, and its weight ``a_p^2`` (mean 1).
+
+    The weight makes fitting the pooled target the same as fitting ``a_p * return + b_p`` to the score:
+    ``(a r + b - y)^2 = a^2 (r - (y - b) / a)^2``, so a labeller who squeezes the scale counts for less.
+    """
+    a = np.array([calibration.get(name, (1.0, 0.0))[0] for name in names])[groups]
+    b = np.array([calibration.get(name, (1.0, 0.0))[1] for name in names])[groups]
+    w = a**2
+    return ((targets - b) / a).astype(np.float32), (w / w.mean()).astype(np.float32)
+
+
+def fit_calibration(
+    returns: np.ndarray, targets: np.ndarray, groups: np.ndarray, names: list[str], prior: float
+) -> dict[str, tuple[float, float]]:
+    """Per labeller, the ridge fit of ``target = a * return + b``, pulled toward (1, 0) by ``prior``.
+
+    Minimises ``sum (a r + b - y)^2 + prior * (m2 (a - 1)^2 + b^2)`` over the labeller's windows, with m2 the
+    mean squared return of all windows: the pull of ``prior`` windows that sit on the pooled map. Closed form,
+    finite for any data (a labeller with one label, or with one score for everything, stays near the pooled
+    map), and ``a`` is kept at least ``MIN_SLOPE``.
+    """
+    m2 = float(np.mean(returns.astype(np.float64) ** 2)) if len(returns) else 1.0
+    out: dict[str, tuple[float, float]] = {}
+    for i, name in enumerate(names):
+        r, y = returns[groups == i].astype(np.float64), targets[groups == i].astype(np.float64)
+        lhs = np.array([[r @ r + prior * m2, r.sum()], [r.sum(), len(r) + prior]])
+        rhs = np.array([r @ y + prior * m2, y.sum()])
+        if abs(np.linalg.det(lhs)) < 1e-12:  # no prior and nothing to fit a slope on
+            a, b = 1.0, 0.0
+        else:
+            a, b = np.linalg.solve(lhs, rhs)
+        out[name] = (max(float(a), MIN_SLOPE), float(b))
+    return out

@@ -35,7 +35,15 @@ def _env_id(venv: Any) -> str:
 
 
 RELABEL_EVERY = 64  # off-policy: steps between shaping the newest stored transitions in one batch
-COUNTERS = ("windows_seen", "windows_queued", "nonfinite_dropped", "fits", "agent_resets")
+COUNTERS = (
+    "windows_seen",
+    "windows_queued",
+    "duplicates_dropped",
+    "nonfinite_dropped",
+    "fits",
+    "agent_resets",
+)
+TRUTH_RESERVOIR = 500  # windows with a truth kept (a uniform sample of all seen) for rp_truth_corr_all
 TerminalNext = dict[int, tuple[np.ndarray, np.ndarray]]  # replay slot -> (dones (n_envs,), next obs)
 
 
@@ -138,6 +146,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
         # The latest value of every figure a sync logged (feedback/*), the run's counters among them.
         self.figures: dict[str, float] = dict.fromkeys(COUNTERS, 0.0)
         self._candidates: list[Window] = []
+        self._asked: set[str] = set()  # digests of the windows this run has queued: none is asked twice
+        self._reservoir: list[Window] = []  # a uniform sample of every window seen that has a truth
+        self._reservoir_rng = np.random.default_rng([self.config.seed, 0xD1A6])  # its own stream
+        self._truth_seen = 0
         self._run_id: int | None = None  # the run's id in the queue, once the first learn() opened it
         self._last_label_id = 0
         self._labels_at_fit = 0
@@ -247,6 +259,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.env_id = _env_id(self.training_env)
         if self._run_id is None:  # a later learn() with this callback goes on in the run it opened
             self._run_id = self._open_run()
+            self._asked = self.queue.digests(self._run_id)  # a resumed run's windows count as asked
         self.gate.asked = self.queue.asked(self.run_id)  # a resumed run keeps its spent budget
         if self.config.reset_agent:  # a resumed run that already reset its agent does not reset it again
             done = self.queue.latest_figures(self.run_id).get("agent_resets", 0.0) if self.resume else 0.0
@@ -627,10 +640,15 @@ class TrajectoryFeedbackCallback(BaseCallback):
     def _gate_candidates(self) -> dict[str, float]:
         assert self.queue is not None and self.reward_model is not None
         cands, self._candidates = self._candidates, []
+        self._keep_for_truth(cands)
+        cands = self._not_asked_yet(cands)
+        if not cands:
+            return {}
         batch = stack_windows(cands)
         _, var = self.reward_model.predict_windows(batch)
         decision = self.gate.select(var, self.num_timesteps, self.total_timesteps)
         picked = [cands[i] for i in decision.picked]
+        self._asked.update(w.digest() for w in picked)
         if picked:  # within the run's budget, which the queue enforces for every trainer of the run
             ids = self.queue.enqueue(self.run_id, picked, var[decision.picked].tolist(), env_id=self.env_id)
             self.figures["windows_queued"] += len(ids)
@@ -647,6 +665,32 @@ class TrajectoryFeedbackCallback(BaseCallback):
             if pred.std() > 0 and truth.std() > 0:
                 out["rp_truth_corr"] = float(np.corrcoef(pred, truth)[0, 1])
         return out
+
+    def _not_asked_yet(self, cands: list[Window]) -> list[Window]:
+        """The candidates unlike any window this run has queued (and unlike each other): a person is never
+        asked the same thing twice, and a window already labelled is in the training set as it is."""
+        out, seen = [], set()
+        for w in cands:
+            d = w.digest()
+            if d not in self._asked and d not in seen:
+                seen.add(d)
+                out.append(w)
+        self.figures["duplicates_dropped"] += len(cands) - len(out)
+        return out
+
+    def _keep_for_truth(self, cands: list[Window]) -> None:
+        """Reservoir-samples the windows that carry a truth, so ``rp_truth_corr_all`` is measured on a broad
+        sample of the whole run rather than on the newest windows only."""
+        for w in cands:
+            if w.truth is None:
+                continue
+            self._truth_seen += 1
+            if len(self._reservoir) < TRUTH_RESERVOIR:
+                self._reservoir.append(w)
+            else:
+                j = int(self._reservoir_rng.integers(self._truth_seen))
+                if j < TRUTH_RESERVOIR:
+                    self._reservoir[j] = w
 
     def update_reward_model(self) -> dict[str, float]:
         """Refits the ensemble on every label so far, saves it, re-shapes the replay buffer, re-prioritises."""
@@ -692,6 +736,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
         _, var = self.reward_model.predict_windows(batch)
         out = {f"rp_{k}": v for k, v in figures.items()}
         out["labelled_var_mean"] = float(var.mean())
+        if len(self._reservoir) >= 10:  # predicted against true window return, over the whole run so far
+            pred, _ = self.reward_model.predict_windows(stack_windows(self._reservoir))
+            truth = np.array([w.true_return for w in self._reservoir])
+            if pred.std() > 0 and truth.std() > 0:
+                out["rp_truth_corr_all"] = float(np.corrcoef(pred, truth)[0, 1])
         out["reward_sigma"] = float(self.reward_model.r_std)
         if self.checkpoint_path is not None:
             self.reward_model.save(self.checkpoint_path)

@@ -85,8 +85,12 @@ def _create_schema(engine: Engine) -> None:
 def _migrate(conn: Any) -> None:
     """Brings a file of an older schema up to this one, inside ``_create_schema``'s transaction.
 
-    Schema 1 had no ``runs.asked``: it is added and set to the windows each run has queued.
+    Schema 1 had no ``runs.asked``: it is added and set to the windows each run has queued; nor
+    ``windows.digest``: it is added empty (those windows are not recognised when seen again).
     """
+    if "digest" not in {row[1] for row in conn.exec_driver_sql("PRAGMA table_info(windows)")}:
+        conn.exec_driver_sql("ALTER TABLE windows ADD COLUMN digest VARCHAR")
+        conn.exec_driver_sql("CREATE INDEX IF NOT EXISTS ix_windows_digest ON windows (digest)")
     columns = {row[1] for row in conn.exec_driver_sql("PRAGMA table_info(runs)")}
     if "asked" not in columns:
         conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN asked INTEGER NOT NULL DEFAULT 0")

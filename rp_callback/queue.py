@@ -196,6 +196,7 @@ class FeedbackQueue:
                     "priority": float(p),
                     "status": "pending",
                     "created_at": now,
+                    "digest": w.digest(),
                     "obs": to_npy(w.obs),
                     "actions": to_npy(w.actions),
                     "next_obs": to_npy(w.next_obs),
@@ -213,6 +214,12 @@ class FeedbackQueue:
             )
             crash_point("enqueue")  # inside the transaction: a crash here must leave no half batch
         return list(range(last - len(rows) + 1, last + 1))
+
+    def digests(self, run_id: int) -> set[str]:
+        """The digests (``Window.digest``) of every window the run has queued."""
+        with Session(self.engine) as s:
+            q = select(WindowRow.digest).where(WindowRow.run_id == run_id)
+            return {d for d in s.exec(q) if d is not None}
 
     def window(self, window_id: int) -> Window:
         """The window with this id, arrays restored exactly; raises UnknownWindowError."""

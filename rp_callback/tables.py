@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from sqlmodel import Field, SQLModel
 
-SCHEMA_VERSION = 2  # 2: runs.asked, the run's spent label budget
+SCHEMA_VERSION = 2  # 2: runs.asked (the run's spent budget), windows.digest (to ask about a window once)
 STATUSES = ("pending", "leased", "labelled", "skipped", "expired")
 
 
@@ -36,6 +36,7 @@ class WindowRow(SQLModel, table=True):
     lease_owner: str | None = None
     lease_expires: float | None = None
     created_at: float = 0.0
+    digest: str | None = Field(default=None, index=True)  # Window.digest(): identical windows share it
     obs: bytes
     actions: bytes
     next_obs: bytes

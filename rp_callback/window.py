@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -47,6 +48,14 @@ class Window:
         if self.truth is None:
             return None
         return float(self.truth[self.mask].sum())
+
+    def digest(self) -> str:
+        """A hash of the window's real steps (obs, actions, next obs): equal for identical windows."""
+        m = self.mask.astype(bool)
+        h = hashlib.blake2b(digest_size=16)
+        for part in (self.obs[m], self.actions[m], self.next_obs[m]):
+            h.update(np.ascontiguousarray(part).tobytes())
+        return h.hexdigest()
 
     def is_finite(self) -> bool:
         """True when no real step holds NaN or inf."""

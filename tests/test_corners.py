@@ -237,10 +237,10 @@ def test_each_window_keeps_its_validation_split_for_the_whole_run(tmp_path, monk
     seen: list[tuple[list[bytes], np.ndarray]] = []
     real = cb.fit_reward_model
 
-    def spy(model, batch, targets, rng, held_out=None):
+    def spy(model, batch, targets, rng, held_out=None, labellers=None):
         assert held_out is not None, "the callback must pass the run's split"
         seen.append(([o.tobytes() for o in batch["obs"]], held_out.copy()))
-        return real(model, batch, targets, rng, held_out=held_out)
+        return real(model, batch, targets, rng, held_out, labellers)
 
     monkeypatch.setattr(cb, "fit_reward_model", spy)
     env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
@@ -520,3 +520,41 @@ def test_a_scorer_with_only_name_and_score_labels_the_run(tmp_path):
     scored = FeedbackQueue(tmp_path / "q.sqlite").labels_since(0)
     assert len(scored) >= 5 and fb.figures["fits"] >= 1
     assert {s.labeller for s in scored} == {"halfway"} and {s.score for s in scored} <= {3.0, 8.0}
+
+
+class StandStill(gym.Wrapper):
+    """Four rooms with one action, up: the agent walks up to the wall, then every window is the same clip."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.action_space = spaces.Discrete(1)
+
+    def step(self, action):
+        return self.env.step(0)
+
+
+def test_an_identical_window_is_never_asked_twice(tmp_path):
+    env = make_vec_env(lambda: StandStill(gym.make("FourRooms-v0")), n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=128, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -10, 10), truth_key="progress",
+        label_budget=50, max_epochs=5,
+    )  # fmt: skip
+    model.learn(2048, callback=fb)
+    queue = FeedbackQueue(tmp_path / "q.sqlite")
+    digests = [s.window.digest() for s in queue.labels_since(0)] + [w.digest() for _, w in queue.pending()]
+    assert len(digests) == len(set(digests)) and fb.figures["duplicates_dropped"] > 100
+    assert 0 < fb.figures["windows_queued"] < 30  # a handful of distinct clips, not the budget
+
+
+def test_the_truth_diagnostic_is_measured_on_a_sample_of_the_whole_run(tmp_path):
+    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=128, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -10, 10), truth_key="progress",
+        label_budget=40, max_epochs=5,
+    )  # fmt: skip
+    model.learn(4096, callback=fb)
+    assert "rp_truth_corr_all" in fb.figures and -1 <= fb.figures["rp_truth_corr_all"] <= 1
+    assert fb._truth_seen == fb.figures["windows_seen"] > 300
+    assert len(fb._reservoir) == min(500, fb._truth_seen)  # all of them, or a sample of 500

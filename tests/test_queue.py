@@ -243,9 +243,11 @@ def test_a_schema_1_file_gets_each_runs_spent_budget(tmp_path):
     queue.fast_engine.dispose()
     con = sqlite3.connect(path)
     con.execute("ALTER TABLE runs DROP COLUMN asked")  # as schema 1 wrote it
+    con.execute("DROP INDEX ix_windows_digest")
+    con.execute("ALTER TABLE windows DROP COLUMN digest")
     con.execute("PRAGMA user_version = 1")
     con.commit()
     con.close()
     reopened = FeedbackQueue(path)
-    assert reopened.asked(run) == 4
+    assert reopened.asked(run) == 4 and reopened.digests(run) == set()  # old windows have no digest
     assert len(reopened.enqueue(run, random_four_rooms_windows(8), [0.0] * 8)) == 6

@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from experiments.four_rooms import Args, main, parse_args
+from experiments.cli import parse_args
+from experiments.four_rooms import Args, main
 
 # condition name -> overrides of four_rooms.Args. Feedback conditions pin optimism to the value they were
 # measured with (the sweeps behind the default ran before the default became 0.5).
@@ -158,7 +159,7 @@ def study_main(
     """The command line of a study over its own condition table: all of them, results under ``out``."""
     name = Path(out).name
     defaults = {"conditions": ",".join(conditions), "out": out, "runs": f"runs/{name}"}
-    return run(parse_args(argv, cls=StudyArgs, defaults=defaults, doc=doc), conditions, title)
+    return run(parse_args(StudyArgs, argv, defaults=defaults, doc=doc), conditions, title)
 
 
 def _ppo_settings(common: dict[str, Any]) -> dict[str, Any]:
@@ -262,4 +263,4 @@ def plot_curves(
 
 
 if __name__ == "__main__":
-    run(parse_args(cls=StudyArgs))
+    run(parse_args(StudyArgs, doc=__doc__))

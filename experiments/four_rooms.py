@@ -12,7 +12,6 @@ Writes ``runs/<name>/``: the queue ``feedback.sqlite``, the reward model ``rp.pt
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import shutil
@@ -30,6 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
+from experiments.cli import parse_args
 from experiments.envs import DenseShaping, FourRoomsEnv, Truth
 from labeller.scorer import SimulatedScorer
 from rp_callback import TrajectoryFeedbackCallback, Window
@@ -299,35 +299,7 @@ def _write_csv(path: Path, rows: list[dict[str, float]]) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def parse_args(
-    argv: list[str] | None = None,
-    cls: type = Args,
-    defaults: dict[str, Any] | None = None,
-    doc: str | None = None,
-) -> Any:
-    """Builds an argparse parser from a dataclass of arguments (``--field-name value``).
-
-    ``defaults`` overrides field defaults (a study's own output folder, say); ``doc`` is the ``--help`` text.
-    """
-    p = argparse.ArgumentParser(
-        description=doc or __doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    hints = typing.get_type_hints(cls)  # real types, not the strings postponed annotations leave
-    defaults = defaults or {}
-    for f in dataclasses.fields(cls):
-        flag, kind = "--" + f.name.replace("_", "-"), hints[f.name]
-        default = defaults.get(f.name, f.default)
-        if kind is bool:
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
-        elif typing.get_origin(kind) is Literal:
-            choices = list(typing.get_args(kind))
-            p.add_argument(flag, type=type(choices[0]), default=default, choices=choices)
-        else:
-            p.add_argument(flag, type=kind, default=default)
-    return cls(**vars(p.parse_args(argv)))
-
-
 if __name__ == "__main__":
     gym.logger.min_level = 40
-    s = main(parse_args())
+    s = main(parse_args(Args, doc=__doc__))
     print(json.dumps({k: v for k, v in s.items() if k not in ("curve", "args")}, indent=2))

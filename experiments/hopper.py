@@ -47,7 +47,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -65,6 +64,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import set_random_seed
 
+from experiments.cli import parse_args
 from experiments.hopper_env import MILESTONE, WINDOW_LEN, RewardMode, SparseHopperEnv, score_range
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback, Window
@@ -124,22 +124,6 @@ class Args:
         unknown = set(self.conditions) - known
         if unknown:
             raise SystemExit(f"unknown condition(s) {sorted(unknown)}; choose from {sorted(known)}")
-
-
-def parse_args(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for f in dataclasses.fields(Args):
-        flag, kind = "--" + f.name.replace("_", "-"), str(f.type)  # annotations are strings here
-        if kind == "bool":
-            parser.add_argument(flag, action="store_true")
-        elif kind.startswith("tuple"):
-            parser.add_argument(flag, type=int if "int" in kind else str, nargs="*", default=f.default)
-        else:
-            parser.add_argument(flag, type={"int": int, "float": float}.get(kind, str), default=f.default)
-    values: dict[str, Any] = {
-        k: tuple(v) if isinstance(v, list) else v for k, v in vars(parser.parse_args(argv)).items()
-    }
-    return Args(**values)
 
 
 # --- evaluation -------------------------------------------------------------------------------------------
@@ -606,7 +590,7 @@ def dense_runs_from(args: Args) -> list[dict[str, Any]]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = parse_args(argv)
+    args = parse_args(Args, argv, doc=__doc__)
     if args.measure_windows or args.check_forms:
         result = measure_windows(args) if args.measure_windows else check_forms(args)
         out = Path(args.out_dir)

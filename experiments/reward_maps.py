@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from experiments.cli import parse_args
 from experiments.envs import GOAL, FourRoomsEnv, random_walk_windows
-from experiments.four_rooms import parse_args
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig
 from rp_callback.trainer import LabelSet, fit_reward_model
@@ -108,4 +108,4 @@ def _plot(path: Path, truth: np.ndarray, maps: dict[int, np.ndarray], corr: dict
 
 
 if __name__ == "__main__":
-    run(parse_args(cls=MapArgs))
+    run(parse_args(MapArgs, doc=__doc__))

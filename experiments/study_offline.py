@@ -32,6 +32,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 from experiments import four_rooms
+from experiments.cli import parse_args
 from experiments.core_study import StudyArgs, run
 from experiments.envs import GOAL, FourRoomsEnv
 from experiments.reward_maps import potential_map
@@ -160,7 +161,7 @@ def traps(a: OfflineArgs, optimisms: tuple[float, ...] = (0.0, -0.5, -1.0, -2.0)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    a: OfflineArgs = four_rooms.parse_args(argv, cls=OfflineArgs, doc=__doc__)
+    a = parse_args(OfflineArgs, argv, doc=__doc__)
     if a.traps:
         result = traps(a)
         Path(a.out).mkdir(parents=True, exist_ok=True)

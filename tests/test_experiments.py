@@ -2,11 +2,14 @@
 
 import csv
 import json
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import pytest
 
 from experiments import core_study, four_rooms
+from experiments.cli import parse_args
 
 
 def _tiny(tmp_path, name, **kw):
@@ -21,6 +24,38 @@ def _tiny(tmp_path, name, **kw):
         progress_bar=False,
     )
     return four_rooms.Args(**{**base, **kw})
+
+
+@dataclass
+class _Flags:
+    steps: int = 10
+    rate: float = 0.5
+    mode: Literal["a", "b"] = "a"
+    bar: bool = True
+    quick: bool = False
+    widths: tuple[int, ...] = (64, 64)
+    cap: int | None = None
+    name: str = ""
+
+
+def test_the_command_line_reads_bools_tuples_choices_and_none():
+    assert parse_args(_Flags, []) == _Flags()
+    argv = ["--steps", "3", "--rate", "2", "--mode", "b", "--no-bar", "--quick", "--widths", "8", "16"]
+    argv += ["--cap", "7"]
+    a = parse_args(_Flags, argv)
+    assert a == _Flags(steps=3, rate=2.0, mode="b", bar=False, quick=True, widths=(8, 16), cap=7)
+    assert parse_args(_Flags, ["--widths"]).widths == () and parse_args(_Flags, ["--cap", "none"]).cap is None
+    assert parse_args(_Flags, [], defaults={"name": "x"}).name == "x"
+    with pytest.raises(SystemExit):
+        parse_args(_Flags, ["--mode", "c"])
+
+
+def test_both_scripts_parse_their_arguments_through_the_one_helper():
+    argv = ["--scorer", "noisy", "--no-progress-bar", "--resume", "--prior-scale", "0.1"]
+    a = parse_args(four_rooms.Args, argv)
+    assert (a.scorer, a.progress_bar, a.resume, a.prior_scale) == ("noisy", False, True, 0.1)
+    s = parse_args(core_study.StudyArgs, ["--quick"], defaults={"out": "results/x"})
+    assert s.quick and s.out == "results/x" and s.seeds == 3
 
 
 def test_four_rooms_headless_run_writes_its_run_directory(tmp_path):

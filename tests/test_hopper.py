@@ -236,6 +236,17 @@ def test_merge_keeps_the_runs_settings_and_dense_from_checks_them(tmp_path):
         dense_runs_from(Args(dense_from=str(tmp_path / "missing.json")))
 
 
+def test_the_study_flags_parse_tuples_and_bools():
+    from experiments.cli import parse_args
+    from experiments.hopper import Args
+
+    a = parse_args(Args, ["--net-arch", "64", "64", "--conditions", "dense", "rp-250", "--reset-agent"])
+    assert a.net_arch == (64, 64) and a.conditions == ("dense", "rp-250") and a.reset_agent
+    assert parse_args(Args, ["--merge"]).merge == () and parse_args(Args, []) == Args()
+    quick = parse_args(Args, ["--quick", "--out-dir", "o"])
+    assert quick.steps == 2_000 and quick.budgets == (250,) and quick.out_dir == "o/quick"
+
+
 def test_frozen_condition_trains_on_an_earlier_runs_final_reward_model(tmp_path):
     import gymnasium as gym
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from experiments.cli import parse_args
 from experiments.four_rooms import Args, main
+from experiments.outputs import nanmean, per_condition, plot_curves, write_csv, write_json
 
 # condition name -> overrides of four_rooms.Args. Feedback conditions pin optimism to the value they were
 # measured with (the sweeps behind the default ran before the default became 0.5).
@@ -69,6 +70,13 @@ DEFAULT = [
     "feedback-potential-b100-random",
     "feedback-free-b100",
 ]
+
+
+# results.csv: one line per run.
+CSV_COLUMNS = (
+    "condition", "seed", "success", "deterministic_success", "labels_used", "windows_queued",
+    "final_distance", "transitions", "seconds", "rp_val_loss", "rp_truth_corr",
+)  # fmt: skip
 
 
 @dataclass
@@ -138,12 +146,18 @@ def run(
         "aggregate": aggregate(rows),
     }
     out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=2))
-    write_csv(out / "results.csv", rows)
-    plot_curves(out / "curves.png", rows, title)
+    write_json(out / "results.json", results)
+    write_csv(out / "results.csv", rows, CSV_COLUMNS)
+    plot_curves(out / "curves.png", rows, title, y="success")
     if any(r["labels_used"] for r in rows):
-        plot_curves(out / "curves_vs_labels.png", rows, "Success vs labels used", x="labels")
+        plot_curves(
+            out / "curves_vs_labels.png",
+            rows,
+            "Success vs labels used",
+            y="success",
+            x="labels",
+            xlabel="labels used (mean over seeds)",
+        )
     (out / "table.md").write_text(format_table(results["aggregate"]) + "\n")
     print(format_table(results["aggregate"]))
     return results
@@ -170,11 +184,10 @@ def _ppo_settings(common: dict[str, Any]) -> dict[str, Any]:
 
 def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """Per condition: mean/min/max success, solved seeds (success >= 0.9), mean labels and final distance."""
-    out: dict[str, dict[str, float]] = {}
-    for name in dict.fromkeys(r["condition"] for r in rows):
-        rs = [r for r in rows if r["condition"] == name]
+
+    def figures(rs: list[dict[str, Any]]) -> dict[str, float]:
         succ = np.array([r["success"] for r in rs])
-        out[name] = {
+        return {
             "seeds": len(rs),
             "success_mean": float(succ.mean()),
             "success_min": float(succ.min()),
@@ -183,15 +196,11 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
             "labels_mean": float(np.mean([r["labels_used"] for r in rs])),
             "final_distance_mean": float(np.mean([r["final_distance"] for r in rs])),
             "transitions": float(np.mean([r["transitions"] for r in rs])),
-            "rp_val_loss_mean": _nanmean([r.get("rp_val_loss", np.nan) for r in rs]),
-            "rp_truth_corr_mean": _nanmean([r.get("rp_truth_corr", np.nan) for r in rs]),
+            "rp_val_loss_mean": nanmean([r.get("rp_val_loss", np.nan) for r in rs]),
+            "rp_truth_corr_mean": nanmean([r.get("rp_truth_corr", np.nan) for r in rs]),
         }
-    return out
 
-
-def _nanmean(xs: list[float]) -> float:
-    a = np.asarray(xs, dtype=float)
-    return float(np.nanmean(a)) if np.isfinite(a).any() else float("nan")
+    return per_condition(rows, figures)
 
 
 def format_table(agg: dict[str, dict[str, float]]) -> str:
@@ -212,54 +221,6 @@ def format_table(agg: dict[str, dict[str, float]]) -> str:
 
 def _fmt(x: float | None, spec: str) -> str:
     return "-" if x is None or not np.isfinite(x) else format(x, spec)
-
-
-def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    """One line per run: condition, seed, success, labels, final distance, transitions, seconds."""
-    keys = [
-        "condition",
-        "seed",
-        "success",
-        "deterministic_success",
-        "labels_used",
-        "windows_queued",
-        "final_distance",
-        "transitions",
-        "seconds",
-        "rp_val_loss",
-        "rp_truth_corr",
-    ]
-    lines = [",".join(keys)] + [",".join(str(r.get(k, "")) for k in keys) for r in rows]
-    path.write_text("\n".join(lines) + "\n")
-
-
-def plot_curves(
-    path: Path, rows: list[dict[str, Any]], title: str, key: str = "success", x: str = "transitions"
-) -> None:
-    """Mean (line) and range over seeds (band) of ``key`` vs ``x`` (transitions or labels), per condition."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    for name in dict.fromkeys(r["condition"] for r in rows):
-        curves = [r["curve"] for r in rows if r["condition"] == name and r["curve"]]
-        if not curves or x != "transitions" and not any(c[-1].get(x) for c in curves):
-            continue  # e.g. a baseline with no labels on a plot vs labels
-        n = min(len(c) for c in curves)
-        xs = np.array([[c[i].get(x, 0.0) for i in range(n)] for c in curves]).mean(0)
-        y = np.array([[c[i][key] for i in range(n)] for c in curves])
-        ax.plot(xs, y.mean(0), label=f"{name} ({len(curves)} seeds)")
-        ax.fill_between(xs, y.min(0), y.max(0), alpha=0.15)
-    ax.set_xlabel({"transitions": "environment transitions", "labels": "labels used (mean over seeds)"}[x])
-    ax.set_ylabel(key)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from stable_baselines3.common.logger import configure
 
 from experiments.cli import parse_args
 from experiments.envs import DenseShaping, FourRoomsEnv, Truth
+from experiments.outputs import write_csv, write_json
 from labeller.scorer import SimulatedScorer
 from rp_callback import TrajectoryFeedbackCallback, Window
 from rp_callback.checkpoint import AgentCheckpoint, load_agent
@@ -266,7 +267,7 @@ def main(a: Args, extra_callbacks: typing.Sequence[BaseCallback] = ()) -> dict[s
         evaluator.rows.append(
             {"transitions": float(model.num_timesteps), **final, "labels": evaluator.labels()}
         )
-    _write_csv(out / "eval.csv", evaluator.rows)
+    write_csv(out / "eval.csv", evaluator.rows, fmt=lambda v: f"{v:g}")
     progress = out / "progress.csv"
     if progress.exists():
         progress.replace(out / "metrics.csv")
@@ -287,16 +288,8 @@ def main(a: Args, extra_callbacks: typing.Sequence[BaseCallback] = ()) -> dict[s
         **{k: feedback.figures.get(k, float("nan")) for k in FIT_FIGURES if feedback is not None},
         "curve": evaluator.rows,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_json(out / "summary.json", summary)
     return summary
-
-
-def _write_csv(path: Path, rows: list[dict[str, float]]) -> None:
-    if not rows:
-        return
-    keys = list(rows[0])
-    lines = [",".join(keys)] + [",".join(f"{r[k]:g}" for k in keys) for r in rows]
-    path.write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

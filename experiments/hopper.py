@@ -47,7 +47,6 @@ Usage::
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import shutil
@@ -66,6 +65,7 @@ from stable_baselines3.common.utils import set_random_seed
 
 from experiments.cli import parse_args
 from experiments.hopper_env import MILESTONE, WINDOW_LEN, RewardMode, SparseHopperEnv, score_range
+from experiments.outputs import per_condition, plot_curves, write_csv, write_json
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback, Window
 from rp_callback.callback import COUNTERS
@@ -290,27 +290,22 @@ def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
 # --- summary, files, figure -------------------------------------------------------------------------------
 def summarize(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """Per condition: mean and std of the final dense return, its fraction of dense SAC's, mean labels."""
-    by: dict[str, list[dict[str, Any]]] = {}
-    for r in runs:
-        by.setdefault(r["condition"], []).append(r)
-    dense_mean = (
-        float(np.mean([r["final"]["dense_return"] for r in by["dense"]])) if "dense" in by else float("nan")
-    )
-    out = {}
-    for cond, rs in by.items():
+    dense = [r["final"]["dense_return"] for r in runs if r["condition"] == "dense"]
+    dense_mean = float(np.mean(dense)) if dense else float("nan")
+
+    def figures(rs: list[dict[str, Any]]) -> dict[str, float]:
         finals = np.array([r["final"]["dense_return"] for r in rs])
-        out[cond] = {
+        return {
             "final_dense_return_mean": float(finals.mean()),
             "final_dense_return_std": float(finals.std()),
-            "fraction_of_dense": float(finals.mean() / dense_mean)
-            if dense_mean == dense_mean
-            else float("nan"),
+            "fraction_of_dense": float(finals.mean() / dense_mean) if dense else float("nan"),
             "final_distance_mean": float(np.mean([r["final"]["distance"] for r in rs])),
             "seconds_per_1k_steps": float(np.mean([r["seconds_per_1k_steps"] for r in rs])),
             "labels_mean": float(np.mean([r.get("labels", 0) for r in rs])),
             "seeds": len(rs),
         }
-    return out
+
+    return per_condition(runs, figures)
 
 
 # The settings every run of one study shares; merged studies must agree on them.
@@ -332,51 +327,34 @@ def merged_settings(args: Args, studies: list[dict[str, Any]]) -> dict[str, Any]
     return {**ran[0], "merge": list(args.merge), "out_dir": args.out_dir}
 
 
+CURVE_COLUMNS = ("condition", "seed", "step", "dense_return", "sparse_return", "distance")
+
+
 def write_outputs(
     args: Args, runs: list[dict[str, Any]], summary: dict[str, Any], settings: dict[str, Any] | None = None
 ) -> Path:
+    """``results.json`` (settings, summary, runs), ``curves.csv`` and ``learning_curves.png`` in ``out_dir``."""
     out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     if settings is None:
         settings = {k: v for k, v in dataclasses.asdict(args).items() if k != "extra"}
-    (out / "results.json").write_text(
-        json.dumps({"args": settings, "summary": summary, "runs": runs}, indent=2)
+    write_json(out / "results.json", {"args": settings, "summary": summary, "runs": runs})
+    rows = [
+        {"condition": r["condition"], "seed": r["seed"], **row, "step": int(row["step"])}
+        for r in runs
+        for row in r["curve"]
+    ]
+    # csv's own line end, which the committed curves.csv files have
+    write_csv(out / "curves.csv", rows, CURVE_COLUMNS, line_end="\r\n")
+    plot_curves(
+        out / "learning_curves.png",
+        runs,
+        "Sparse Hopper: SAC dense, sparse, sparse + reward from scored windows",
+        y="dense_return",
+        x="step",
+        band="std",
+        xlabel="SAC transitions",
+        ylabel=f"true (dense) return, {args.max_episode_steps}-step episodes",
     )
-    with open(out / "curves.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["condition", "seed", "step", "dense_return", "sparse_return", "distance"])
-        for r in runs:
-            for row in r["curve"]:
-                w.writerow(
-                    [
-                        r["condition"],
-                        r["seed"],
-                        int(row["step"]),
-                        row["dense_return"],
-                        row["sparse_return"],
-                        row["distance"],
-                    ]
-                )
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for cond in summary:
-        curves = [r["curve"] for r in runs if r["condition"] == cond]
-        n = min(len(c) for c in curves)
-        steps = np.array([row["step"] for row in curves[0][:n]])
-        ys = np.array([[row["dense_return"] for row in c[:n]] for c in curves])
-        ax.plot(steps, ys.mean(0), label=f"{cond} ({len(curves)} seeds)")
-        ax.fill_between(steps, ys.mean(0) - ys.std(0), ys.mean(0) + ys.std(0), alpha=0.2)
-    ax.set_xlabel("SAC transitions")
-    ax.set_ylabel(f"true (dense) return, {args.max_episode_steps}-step episodes")
-    ax.set_title("Sparse Hopper: SAC dense, sparse, sparse + reward from scored windows")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "learning_curves.png", dpi=120)
-    plt.close(fig)
     return out
 
 
@@ -593,10 +571,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(Args, argv, doc=__doc__)
     if args.measure_windows or args.check_forms:
         result = measure_windows(args) if args.measure_windows else check_forms(args)
-        out = Path(args.out_dir)
-        out.mkdir(parents=True, exist_ok=True)
         name = "window_len.json" if args.measure_windows else "reward_forms.json"
-        (out / name).write_text(json.dumps(result, indent=2))
+        write_json(Path(args.out_dir) / name, result)
         print(json.dumps(result, indent=2))
         return
     if args.merge:

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from experiments.outputs import per_condition, write_json
 
 
 def read_run(progress: Path) -> dict[str, Any] | None:
@@ -68,18 +69,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 runs.append(dict(r, folder=str(progress.parent)))
     if not runs:
         raise SystemExit(f"no run with feedback/rp_truth_corr under {', '.join(a.dirs)}")
-    by: dict[str, list[dict[str, Any]]] = {}
-    for r in runs:
-        by.setdefault(r["condition"], []).append(r)
-    summary = {
-        cond: {
+    figures = per_condition(
+        runs,
+        lambda rs: {
             "runs": len(rs),
             "corr_early": float(np.mean([r["early"]["corr"] for r in rs])),
             "corr_end": float(np.mean([r["end"]["corr"] for r in rs])),
             "corr_mean_second_half": float(np.mean([r["corr_mean_second_half"] for r in rs])),
-        }
-        for cond, rs in sorted(by.items())
-    }
+        },
+    )
+    summary = dict(sorted(figures.items()))
     print("| run | corr at 10% (labels) | at 50% | at 100% | mean over the second half |")
     print("|---|---|---|---|---|")
     for r in runs:
@@ -90,8 +89,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         )
     result = {"summary": summary, "runs": runs}
     if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(result, indent=2))
+        write_json(Path(a.out), result)
     return result
 
 

@@ -19,7 +19,6 @@ and within each policy. Output: ``results/hopper_1m/rp_policies.json`` (or ``--o
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +26,7 @@ import numpy as np
 from stable_baselines3 import SAC
 
 from experiments.hopper_env import SparseHopperEnv
+from experiments.outputs import write_json
 from rp_callback import RewardModel
 
 DEFAULT_RP = ["runs/hopper_1m/rp-500-s0", "runs/hopper_1m/rp-500-s1", "runs/hopper_1m/rp-500-s2"]
@@ -126,8 +126,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f"{rp_dir:34s} pooled per-step corr {m['corr_pooled']:.2f}, rank corr over policies "
             f"{m['rank_corr_policies']:.2f}; pays every dense policy more than its own: {m['prefers_dense']}"
         )
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
+    write_json(Path(args.out), out)
     return out
 
 

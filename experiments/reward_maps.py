@@ -20,6 +20,7 @@ import torch
 
 from experiments.cli import parse_args
 from experiments.envs import GOAL, FourRoomsEnv, random_walk_windows
+from experiments.outputs import write_json
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig
 from rp_callback.trainer import LabelSet, fit_reward_model
@@ -71,7 +72,6 @@ def run(a: MapArgs) -> dict[str, Any]:
             )
             maps.setdefault(n, phi)
     out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
     summary = {
         "settings": asdict(a),
         "runs": rows,
@@ -80,7 +80,7 @@ def run(a: MapArgs) -> dict[str, Any]:
             for n in counts
         },
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_json(out / "summary.json", summary)
     _plot(out / "maps.png", truth, maps, summary["mean_corr"])
     print(json.dumps(summary["mean_corr"]))
     return summary

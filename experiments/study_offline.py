@@ -21,7 +21,6 @@ true potential), ``results.csv``, ``curves.png``, ``table.md``; RPs and runs und
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,7 @@ from experiments import four_rooms
 from experiments.cli import parse_args
 from experiments.core_study import StudyArgs, run
 from experiments.envs import GOAL, FourRoomsEnv
+from experiments.outputs import write_json
 from experiments.reward_maps import potential_map
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, Window
@@ -164,8 +164,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     a = parse_args(OfflineArgs, argv, doc=__doc__)
     if a.traps:
         result = traps(a)
-        Path(a.out).mkdir(parents=True, exist_ok=True)
-        (Path(a.out) / "traps.json").write_text(json.dumps(result, indent=2))
+        write_json(Path(a.out) / "traps.json", result)
         for r in result["runs"]:
             print(r["rp"], r["optimism"], [(m["row"], m["col"], m["distance"]) for m in r["maxima"]])
         return result
@@ -197,7 +196,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results = run(study, conditions, "Offline: sparse + frozen RP from n scored windows of a dense agent")
     results["collection"] = collection
     results["offline_settings"] = dataclasses.asdict(a)
-    (Path(a.out) / "results.json").write_text(json.dumps(results, indent=2))
+    write_json(Path(a.out) / "results.json", results)
     for n in counts:
         rs = [r for r in collection if r["windows"] == n]
         print(f"{n} windows: RP potential corr {np.mean([r['potential_corr'] for r in rs]):.2f}")

@@ -17,7 +17,6 @@ Writes ``results/window_len/``: the online study's files (``results.json``, ``re
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ import torch
 
 from experiments.core_study import FEEDBACK_NOW, study_main
 from experiments.envs import FourRoomsEnv, random_walk_windows
+from experiments.outputs import write_json
 from experiments.reward_maps import potential_map
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig
@@ -75,8 +75,7 @@ def offline_accuracy(out: Path, seeds: int, labels: int) -> dict[str, Any]:
         pc = float(np.mean([r["potential_corr"] for r in rs]))
         summary["mean"][str(w)] = {"step_corr": float(sc.mean()), "potential_corr": pc}
         lines.append(f"| {w} | {sc.mean():.2f} ({sc.min():.2f}-{sc.max():.2f}) | {pc:.2f} |")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "accuracy.json").write_text(json.dumps(summary, indent=2))
+    write_json(out / "accuracy.json", summary)
     (out / "accuracy.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return summary

@@ -10,6 +10,7 @@ import pytest
 
 from experiments import core_study, four_rooms
 from experiments.cli import parse_args
+from experiments.outputs import per_condition, write_csv
 
 
 def _tiny(tmp_path, name, **kw):
@@ -56,6 +57,21 @@ def test_both_scripts_parse_their_arguments_through_the_one_helper():
     assert (a.scorer, a.progress_bar, a.resume, a.prior_scale) == ("noisy", False, True, 0.1)
     s = parse_args(core_study.StudyArgs, ["--quick"], defaults={"out": "results/x"})
     assert s.quick and s.out == "results/x" and s.seeds == 3
+
+
+def test_per_condition_keeps_the_order_conditions_first_appear_in():
+    runs = [{"condition": "b", "x": 1.0}, {"condition": "a", "x": 2.5}, {"condition": "b", "x": 3.0}]
+    counts = per_condition(runs, lambda rs: {"n": len(rs)})
+    assert list(counts.items()) == [("b", {"n": 2}), ("a", {"n": 1})]
+
+
+def test_csv_rows_in_the_given_columns(tmp_path):
+    write_csv(tmp_path / "a.csv", [{"k": 1.5, "n": 2}, {"n": 3}], columns=["n", "k"])
+    assert (tmp_path / "a.csv").read_text() == "n,k\n2,1.5\n3,\n"
+    write_csv(tmp_path / "b.csv", [{"x": 0.1234567}], fmt=lambda v: f"{v:g}", line_end="\r\n")
+    assert (tmp_path / "b.csv").read_bytes() == b"x\r\n0.123457\r\n"
+    write_csv(tmp_path / "c.csv", [])
+    assert not (tmp_path / "c.csv").exists()
 
 
 def test_four_rooms_headless_run_writes_its_run_directory(tmp_path):

@@ -16,7 +16,7 @@ import dataclasses
 import json
 import shutil
 import time
-import typing
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -29,6 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
+from experiments.callbacks import PeriodicEval, make_feedback
 from experiments.cli import parse_args
 from experiments.envs import DenseShaping, FourRoomsEnv, Truth
 from experiments.outputs import write_csv, write_json
@@ -111,33 +112,6 @@ class ReportMeanScorer(SimulatedScorer):
 FIT_FIGURES = ("rp_val_loss", "rp_train_loss", "rp_truth_corr", "candidate_var_mean")
 
 
-class EvalCallback(BaseCallback):
-    """Success rate of the stochastic policy every ``every`` transitions, kept in ``rows``.
-
-    ``labels`` (set once the feedback callback exists) counts the labels used so far, for curves vs labels.
-    """
-
-    def __init__(self, truth: Truth, every: int, episodes: int, seed: int) -> None:
-        super().__init__()
-        self.truth, self.every, self.episodes, self.seed = truth, every, episodes, seed
-        self.rows: list[dict[str, float]] = []
-        self.labels: typing.Callable[[], int] = lambda: 0
-        self._next = every
-
-    def _on_step(self) -> bool:
-        if self.every and self.num_timesteps >= self._next:
-            self._next += self.every
-            row = {
-                "transitions": float(self.num_timesteps),
-                **evaluate(self.model, self.truth, self.episodes, self.seed),
-                "labels": float(self.labels()),
-            }
-            self.rows.append(row)
-            for k, v in row.items():
-                self.logger.record(f"eval/{k}", v)
-        return True
-
-
 def evaluate(
     model: Any, truth: Truth, episodes: int, seed: int, deterministic: bool = False
 ) -> dict[str, float]:
@@ -174,7 +148,46 @@ def run_name(a: Args) -> str:
     return f"{a.scorer}-{a.form}-b{a.budget}-w{a.window_len}-{a.truth}-s{a.seed}"
 
 
-def main(a: Args, extra_callbacks: typing.Sequence[BaseCallback] = ()) -> dict[str, Any]:
+# Args fields the feedback callback takes under the same name.
+FEEDBACK_FIELDS = (
+    "window_len", "ensemble_size", "form", "gate", "threshold", "uniform_fraction", "budget_horizon",
+    "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
+)  # fmt: skip
+
+
+def feedback_callback(a: Args, out: Path) -> TrajectoryFeedbackCallback | None:
+    """The feedback callback of the run: learning from scores, or a frozen reward model; None for baselines."""
+    if a.reward_model:
+        return make_feedback(a, ("reward_scale", "optimism"), None, reward_model=a.reward_model)
+    if a.reward != "feedback":
+        return None
+    # A window's true return spans [-W, W] for progress and [-W, 0] for dijkstra: mapped onto 1..10.
+    bounds: dict[str, tuple[float, float]] = {
+        "progress": (-a.window_len, a.window_len),
+        "dijkstra": (-a.window_len, 0.0),
+    }
+    low, high = bounds[a.truth]
+    if a.score_range > 0:
+        low, high = (-a.score_range, a.score_range) if a.truth == "progress" else (-a.score_range, 0.0)
+    scorer: SimulatedScorer | None = None
+    if a.scorer == "report-mean":
+        scorer = ReportMeanScorer(low=low, high=high)
+    elif a.scorer != "human":
+        noise = a.noise_std if a.scorer == "noisy" else 0.0
+        scorer = SimulatedScorer(a.scorer, low=low, high=high, noise_std=noise, seed=a.seed)
+    return make_feedback(
+        a,
+        FEEDBACK_FIELDS,
+        out,
+        scorer=scorer,
+        resume=a.resume,
+        label_budget=a.budget,
+        run_name=out.name,
+        prior_scale=None if a.prior_scale < 0 else a.prior_scale,
+    )
+
+
+def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any]:
     """Trains one agent and writes the run directory; returns the summary.
 
     ``extra_callbacks`` run beside the run's own (an offline study's window collector, say).
@@ -185,6 +198,8 @@ def main(a: Args, extra_callbacks: typing.Sequence[BaseCallback] = ()) -> dict[s
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(a.seed)
     torch.set_num_threads(1)  # studies run one agent per core
+
+    # The agent: PPO, or the one a resumed run checkpointed.
     env_kwargs = {"truth": a.truth}
     wrapper = (lambda e: DenseShaping(e, a.dense_scale)) if a.reward == "dense" else None
     env = make_vec_env(
@@ -208,50 +223,24 @@ def main(a: Args, extra_callbacks: typing.Sequence[BaseCallback] = ()) -> dict[s
         if loaded is not None:
             model, resumed = loaded, True
     model.set_logger(configure(str(out), ["csv"]))
-    evaluator = EvalCallback(a.truth, a.eval_every, a.eval_episodes, seed=10_000 + a.seed)
+
+    # The callbacks: evaluation (success vs transitions and labels), feedback, the agent's checkpoints.
+    feedback = feedback_callback(a, out)
+    learner = feedback if feedback is not None and feedback.train_reward_model else None
+
+    def labels() -> int:
+        return len(learner.labels) if learner is not None else 0
+
+    evaluator = PeriodicEval(
+        lambda m: {**evaluate(m, a.truth, a.eval_episodes, 10_000 + a.seed), "labels": float(labels())},
+        a.eval_every,
+    )
     callbacks: list[BaseCallback] = [evaluator, *extra_callbacks]
-    feedback: TrajectoryFeedbackCallback | None = None
-    if a.reward_model:
-        feedback = TrajectoryFeedbackCallback(
-            db=None, reward_model=a.reward_model, reward_scale=a.reward_scale, optimism=a.optimism
-        )
-    elif a.reward == "feedback":
-        # A window's true return spans [-W, W] for progress and [-W, 0] for dijkstra: mapped onto 1..10.
-        low, high = {"progress": (-a.window_len, a.window_len), "dijkstra": (-a.window_len, 0.0)}[a.truth]
-        if a.score_range > 0:
-            low, high = (-a.score_range, a.score_range) if a.truth == "progress" else (-a.score_range, 0.0)
-        noise = a.noise_std if a.scorer == "noisy" else 0.0
-        scorer: SimulatedScorer | None = None
-        if a.scorer == "report-mean":
-            scorer = ReportMeanScorer(low=low, high=high)
-        elif a.scorer != "human":
-            scorer = SimulatedScorer(a.scorer, low=low, high=high, noise_std=noise, seed=a.seed)
-        feedback = TrajectoryFeedbackCallback(
-            db=out / "feedback.sqlite",
-            scorer=scorer,
-            resume=a.resume,
-            window_len=a.window_len,
-            ensemble_size=a.ensemble_size,
-            label_budget=a.budget,
-            run_name=out.name,
-            form=a.form,
-            gate=a.gate,
-            threshold=a.threshold,
-            uniform_fraction=a.uniform_fraction,
-            budget_horizon=a.budget_horizon,
-            prior_scale=None if a.prior_scale < 0 else a.prior_scale,
-            prior_gain=a.prior_gain,
-            patience=a.patience,
-            min_rel_improvement=a.min_rel_improvement,
-            reward_scale=a.reward_scale,
-            optimism=a.optimism,
-            seed=a.seed,
-        )
     if feedback is not None:
         callbacks.append(feedback)
-        if feedback.train_reward_model:
-            evaluator.labels = lambda: len(feedback.labels)  # type: ignore[union-attr]
     callbacks.append(AgentCheckpoint(out, a.checkpoint_every, feedback))  # last: sees the step complete
+
+    # Training.
     t0 = time.perf_counter()
     remaining = max(0, a.steps - model.num_timesteps) if resumed else a.steps
     model.learn(
@@ -261,13 +250,15 @@ def main(a: Args, extra_callbacks: typing.Sequence[BaseCallback] = ()) -> dict[s
         reset_num_timesteps=not resumed,
     )
     seconds = time.perf_counter() - t0
-    final = evaluate(model, a.truth, max(a.eval_episodes, 20), seed=20_000 + a.seed)
+
+    # The final evaluation, on more episodes, and the run directory's files.
+    episodes = max(a.eval_episodes, 20)
+    final = evaluate(model, a.truth, episodes, seed=20_000 + a.seed)
     final_det = evaluate(model, a.truth, 1, seed=0, deterministic=True)
-    if evaluator.rows and evaluator.rows[-1]["transitions"] < model.num_timesteps or not evaluator.rows:
-        evaluator.rows.append(
-            {"transitions": float(model.num_timesteps), **final, "labels": evaluator.labels()}
-        )
-    write_csv(out / "eval.csv", evaluator.rows, fmt=lambda v: f"{v:g}")
+    curve = evaluator.curve
+    if not curve or curve[-1]["transitions"] < model.num_timesteps:
+        curve.append({"transitions": float(model.num_timesteps), **final, "labels": labels()})
+    write_csv(out / "eval.csv", curve, fmt=lambda v: f"{v:g}")
     progress = out / "progress.csv"
     if progress.exists():
         progress.replace(out / "metrics.csv")
@@ -277,16 +268,14 @@ def main(a: Args, extra_callbacks: typing.Sequence[BaseCallback] = ()) -> dict[s
         "final_distance": final["final_distance"],
         "true_return": final["true_return"],
         "deterministic_success": final_det["success"],
-        "eval_episodes": max(a.eval_episodes, 20),
+        "eval_episodes": episodes,
         "transitions": int(model.num_timesteps),
-        "labels_used": len(feedback.labels) if feedback is not None and feedback.train_reward_model else 0,
-        "windows_queued": int(feedback.figures["windows_queued"])
-        if feedback is not None and feedback.train_reward_model
-        else 0,
+        "labels_used": labels(),
+        "windows_queued": int(learner.figures["windows_queued"]) if learner is not None else 0,
         "seconds": seconds,
         # The reward model's last fit: held-out loss (label units^2) and per-step correlation with the truth.
         **{k: feedback.figures.get(k, float("nan")) for k in FIT_FIGURES if feedback is not None},
-        "curve": evaluator.rows,
+        "curve": curve,
     }
     write_json(out / "summary.json", summary)
     return summary

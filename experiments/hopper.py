@@ -63,6 +63,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import set_random_seed
 
+from experiments.callbacks import PeriodicEval, make_feedback
 from experiments.cli import parse_args
 from experiments.hopper_env import MILESTONE, WINDOW_LEN, RewardMode, SparseHopperEnv, score_range
 from experiments.outputs import per_condition, plot_curves, write_csv, write_json
@@ -154,49 +155,17 @@ def evaluate(model: SAC, episodes: int, max_episode_steps: int, seed: int) -> di
     }
 
 
-class EvalRecorder(BaseCallback):
-    """Evaluates at the start, every ``every`` steps and at the end; keeps the curve and the time it took."""
-
-    def __init__(self, every: int, episodes: int, max_episode_steps: int, seed: int) -> None:
-        super().__init__()
-        self.every, self.episodes, self.max_episode_steps, self.seed = (
-            every,
-            episodes,
-            max_episode_steps,
-            seed,
-        )
-        self.curve: list[dict[str, float]] = []
-        self.seconds = 0.0
-
-    def _evaluate(self) -> None:
-        t0 = time.perf_counter()
-        row = {"step": float(self.num_timesteps)}
-        row.update(evaluate(self.model, self.episodes, self.max_episode_steps, self.seed))  # type: ignore[arg-type]
-        self.curve.append(row)
-        for k, v in row.items():
-            self.logger.record(f"eval/{k}", v)
-        self.logger.dump(self.num_timesteps)  # SAC dumps per 4 episodes only; this puts every eval in the CSV
-        self.seconds += time.perf_counter() - t0
-
-    def _on_training_start(self) -> None:
-        self._evaluate()  # the untrained policy: every curve starts at step 0
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps % self.every == 0:
-            self._evaluate()
-        return True
-
-    def _on_training_end(self) -> None:
-        if not self.curve or self.curve[-1]["step"] != self.num_timesteps:
-            self._evaluate()
-
-
 class ResetAgent(BaseCallback):
     """Re-initialises SAC's actor, critics, target critics, entropy coefficient and optimisers once, at ``at``
     steps, keeping the replay buffer (whose rewards the feedback callback keeps relabelled).
 
     For a study of what the agent learned while the reward was still being learned: after the label budget is
     spent the reward no longer changes, and a fresh agent learns from the whole (relabelled) buffer.
+
+    The reset itself is the feedback callback's ``reset_agent`` (``--reset-agent``); what differs is when and
+    for whom: this one fires at a fixed step, whether or not the budget is spent, without first fitting
+    labels that arrived since the last fit, and with no feedback callback at all (the sparse and dense
+    controls of RESULTS.md's reset study); it records no ``agent_resets`` figure.
     """
 
     def __init__(self, at: int) -> None:
@@ -212,6 +181,31 @@ class ResetAgent(BaseCallback):
 
 
 # --- one run ----------------------------------------------------------------------------------------------
+# Args fields the feedback callback takes under the same name.
+FEEDBACK_FIELDS = (
+    "window_len", "ensemble_size", "form", "reward_scale", "prior_scale", "budget_horizon", "retrain_growth",
+    "reset_agent",
+)  # fmt: skip
+
+
+def feedback_callback(
+    args: Args, condition: str, seed: int, run_dir: Path
+) -> TrajectoryFeedbackCallback | None:
+    """``rp-<budget>``: learn from a simulated scorer; ``frozen-<budget>``: an earlier run's final model."""
+    if condition.startswith("rp-"):
+        low, high = score_range(args.window_len)
+        scorer = SimulatedScorer(args.scorer, low, high, noise_std=args.noise_std, seed=seed)  # type: ignore[arg-type]
+        budget = int(condition.removeprefix("rp-"))
+        name = f"{condition}-s{seed}"
+        return make_feedback(
+            args, FEEDBACK_FIELDS, run_dir, scorer=scorer, label_budget=budget, run_name=name, seed=seed
+        )
+    if condition.startswith("frozen-"):
+        rp_path = Path(args.rp_from) / f"rp-{condition.removeprefix('frozen-')}-s{seed}" / "rp.pt"
+        return make_feedback(args, ("reward_scale",), None, reward_model=rp_path, seed=seed)
+    return None
+
+
 def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
     """Trains one condition with one seed; returns its curve, final evaluation and timings."""
     set_random_seed(seed)
@@ -233,35 +227,18 @@ def run_one(args: Args, condition: str, seed: int) -> dict[str, Any]:
         verbose=0,
     )
     model.set_logger(configure(str(run_dir), ["csv"]))
-    recorder = EvalRecorder(args.eval_every, args.eval_episodes, args.max_episode_steps, seed)
-    callbacks: list[BaseCallback] = [recorder]
+    feedback = feedback_callback(args, condition, seed, run_dir)
+    recorder = PeriodicEval(
+        lambda m: evaluate(m, args.eval_episodes, args.max_episode_steps, seed),  # type: ignore[arg-type]
+        args.eval_every,
+        step_key="step",
+        at_start=True,
+        at_end=True,
+        dump=True,  # SAC dumps per 4 episodes only; this puts every evaluation in the CSV
+    )
+    callbacks: list[BaseCallback] = [recorder] if feedback is None else [feedback, recorder]
     if args.reset_after:
         callbacks.append(ResetAgent(args.reset_after))
-    feedback = None
-    if condition.startswith("rp-"):
-        low, high = score_range(args.window_len)
-        feedback = TrajectoryFeedbackCallback(
-            db=run_dir / "feedback.sqlite",
-            scorer=SimulatedScorer(args.scorer, low, high, noise_std=args.noise_std, seed=seed),  # type: ignore[arg-type]
-            window_len=args.window_len,
-            ensemble_size=args.ensemble_size,
-            label_budget=int(condition.removeprefix("rp-")),
-            run_name=f"{condition}-s{seed}",
-            form=args.form,
-            reward_scale=args.reward_scale,
-            prior_scale=args.prior_scale,
-            budget_horizon=args.budget_horizon,
-            retrain_growth=args.retrain_growth,
-            reset_agent=args.reset_agent,
-            seed=seed,
-        )
-        callbacks.insert(0, feedback)
-    elif condition.startswith("frozen-"):
-        rp_path = Path(args.rp_from) / f"rp-{condition.removeprefix('frozen-')}-s{seed}" / "rp.pt"
-        feedback = TrajectoryFeedbackCallback(
-            db=None, reward_model=rp_path, reward_scale=args.reward_scale, seed=seed
-        )
-        callbacks.insert(0, feedback)
     t0 = time.perf_counter()
     model.learn(args.steps, callback=CallbackList(callbacks))
     seconds = time.perf_counter() - t0

@@ -13,6 +13,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
+from rp_callback.capture import CaptureMode, RenderCapture, env_spec
 from rp_callback.checkpoint import load_env_rewards, load_terminal_next
 from rp_callback.config import FeedbackConfig
 from rp_callback.fit_worker import FitWorker
@@ -95,6 +96,13 @@ class TrajectoryFeedbackCallback(BaseCallback):
             agents the env's own rewards saved with the latest agent checkpoint (load the agent itself with
             ``rp_callback.checkpoint.load_agent``). The run's window length, env and spaces must match.
         config: a full ``FeedbackConfig``; keyword ``options`` override its fields (and ``RewardNetConfig``'s).
+        task: one line telling a labeller what good behaviour is in this run; stored with the run, shown on
+            the page above the score buttons.
+        capture: what is recorded so the page can redraw a window where the env puts no
+            ``info["render_state"]`` (``rp_callback.capture``): ``"state"`` MuJoCo and classic-control states,
+            ``"frames"`` also small frames of other envs made with ``render_mode="rgb_array"``, ``"off"`` nothing.
+        context_steps: render states of up to this many steps before each window go with it; the page shows
+            them faded before the window.
     """
 
     def __init__(
@@ -112,9 +120,17 @@ class TrajectoryFeedbackCallback(BaseCallback):
         config: FeedbackConfig | None = None,
         resume: bool = False,
         verbose: int = 0,
+        task: str | None = None,
+        capture: CaptureMode = "state",
+        context_steps: int = 0,
         **options: Any,
     ) -> None:
         super().__init__(verbose)
+        if capture not in ("state", "frames", "off"):
+            raise ValueError(f"capture must be 'state', 'frames' or 'off', got {capture!r}")
+        if context_steps < 0:
+            raise ValueError(f"context_steps must be >= 0, got {context_steps}")
+        self.task, self.capture_mode, self.context_steps = task, capture, context_steps
         self.config = (config or FeedbackConfig()).with_overrides(
             window_len=window_len,
             label_budget=label_budget,
@@ -241,8 +257,13 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if not self.train_reward_model:
             return
         self.buffer = WindowBuffer(
-            n_envs, self.config.window_len, self.config.short_windows, self.config.min_window_len
+            n_envs,
+            self.config.window_len,
+            self.config.short_windows,
+            self.config.min_window_len,
+            context=self.context_steps,
         )
+        self.capture = RenderCapture(self.training_env, self.capture_mode)
         self.gate = UncertaintyGate(self.config, self.rng)
         self.background_fit = (
             self.config.background_fit
@@ -310,11 +331,16 @@ class TrajectoryFeedbackCallback(BaseCallback):
             "observation_space": space_to_dict(self.model.observation_space),
             "action_space": space_to_dict(self.model.action_space),
         }
+        # What the page replays and shows a window with; not checked on resume.
+        shown = {"env_spec": env_spec(self.training_env), "task": self.task}
         row = self.queue.run(self.run_name) if self.resume else None
         if row is None:
             try:
                 return self.queue.create_run(
-                    self.run_name, env_id=self.env_id, label_budget=self.config.label_budget, config=config
+                    self.run_name,
+                    env_id=self.env_id,
+                    label_budget=self.config.label_budget,
+                    config={**config, **shown},
                 )
             except RunExistsError:
                 if not self.resume:
@@ -342,6 +368,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._raw_obs = np.array(self._vec_normalize.get_original_obs())  # a copy
         if not self.off_policy:
             self._hook_returns()
+        if self.train_reward_model:
+            self.capture.start()
 
     def _hook_returns(self) -> None:
         """On-policy: shapes each rollout just before SB3 computes its returns and advantages, so they are
@@ -522,7 +550,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
                     f"the env's info has no {key!r} key, which the simulated scorer needs: put the per-step truth "
                     f"there or pass truth_key=<your key> (info keys seen: {sorted(infos[0])})"
                 )
-        self.buffer.record(obs, actions, next_obs, dones, infos, truth_key=key)
+        states = self.capture.step(infos)
+        self.buffer.record(obs, actions, next_obs, dones, infos, truth_key=key, render_states=states)
 
     def _take_windows(self) -> None:
         """Moves the windows completed since the last sync to the candidates; NaN/inf ones are dropped."""
@@ -650,7 +679,13 @@ class TrajectoryFeedbackCallback(BaseCallback):
         picked = [cands[i] for i in decision.picked]
         self._asked.update(w.digest() for w in picked)
         if picked:  # within the run's budget, which the queue enforces for every trainer of the run
-            ids = self.queue.enqueue(self.run_id, picked, var[decision.picked].tolist(), env_id=self.env_id)
+            ids = self.queue.enqueue(
+                self.run_id,
+                picked,
+                var[decision.picked].tolist(),
+                env_id=self.env_id,
+                render_kind=self.capture.kind,
+            )
             self.figures["windows_queued"] += len(ids)
             self.gate.asked = self.queue.asked(self.run_id)
         out = {"gate_threshold": decision.threshold, "candidate_var_mean": float(var.mean())}

@@ -82,11 +82,25 @@ def _create_schema(engine: Engine) -> None:
         conn.commit()
 
 
+# Schema 3: what the page replays a window with.
+REPLAY_COLUMNS = {
+    "windows": (
+        ("render_kind", "VARCHAR NOT NULL DEFAULT ''"),
+        ("context_states", "BLOB"),
+        ("episode_step", "INTEGER"),
+        ("episode_end", "BOOLEAN"),
+    ),
+    "gifs": (("legend", "VARCHAR NOT NULL DEFAULT ''"), ("context_frames", "INTEGER NOT NULL DEFAULT 0")),
+}
+
+
 def _migrate(conn: Any) -> None:
     """Brings a file of an older schema up to this one, inside ``_create_schema``'s transaction.
 
     Schema 1 had no ``runs.asked``: it is added and set to the windows each run has queued; nor
-    ``windows.digest``: it is added empty (those windows are not recognised when seen again).
+    ``windows.digest``: it is added empty (those windows are not recognised when seen again). Schema 2 had
+    none of the columns the page replays a window with (``REPLAY_COLUMNS``): they are added empty, and an
+    older window's render states count as the env's own.
     """
     if "digest" not in {row[1] for row in conn.exec_driver_sql("PRAGMA table_info(windows)")}:
         conn.exec_driver_sql("ALTER TABLE windows ADD COLUMN digest VARCHAR")
@@ -97,6 +111,11 @@ def _migrate(conn: Any) -> None:
         conn.exec_driver_sql(
             "UPDATE runs SET asked = (SELECT count(*) FROM windows WHERE windows.run_id = runs.id)"
         )
+    for table, new in REPLAY_COLUMNS.items():
+        have = {row[1] for row in conn.exec_driver_sql(f"PRAGMA table_info({table})")}
+        for name, decl in new:
+            if name not in have:
+                conn.exec_driver_sql(f"ALTER TABLE {table} ADD COLUMN {name} {decl}")
 
 
 def _on_connect(dbapi_conn: Any, _record: Any, synchronous: str = "FULL") -> None:

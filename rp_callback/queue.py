@@ -162,9 +162,16 @@ class FeedbackQueue:
 
     # --- windows -------------------------------------------------------------------------------------------
     def enqueue(
-        self, run_id: int, windows: Sequence[Window], priorities: Sequence[float], env_id: str = ""
+        self,
+        run_id: int,
+        windows: Sequence[Window],
+        priorities: Sequence[float],
+        env_id: str = "",
+        render_kind: str = "",
     ) -> list[int]:
         """Adds windows as ``pending`` in one transaction, within the run's label budget; returns their ids.
+
+        ``render_kind`` says what the windows' render states are (``rp_callback.capture``; "": the env's own).
 
         Where the run has a ``label_budget``, only as many windows as it has left are added (the first ones
         given), atomically: several trainers writing into one run together never queue more than its budget.
@@ -203,6 +210,10 @@ class FeedbackQueue:
                     "mask": to_npy(w.mask),
                     "render_states": None if w.render_states is None else to_npy(w.render_states),
                     "truth": None if w.truth is None else to_npy(w.truth),
+                    "render_kind": render_kind,
+                    "context_states": None if w.context_states is None else to_npy(w.context_states),
+                    "episode_step": w.episode_step,
+                    "episode_end": w.episode_end,
                 }
                 for w, p in zip(windows[:room], priorities[:room], strict=True)
             ]
@@ -235,22 +246,30 @@ class FeedbackQueue:
             return s.get(WindowRow, window_id)
 
     def next_window(
-        self, labeller: str, lease_seconds: float = 120.0, run_id: int | None = None
+        self,
+        labeller: str,
+        lease_seconds: float = 120.0,
+        run_id: int | None = None,
+        exclude: Sequence[int] = (),
     ) -> int | None:
         """Leases the most uncertain available window to ``labeller`` and returns its id; None if none.
 
-        Available: pending, or leased to someone whose lease has expired. A labeller who already holds a live
-        lease gets that window again (a page reload does not burn another window).
+        Available: pending, or leased to someone whose lease has expired, and not in ``exclude`` (windows the
+        page could not show). A labeller who already holds a live lease gets that window again (a page reload
+        does not burn another window).
         """
         now = time.time()
         run_clause = "" if run_id is None else "AND run_id = :run"
+        if exclude:
+            run_clause += " AND id NOT IN (SELECT value FROM json_each(:exclude))"
+        excluded = json.dumps([int(i) for i in exclude])
         with self.fast_engine.begin() as conn:
             held = conn.execute(
                 text(
                     f"UPDATE windows SET lease_expires = :exp WHERE id = (SELECT id FROM windows WHERE status = 'leased' "
                     f"AND lease_owner = :who AND lease_expires >= :now {run_clause} ORDER BY priority DESC LIMIT 1) RETURNING id"
                 ),
-                {"exp": now + lease_seconds, "who": labeller, "now": now, "run": run_id},
+                {"exp": now + lease_seconds, "who": labeller, "now": now, "run": run_id, "exclude": excluded},
             ).scalar_one_or_none()
             if held is not None:
                 return int(held)
@@ -260,9 +279,20 @@ class FeedbackQueue:
                     f"SELECT id FROM windows WHERE (status = 'pending' OR (status = 'leased' AND lease_expires < :now)) "
                     f"{run_clause} ORDER BY priority DESC, id ASC LIMIT 1) RETURNING id"
                 ),
-                {"exp": now + lease_seconds, "who": labeller, "now": now, "run": run_id},
+                {"exp": now + lease_seconds, "who": labeller, "now": now, "run": run_id, "exclude": excluded},
             ).scalar_one_or_none()
         return None if got is None else int(got)
+
+    def release(self, window_id: int, labeller: str) -> None:
+        """Gives a window leased to ``labeller`` back to the pool (pending, no lease); any other state is kept."""
+        with self.fast_engine.begin() as conn:
+            conn.execute(
+                text(
+                    "UPDATE windows SET status = 'pending', lease_owner = NULL, lease_expires = NULL "
+                    "WHERE id = :i AND status = 'leased' AND lease_owner = :who"
+                ),
+                {"i": int(window_id), "who": labeller},
+            )
 
     def pending(self, run_id: int | None = None, limit: int | None = None) -> list[tuple[int, Window]]:
         """Pending windows (not leased), most uncertain first, with their ids."""
@@ -451,5 +481,7 @@ def _row_to_window(row: WindowRow) -> Window:
         truth=None if row.truth is None else from_npy(row.truth),
         env_index=row.env_index,
         start_step=row.start_step,
-        episode_end=False,
+        episode_end=bool(row.episode_end),
+        context_states=None if row.context_states is None else from_npy(row.context_states),
+        episode_step=row.episode_step,
     )

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from sqlmodel import Field, SQLModel
 
-SCHEMA_VERSION = 2  # 2: runs.asked (the run's spent budget), windows.digest (to ask about a window once)
+SCHEMA_VERSION = 3  # 2: runs.asked (the run's spent budget), windows.digest (to ask about a window once);
+# 3: what the page replays a window with (windows.render_kind, context_states, episode_step, episode_end; gifs.legend)
 STATUSES = ("pending", "leased", "labelled", "skipped", "expired")
 
 
@@ -43,6 +44,12 @@ class WindowRow(SQLModel, table=True):
     mask: bytes
     render_states: bytes | None = None
     truth: bytes | None = None
+    render_kind: str = (
+        ""  # what render_states are (rp_callback.capture): "env", "mujoco", "classic", "frames"
+    )
+    context_states: bytes | None = None  # render states of the steps just before the window
+    episode_step: int | None = None  # the window's first step within its episode
+    episode_end: bool | None = None  # the window's last step ended its episode
 
 
 class LabelRow(SQLModel, table=True):
@@ -90,4 +97,6 @@ class GifRow(SQLModel, table=True):
     window_id: int = Field(foreign_key="windows.id", primary_key=True)
     key: str = ""
     gif: bytes
+    legend: str = ""  # what the renderer says the GIF shows
+    context_frames: int = 0  # leading frames that show the steps before the window (faded)
     created_at: float = 0.0

@@ -25,6 +25,10 @@ class Window:
         env_index: which sub-env the window came from.
         start_step: the callback's global transition counter at the window's first step.
         episode_end: True when the window's last step ended its episode.
+        context_states: (c, k) render states of the c steps just before the window in its episode (at most
+            the buffer's ``context``), or None.
+        episode_step: the window's first step within its episode (0: the episode's first step), counted from
+            when the buffer began recording; None where unknown.
     """
 
     obs: np.ndarray
@@ -36,6 +40,8 @@ class Window:
     env_index: int = 0
     start_step: int = 0
     episode_end: bool = False
+    context_states: np.ndarray | None = None
+    episode_step: int | None = None
 
     @property
     def length(self) -> int:
@@ -121,21 +127,26 @@ class WindowBuffer:
         window_len: steps per full window (W).
         short_windows: "mask" keeps a tail shorter than W (padded, masked); "drop" discards it.
         min_len: tails shorter than this are always discarded.
+        context: render states of up to this many steps before each window (same episode) go with it.
     """
 
-    def __init__(self, n_envs: int, window_len: int, short_windows: str = "mask", min_len: int = 1) -> None:
+    def __init__(
+        self, n_envs: int, window_len: int, short_windows: str = "mask", min_len: int = 1, context: int = 0
+    ) -> None:
         if window_len < 1:
             raise ValueError(f"window_len must be >= 1, got {window_len}")
         self.n_envs = n_envs
         self.window_len = window_len
         self.short_windows = short_windows
         self.min_len = min(min_len, window_len)
+        self.context = max(0, context)
         self._steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[Any], list[Any]]] = []
         self._carry: dict[str, np.ndarray] | None = (
             None  # the open windows' steps, as arrays (rows, n_envs, ...)
         )
         self._base = 0  # vectorised-step index of the first carried (or recorded) row
         self._open = np.zeros(n_envs, dtype=np.int64)  # row where each sub-env's open window starts
+        self._ep_base = np.zeros(n_envs, dtype=np.int64)  # episode step of each sub-env's first carried row
 
     def record(
         self,
@@ -145,10 +156,17 @@ class WindowBuffer:
         dones: np.ndarray,
         infos: Sequence[dict[str, Any]],
         truth_key: str | None = None,
+        render_states: np.ndarray | None = None,
     ) -> None:
-        """Keeps one vectorised step; ``next_obs`` is the real one (``real_next_obs``), not the reset obs."""
+        """Keeps one vectorised step; ``next_obs`` is the real one (``real_next_obs``), not the reset obs.
+
+        ``render_states`` (n_envs, ...): a render state per sub-env for the steps whose info has none (what
+        ``rp_callback.capture.RenderCapture`` recorded); ``info["render_state"]`` wins where present.
+        """
         truth = [info.get(truth_key) for info in infos] if truth_key is not None else [None] * self.n_envs
         states = [info.get("render_state") for info in infos]
+        if render_states is not None:
+            states = [s if s is not None else render_states[i] for i, s in enumerate(states)]
         self._steps.append(
             (
                 np.array(obs),
@@ -219,12 +237,27 @@ class WindowBuffer:
         t_end, n, env = np.concatenate(ends), np.concatenate(lengths), np.concatenate(envs)
         order = np.lexsort((env, t_end))
         t_end, n, env = t_end[order], n[order], env[order]
-        out = self._cut(arrays, t_end, n, env)
-        keep_from = int(self._open.min())
+        ep_step = self._episode_steps(arrays["dones"])
+        out = self._cut(arrays, t_end, n, env, ep_step)
+        keep_from = max(
+            0, int(self._open.min()) - self.context
+        )  # and the rows a later window's context needs
+        if keep_from < n_rows:
+            self._ep_base = ep_step[keep_from]
+        else:
+            self._ep_base = np.where(arrays["dones"][-1], 0, ep_step[-1] + 1)
         self._carry = {k: v[keep_from:] for k, v in arrays.items()}
         self._open -= keep_from
         self._base += keep_from
         return out
+
+    def _episode_steps(self, dones: np.ndarray) -> np.ndarray:
+        """(rows, n_envs) each row's step within its sub-env's episode."""
+        rows = np.arange(len(dones))[:, None]
+        starts = np.zeros(dones.shape, dtype=bool)
+        starts[1:] = dones[:-1]
+        first = np.maximum.accumulate(np.where(starts, rows, 0), axis=0)  # the row its episode began at
+        return rows - first + np.where(first == 0, self._ep_base[None, :], 0)
 
     def _stack_recorded(self) -> dict[str, np.ndarray]:
         # np.array stacks a list of same-shape arrays as np.stack does (values, dtype; ragged ones raise), in
@@ -254,7 +287,7 @@ class WindowBuffer:
         return out
 
     def _cut(
-        self, a: dict[str, np.ndarray], t_end: np.ndarray, n: np.ndarray, env: np.ndarray
+        self, a: dict[str, np.ndarray], t_end: np.ndarray, n: np.ndarray, env: np.ndarray, ep_step: np.ndarray
     ) -> tuple[list[Window], np.ndarray]:
         w = self.window_len
         keep = (n >= self.min_len) & ((n == w) | (self.short_windows != "drop"))
@@ -282,6 +315,8 @@ class WindowBuffer:
             bad |= ~np.isfinite(act.reshape(flat)).all(2)
         finite = ~(bad & mask).any(1) & ~(has_truth & (~np.isfinite(truth) & mask).any(1))
         episode_end = a["dones"][t_end, env]
+        first_step = ep_step[t_start, env]
+        context = self._context(a, t_start, env, np.minimum(first_step, t_start))
         windows = [
             Window(
                 obs=obs[j],
@@ -293,7 +328,23 @@ class WindowBuffer:
                 env_index=int(env[j]),
                 start_step=int((self._base + t_start[j]) * self.n_envs),
                 episode_end=bool(episode_end[j]),
+                context_states=context[j],
+                episode_step=int(first_step[j]),
             )
             for j in range(len(n))
         ]
         return windows, finite
+
+    def _context(
+        self, a: dict[str, np.ndarray], t_start: np.ndarray, env: np.ndarray, available: np.ndarray
+    ) -> list[np.ndarray | None]:
+        """Per window, the render states of the (up to ``context``) steps before it in its episode, or None."""
+        c = self.context
+        if not c or "render_states" not in a:
+            return [None] * len(t_start)
+        rows = np.maximum(t_start[:, None] - c + np.arange(c)[None, :], 0)
+        states, has = a["render_states"][rows, env[:, None]], a["has_state"][rows, env[:, None]]
+        out: list[np.ndarray | None] = []
+        for j, m in enumerate(np.minimum(available, c).tolist()):
+            out.append(states[j, c - m :] if m and has[j, c - m :].all() else None)
+        return out

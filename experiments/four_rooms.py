@@ -33,16 +33,21 @@ from experiments.callbacks import PeriodicEval, make_feedback
 from experiments.cli import parse_args
 from experiments.envs import DenseShaping, FourRoomsEnv, Truth
 from experiments.outputs import write_csv, write_json
+from labeller.people import make_scorer
 from labeller.scorer import SimulatedScorer
 from rp_callback import TrajectoryFeedbackCallback, Window
 from rp_callback.checkpoint import AgentCheckpoint, load_agent
+from rp_callback.scoring import Scorer
 
 
 @dataclass
 class Args:
     reward: Literal["feedback", "sparse", "dense"] = "feedback"  # what the agent is paid
-    # who scores windows (feedback); "report-mean" copies the report's discrete user (see ReportMeanScorer)
-    scorer: Literal["discrete", "continuous", "noisy", "human", "report-mean"] = "discrete"
+    # who scores windows (feedback): a simulated scorer of labeller.people.SCORERS ("panel": three people who
+    # use the scale differently), "human" (the page), or "report-mean", the report's discrete user
+    scorer: Literal["discrete", "continuous", "noisy", "panel", "stuck-is-bad", "human", "report-mean"] = (
+        "discrete"
+    )
     truth: Truth = "progress"  # the per-step truth the scorer sums and the dense baseline adds
     seed: int = 0
     steps: int = 300_000  # environment transitions (all sub-envs together)
@@ -60,6 +65,9 @@ class Args:
     optimism: float = 0.5  # potential form: pay for moving toward states the ensemble disagrees on
     prior_scale: float = -1.0  # std of the ensemble's random prior per member; < 0: the library's default
     prior_gain: float = 5.0  # the prior's length scale is ~1/gain in scaled observation units
+    calibration: Literal["none", "affine"] = "none"  # per-labeller calibration of the reward-model fit
+    loss: Literal["mse", "student_t"] = "mse"  # the fit's per-window loss
+    rank_weight: float = 0.0  # share of the fit's pairwise ranking loss within each labeller
     patience: int = 10  # the reward-model fit's early stop: epochs without improvement (library default)
     min_rel_improvement: float = 0.0  # ... and the share an epoch must improve by (library default)
     dense_scale: float = 0.1  # dense baseline: r_env + dense_scale * truth
@@ -152,6 +160,7 @@ def run_name(a: Args) -> str:
 FEEDBACK_FIELDS = (
     "window_len", "ensemble_size", "form", "gate", "threshold", "uniform_fraction", "budget_horizon",
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
+    "calibration", "loss", "rank_weight",
 )  # fmt: skip
 
 
@@ -169,12 +178,11 @@ def feedback_callback(a: Args, out: Path) -> TrajectoryFeedbackCallback | None:
     low, high = bounds[a.truth]
     if a.score_range > 0:
         low, high = (-a.score_range, a.score_range) if a.truth == "progress" else (-a.score_range, 0.0)
-    scorer: SimulatedScorer | None = None
+    scorer: Scorer | None = None
     if a.scorer == "report-mean":
         scorer = ReportMeanScorer(low=low, high=high)
     elif a.scorer != "human":
-        noise = a.noise_std if a.scorer == "noisy" else 0.0
-        scorer = SimulatedScorer(a.scorer, low=low, high=high, noise_std=noise, seed=a.seed)
+        scorer = make_scorer(a.scorer, low=low, high=high, noise_std=a.noise_std, seed=a.seed)
     return make_feedback(
         a,
         FEEDBACK_FIELDS,

@@ -139,7 +139,7 @@ def run(
             rows = pool.map(_one, jobs, chunksize=1)
     else:
         rows = [_one(j) for j in jobs]
-    results = {
+    results: dict[str, Any] = {
         "settings": dataclasses.asdict(a),
         "ppo": _ppo_settings(common),
         "runs": rows,

@@ -59,6 +59,27 @@ def test_both_scripts_parse_their_arguments_through_the_one_helper():
     assert s.quick and s.out == "results/x" and s.seeds == 3
 
 
+def test_periodic_eval_runs_at_its_steps_and_logs_what_the_study_measures():
+    from stable_baselines3 import PPO
+
+    from experiments.callbacks import PeriodicEval
+
+    seen = []
+
+    def evaluate(m):
+        seen.append(m)
+        return {"evaluations": float(len(seen))}
+
+    model = PPO("MlpPolicy", "FourRooms-v0", n_steps=64, batch_size=64, n_epochs=1, seed=0)
+    evaluator = PeriodicEval(evaluate, 100, step_key="step", at_start=True, at_end=True)
+    model.learn(256, callback=evaluator)
+    assert [r["step"] for r in evaluator.curve] == [0.0, 100.0, 200.0, 256.0] and seen[0] is model
+    assert evaluator.curve[-1]["evaluations"] == 4.0 and evaluator.seconds > 0
+    quiet = PeriodicEval(lambda m: {}, 0)  # every=0: no evaluation during training, none added at the end
+    model.learn(64, callback=quiet)
+    assert quiet.curve == []
+
+
 def test_per_condition_keeps_the_order_conditions_first_appear_in():
     runs = [{"condition": "b", "x": 1.0}, {"condition": "a", "x": 2.5}, {"condition": "b", "x": 3.0}]
     counts = per_condition(runs, lambda rs: {"n": len(rs)})

@@ -219,7 +219,7 @@ def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[s
 # --- 2. the web server -------------------------------------------------------------------------------------
 def _seed_queue(db: Path, n: int, seed: int = 0) -> list[int]:
     queue = FeedbackQueue(db)
-    run = queue.ensure_run("reliability", label_budget=n)
+    run = queue.ensure_run("reliability", env_id="FourRooms-v0", label_budget=n)
     return queue.enqueue(run, random_walk_windows(n, seed=seed), list(np.linspace(1, 0, n)))
 
 

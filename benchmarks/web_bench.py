@@ -35,12 +35,15 @@ import httpx
 import numpy as np
 
 from experiments.envs import random_walk_windows
-from labeller.render import default_renderers, real_states
+from experiments.renderers import FourRooms, register
+from labeller.render import RenderRequest, real_states
+from labeller.renderers import RendererRegistry
 from rp_callback.queue import FeedbackQueue
 from rp_callback.window import Window
 from webui.gifs import GifStore
 
 RESULTS = Path(__file__).parent / "results" / "web.json"
+RENDERERS = "experiments.renderers:register"  # the four-rooms renderer, as `make demo` passes it
 GOALS_MS = {"gif_build_median": 20.0, "gif_p99": 50.0, "next_p99": 50.0}
 
 
@@ -63,16 +66,22 @@ def summary(ms: list[float]) -> dict[str, float]:
 
 def bench_gif_build(windows: list[Window], db: Path) -> dict[str, Any]:
     """Render + encode per window (warm), and a first request through the GIF store (with the database)."""
-    registry = default_renderers()
-    entry = registry.find("FourRooms-v0", np.zeros((1, 2), np.int64))
-    entry.gif(real_states(windows[0].render_states, windows[0].mask))  # warm imageio's plugin
+    registry = RendererRegistry()
+    register(registry)
+    renderer = FourRooms()
+
+    def gif(w: Window) -> bytes:
+        request = RenderRequest(real_states(w.render_states, w.mask), w.mask, "FourRooms-v0")
+        return renderer(request).to_gif(300, 1200)
+
+    gif(windows[0])  # warm imageio's plugin
     build = []
     for w in windows:
         t0 = time.perf_counter()
-        entry.gif(real_states(w.render_states, w.mask))
+        gif(w)
         build.append(1000 * (time.perf_counter() - t0))
     queue = FeedbackQueue(db)
-    ids = queue.enqueue(queue.ensure_run("gif-bench"), windows, [0.0] * len(windows))
+    ids = queue.enqueue(queue.ensure_run("gif-bench", env_id="FourRooms-v0"), windows, [0.0] * len(windows))
     store = GifStore(queue, registry)
     first = []
     for i in ids:
@@ -104,7 +113,7 @@ def start_server(
     port = port or _free_port()
     url = f"http://127.0.0.1:{port}"
     server = subprocess.Popen(
-        [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port)],
+        [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port), "--renderer", RENDERERS],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -189,7 +198,7 @@ def bench_latency(
     """Starts ``python -m webui`` on loopback, warms every GIF, then runs the labellers."""
     queue = FeedbackQueue(db)
     ids = queue.enqueue(
-        queue.ensure_run("latency-bench", label_budget=len(windows)),
+        queue.ensure_run("latency-bench", env_id="FourRooms-v0", label_budget=len(windows)),
         windows,
         list(np.linspace(1, 0, len(windows))),
     )

@@ -22,6 +22,7 @@ from pathlib import Path
 from types import FrameType
 
 SCORERS = ("human", "discrete", "continuous", "noisy")
+RENDERERS = "experiments.renderers:register"
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,10 @@ def trainer_command(a: DemoArgs) -> list[str]:
 
 def web_command(a: DemoArgs, db: Path) -> list[str]:
     """The web server process over the trainer's queue file."""
-    return [sys.executable, "-m", "webui", "--db", str(db), "--host", a.host, "--port", str(a.port)]
+    return [
+        sys.executable, "-m", "webui", "--db", str(db), "--host", a.host, "--port", str(a.port),
+        "--renderer", RENDERERS,  # the study envs' renderers, registered the way a user's are
+    ]  # fmt: skip
 
 
 def _raise_interrupt(_signum: int, _frame: FrameType | None) -> None:

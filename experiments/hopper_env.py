@@ -63,6 +63,7 @@ WINDOW_LEN = 25  # recommended feedback window for Hopper: 0.2 s of motion (see 
 SCORE_LOW, SCORE_HIGH = -10.0, 75.0
 
 RewardMode = Literal["sparse", "dense"]
+ENTRY_POINT = "experiments.hopper_env:SparseHopperEnv"
 
 
 def score_range(window_len: int) -> tuple[float, float]:
@@ -108,6 +109,13 @@ class SparseHopperEnv(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
 
         super().__init__(HopperEnv(terminate_when_unhealthy=not fixed_horizon, **hopper_kwargs))
+        if self.env.unwrapped.spec is None:  # built directly: give it the id the page finds its renderer by
+            kwargs = dict(
+                fixed_horizon=fixed_horizon, max_episode_steps=max_episode_steps, milestone=milestone
+            )
+            self.env.unwrapped.spec = gym.envs.registration.EnvSpec(
+                "SparseHopper-v0", ENTRY_POINT, kwargs={**kwargs, "reward": reward, **hopper_kwargs}
+            )
         self.fixed_horizon = fixed_horizon
         self.max_episode_steps = max_episode_steps
         self.milestone = milestone
@@ -153,6 +161,6 @@ def register_hopper() -> None:
     if "SparseHopper-v0" not in gym.registry:
         gym.register(
             id="SparseHopper-v0",
-            entry_point="experiments.hopper_env:SparseHopperEnv",
+            entry_point=ENTRY_POINT,
             max_episode_steps=MAX_EPISODE_STEPS,
         )

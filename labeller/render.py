@@ -1,28 +1,31 @@
-"""Render states -> frames -> a looping GIF, in the web process (the trainer never renders).
+"""Frames -> a looping GIF, in the web process (the trainer never renders).
 
-A window records one small render state per step (four rooms: the agent cell ``(row, col)`` after the step).
-A ``RendererEntry`` turns the render states of a window's real steps into GIF bytes, one frame per step; for
-four rooms, ``FourRoomsRenderer`` draws palette-indexed frames and ``encode_gif`` writes them with imageio.
-Entries are looked up in a ``RendererRegistry`` by env id, or, where the trainer stored no env id (a ``VecEnv``
-has no spec), by what the render states look like. Another env plugs in with ``register``, e.g.::
-
-    registry.register("SparseHopper-v0", RendererEntry("hopper-320x240", "the Hopper, slowed down",
-                                                       gif=hopper_gif, accepts=lambda s: s.shape[1:] == (12,)))
+Two kinds of frames: palette-indexed ``Clip`` s, written as they are (a few milliseconds a window), and RGB
+frames, quantised to one shared palette. Either may start with *context* frames, the steps just before the
+window, which are drawn faded so a person sees where the window begins.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import io
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import imageio.v3 as iio
 import numpy as np
+from PIL import Image
 
-from experiments.envs import GOAL, four_rooms_walls
+from rp_callback.capture import ENV
+
+FADE = 0.55  # context frames: this share of each pixel is white
+MIN_FRAME_MS = 20  # browsers play shorter GIF delays as 100 ms
+BAR_PX = 4  # RGB frames: the progress bar under each frame
+BAR_EMPTY, BAR_PLAYED = (215, 215, 222), (90, 110, 200)
 
 
 class NoRendererError(LookupError):
-    """A window that cannot be replayed: no render states, or no renderer for its env."""
+    """A window that cannot be replayed; the message says why and how to fix it."""
 
 
 @dataclass(frozen=True)
@@ -30,7 +33,7 @@ class Clip:
     """Frames ready to encode.
 
     Attributes:
-        frames: (n, H, W) uint8 indices into ``palette``; one frame per real step of the window.
+        frames: (n, H, W) uint8 indices into ``palette``; one frame per step shown.
         palette: (k, 3) uint8 RGB colours, k <= 256.
     """
 
@@ -39,161 +42,95 @@ class Clip:
 
 
 @dataclass(frozen=True)
-class RendererEntry:
-    """A registered renderer.
+class RenderRequest:
+    """What a renderer is given: one window, as the trainer recorded it.
 
     Attributes:
-        name: names the renderer and its playback settings; part of the GIF cache key, so change it when the
-            output changes.
-        legend: one line telling a person what the GIF shows.
-        gif: (n, k) render states of the window's real steps -> GIF bytes with n frames, looping.
-        accepts: where the env id is unknown, whether these states are this renderer's.
+        states: (n, ...) render states of the window's n real steps (padding dropped), or None (none recorded).
+            For the env's own ``info["render_state"]`` (kind ``"env"``), row i is what step i led to.
+        mask: (W,) bool, the window's real steps.
+        env_id: the gymnasium id the trainer recorded ("" where its env had no spec).
+        env_spec: the run's recorded env spec, ``{"id", "kwargs", ...}`` (``rp_callback.capture.env_spec``), or
+            None.
+        kind: what ``states`` are: ``"env"``, ``"mujoco"``, ``"classic"``, ``"frames"`` (``rp_callback.capture``).
+        actions: (n, ...) the actions of the real steps.
+        obs: (n, ...) the observation each real step started from.
+        next_obs: (n, ...) the observation each real step led to.
+        context: (c, ...) render states of the c steps just before the window in its episode, or None.
+        episode_step: the window's first step within its episode, or None.
     """
 
-    name: str
+    states: np.ndarray | None
+    mask: np.ndarray
+    env_id: str
+    env_spec: dict[str, Any] | None = None
+    kind: str = ENV
+    actions: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    obs: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    next_obs: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    context: np.ndarray | None = None
+    episode_step: int | None = None
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """What a renderer returns: GIF bytes, or frames for the page to encode, and what the picture shows.
+
+    Attributes:
+        legend: one line for the person scoring: what the picture shows.
+        gif: finished GIF bytes (then ``frames`` is ignored).
+        frames: a palette ``Clip``, or (H, W, 3) uint8 RGB frames: first the ``context_frames`` frames of the
+            steps before the window (the page fades them), then one frame per step of the window.
+        frame_ms: milliseconds per frame; None: the page's ``--frame-ms``.
+        context_frames: how many leading frames show the steps before the window.
+    """
+
     legend: str
-    gif: Callable[[np.ndarray], bytes]
-    accepts: Callable[[np.ndarray], bool] | None = None
+    gif: bytes | None = None
+    frames: Clip | Sequence[np.ndarray] | np.ndarray | None = None
+    frame_ms: int | None = None
+    context_frames: int = 0
 
-
-@dataclass
-class RendererRegistry:
-    """Renderers by env id; ``register`` another (e.g. a MuJoCo Hopper renderer) to replay a new env."""
-
-    entries: dict[str, RendererEntry] = field(default_factory=dict)
-
-    def register(self, env_id: str, entry: RendererEntry) -> None:
-        """Adds (or replaces) the renderer for ``env_id``."""
-        self.entries[env_id] = entry
-
-    def find(self, env_id: str, states: np.ndarray) -> RendererEntry:
-        """The renderer for ``env_id`` (a ``module:`` prefix is ignored), else the first that accepts ``states``.
+    def to_gif(self, frame_ms: int, last_frame_ms: int) -> bytes:
+        """The GIF bytes: ``gif`` as given, or ``frames`` encoded with their context faded.
 
         Raises:
-            NoRendererError: no renderer fits.
+            NoRendererError: neither GIF bytes nor frames.
         """
-        key = env_id.rsplit(":", 1)[-1]
-        if key in self.entries:
-            return self.entries[key]
-        for entry in self.entries.values():
-            if entry.accepts is not None and entry.accepts(states):
-                return entry
-        raise NoRendererError(
-            f"no renderer for env {env_id!r} with render states of shape {states.shape}; "
-            f"registered: {sorted(self.entries)}"
-        )
+        if self.gif is not None:
+            if not self.gif.startswith(b"GIF8"):
+                raise NoRendererError("the renderer returned bytes that are not a GIF")
+            return self.gif
+        ms = self.frame_ms or frame_ms
+        if isinstance(self.frames, Clip):
+            return encode_gif(fade_clip(self.frames, self.context_frames), ms, last_frame_ms)
+        if self.frames is None or not len(self.frames):
+            raise NoRendererError("the renderer returned neither GIF bytes nor frames")
+        return encode_rgb(self.frames, ms, last_frame_ms, self.context_frames)
 
 
-# Palette indices of the four-rooms frames.
-FLOOR, WALL, GOAL_CELL, AGENT, TRAIL, BAR_BG, BAR_FG = range(7)
-FOUR_ROOMS_PALETTE = np.array(
-    [
-        (245, 245, 245),  # floor
-        (60, 60, 70),  # wall
-        (40, 170, 60),  # goal
-        (220, 50, 40),  # agent
-        (246, 196, 188),  # where the agent has been in this window
-        (215, 215, 222),  # progress bar, empty
-        (90, 110, 200),  # progress bar, played
-    ],
-    dtype=np.uint8,
-)
+class Renderer(Protocol):
+    """Draws windows: ``name`` names it and its settings (the GIF cache key); called with one window."""
+
+    name: str
+
+    def __call__(self, request: RenderRequest) -> Rendered: ...
 
 
-@dataclass(frozen=True)
-class FourRoomsRenderer:
-    """Draws the four-rooms map, the window's trail so far and the agent, plus a progress bar under the map.
-
-    The bar grows by one step per frame, so no two frames are identical (a GIF encoder would merge them and
-    the GIF would have fewer frames than the window has steps).
-
-    Args:
-        cell_pixels: side of one grid cell in pixels.
-    """
-
-    cell_pixels: int = 16
-    walls: np.ndarray = field(default_factory=four_rooms_walls)
-    goal: tuple[int, int] = GOAL
-
-    def __call__(self, states: np.ndarray) -> Clip:
-        """Frames for (n, 2) agent cells: frame i shows the agent in the cell recorded at step i."""
-        cells = np.asarray(states, dtype=np.int64).reshape(len(states), 2)
-        rows, cols = self.walls.shape
-        if cells.size and (cells.min() < 0 or cells[:, 0].max() >= rows or cells[:, 1].max() >= cols):
-            raise NoRendererError(f"agent cells outside the {rows}x{cols} map: {cells.tolist()}")
-        base = np.where(self.walls, WALL, FLOOR).astype(np.uint8)
-        base[self.goal] = GOAL_CELL
-        bar_h = max(4, self.cell_pixels // 2)
-        width = cols * self.cell_pixels
-        block = np.ones((self.cell_pixels, self.cell_pixels), dtype=np.uint8)
-        n = len(cells)
-        frames = np.empty((n, rows * self.cell_pixels + bar_h, width), dtype=np.uint8)
-        goal = tuple(self.goal)
-        for i, (r, c) in enumerate(cells):
-            grid = base.copy()
-            grid[r, c] = AGENT
-            frames[i, : rows * self.cell_pixels] = np.kron(grid, block)
-            frames[i, rows * self.cell_pixels :] = BAR_BG
-            frames[i, rows * self.cell_pixels :, : round((i + 1) * width / n)] = BAR_FG
-            if (r, c) != goal:
-                base[r, c] = TRAIL  # later frames show this cell faintly
-        return Clip(frames=frames, palette=FOUR_ROOMS_PALETTE)
+def durations(n: int, frame_ms: int, last_frame_ms: int) -> list[int]:
+    """Per-frame GIF delays: ``frame_ms`` each, the last one held ``last_frame_ms`` (at least ``frame_ms``)."""
+    return [frame_ms] * (n - 1) + [max(frame_ms, last_frame_ms)]
 
 
-def _looks_like_grid_cells(states: np.ndarray) -> bool:
-    return states.ndim == 2 and states.shape[1] == 2 and np.issubdtype(states.dtype, np.integer)
-
-
-@dataclass(frozen=True)
-class FourRoomsGif:
-    """Four-rooms render states -> GIF bytes: ``FourRoomsRenderer`` frames, ``frame_ms`` a step."""
-
-    cell_pixels: int = 16
-    frame_ms: int = 300
-    last_frame_ms: int = 1200
-
-    def __call__(self, states: np.ndarray) -> bytes:
-        return encode_gif(FourRoomsRenderer(self.cell_pixels)(states), self.frame_ms, self.last_frame_ms)
-
-
-def default_renderers(
-    cell_pixels: int = 16, frame_ms: int = 300, last_frame_ms: int = 1200
-) -> RendererRegistry:
-    """The registry with every renderer this package ships (four rooms).
-
-    Args:
-        cell_pixels: four rooms: pixels per grid cell.
-        frame_ms: milliseconds per step.
-        last_frame_ms: pause on the last step, before the GIF loops.
-    """
-    registry = RendererRegistry()
-    registry.register(
-        "FourRooms-v0",
-        RendererEntry(
-            name=f"four-rooms-{cell_pixels}px-{frame_ms}ms-{last_frame_ms}ms",
-            legend="red: the agent; pink: where it went in this clip; green: the goal; dark: walls. "
-            "The blue bar shows how far the clip has played.",
-            gif=FourRoomsGif(cell_pixels, frame_ms, last_frame_ms),
-            accepts=_looks_like_grid_cells,
-        ),
-    )
-    registry.register(
-        "SparseHopper-v0",
-        RendererEntry(
-            name="hopper-320x240-cheap-v1",
-            legend="The Hopper, slowed down so the window lasts about a second; the camera is fixed, so "
-            "forward progress shows as the body moving across the floor.",
-            gif=_hopper_gif,
-            accepts=lambda s: s.ndim == 2 and s.shape[1] == 12 and np.issubdtype(s.dtype, np.floating),
-        ),
-    )
-    return registry
-
-
-def _hopper_gif(states: np.ndarray) -> bytes:
-    from labeller.render_hopper import hopper_gif  # mujoco is imported only when a Hopper window is shown
-
-    return hopper_gif(states)
+def fade_clip(clip: Clip, n_context: int) -> Clip:
+    """The clip with its first ``n_context`` frames drawn in faded copies of its colours."""
+    k = len(clip.palette)
+    if not n_context or 2 * k > 256:
+        return clip
+    faded = (clip.palette.astype(np.float64) * (1 - FADE) + 255 * FADE).astype(np.uint8)
+    frames = clip.frames.copy()
+    frames[:n_context] += k
+    return Clip(frames, np.concatenate([clip.palette, faded]))
 
 
 def encode_gif(clip: Clip, frame_ms: int = 250, last_frame_ms: int = 1000) -> bytes:
@@ -205,25 +142,75 @@ def encode_gif(clip: Clip, frame_ms: int = 250, last_frame_ms: int = 1000) -> by
     n = len(clip.frames)
     if n == 0:
         raise NoRendererError("a window with no real steps has nothing to replay")
-    durations = [frame_ms] * (n - 1) + [last_frame_ms]
     return iio.imwrite(
         "<bytes>",
         clip.frames,
         extension=".gif",
         mode="P",
         palette=clip.palette.astype(np.uint8).tobytes(),
-        duration=durations,
+        duration=durations(n, frame_ms, last_frame_ms),
         loop=0,
         optimize=False,
     )
 
 
-def real_states(render_states: np.ndarray | None, mask: np.ndarray) -> np.ndarray:
-    """The render states of a window's real steps, (length, k); padding (mask False) is dropped.
+def encode_rgb(
+    frames: Sequence[np.ndarray] | np.ndarray, frame_ms: int, last_frame_ms: int, n_context: int = 0
+) -> bytes:
+    """Looping GIF bytes from (H, W, 3) uint8 frames, the first ``n_context`` faded, each with a bar under it
+    that shows how far the window has played.
 
-    Raises:
-        NoRendererError: the window recorded no render states.
+    The bar also keeps every frame distinct: a GIF encoder merges identical frames, and the GIF would have
+    fewer frames than the window has steps. All frames share one 64-colour palette, quantised once over all of
+    them (3-4x faster than per frame).
     """
+    n = len(frames)
+    if n == 0:
+        raise NoRendererError("a window with no real steps has nothing to replay")
+    with_bar = [np.asarray(f, dtype=np.uint8)[..., :3] for f in frames]
+    h, w = with_bar[0].shape[:2]
+    if any(f.shape[:2] != (h, w) for f in with_bar):
+        raise NoRendererError(f"frames of different sizes: {sorted({f.shape for f in with_bar})}")
+    strip = np.empty((n, h + BAR_PX, w, 3), dtype=np.uint8)
+    for i, f in enumerate(with_bar):
+        strip[i, :h] = f
+        strip[i, h:] = BAR_EMPTY
+        strip[i, h:, : round(max(0, i - n_context + 1) * w / max(n - n_context, 1))] = BAR_PLAYED
+    if n_context:
+        strip[:n_context] = (strip[:n_context].astype(np.float32) * (1 - FADE) + 255 * FADE).astype(np.uint8)
+    h = h + BAR_PX
+    strip = strip.reshape(n * h, w, 3)
+    quant = Image.fromarray(strip).quantize(
+        colors=64, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE
+    )
+    idx, palette = np.asarray(quant), quant.getpalette()
+    assert palette is not None  # a quantised image always has one
+    images = []
+    for i in range(n):
+        im = Image.fromarray(idx[i * h : (i + 1) * h])
+        im.putpalette(palette)
+        images.append(im)
+    buf = io.BytesIO()
+    images[0].save(
+        buf,
+        format="GIF",
+        save_all=True,
+        append_images=images[1:],
+        duration=durations(n, frame_ms, last_frame_ms),
+        loop=0,
+        optimize=True,
+    )
+    return buf.getvalue()
+
+
+def slow_motion_ms(step_seconds: float, n_frames: int, min_window_seconds: float = 1.0) -> int:
+    """Per-frame delay in ms: real time or slower, so ``n_frames`` play at least ``min_window_seconds``."""
+    ms = max(step_seconds * 1000.0, 1000.0 * min_window_seconds / max(n_frames, 1), MIN_FRAME_MS)
+    return int(10 * round(ms / 10))  # GIF delays are in hundredths of a second
+
+
+def real_states(render_states: np.ndarray | None, mask: np.ndarray) -> np.ndarray | None:
+    """The render states of a window's real steps, (length, ...); padding (mask False) is dropped."""
     if render_states is None:
-        raise NoRendererError("the window has no render states (its env put no info['render_state'])")
+        return None
     return np.asarray(render_states)[np.asarray(mask, dtype=bool)]

@@ -15,7 +15,6 @@ change nothing a person needs to judge progress: the checkered floor (0.33 m squ
 
 from __future__ import annotations
 
-import io
 import os
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
@@ -23,7 +22,8 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from PIL import Image
+
+from labeller.render import encode_rgb
 
 # Must precede the first ``import mujoco`` of the process: mujoco picks its GL backend at import.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -200,22 +200,7 @@ def frame_ms(n_frames: int, min_window_seconds: float = MIN_WINDOW_SECONDS) -> i
 
 def encode_gif(frames: list[np.ndarray], frame_ms: int, hold_ms: int = HOLD_MS) -> bytes:
     """Looping GIF bytes; all frames share one 64-colour palette (3-4x faster than per-frame quantising)."""
-    n, h = len(frames), frames[0].shape[0]
-    strip = Image.fromarray(np.concatenate(frames, axis=0))  # one quantise over every frame
-    quant = strip.quantize(colors=64, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
-    idx, palette = np.asarray(quant), quant.getpalette()
-    assert palette is not None  # a quantised image always has one
-    images = []
-    for i in range(n):
-        im = Image.fromarray(idx[i * h : (i + 1) * h])
-        im.putpalette(palette)
-        images.append(im)
-    durations = [frame_ms] * (n - 1) + [frame_ms + hold_ms]
-    buf = io.BytesIO()
-    images[0].save(
-        buf, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0, optimize=True
-    )
-    return buf.getvalue()
+    return encode_rgb(frames, frame_ms, frame_ms + hold_ms)
 
 
 def hopper_gif(

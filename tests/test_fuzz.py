@@ -8,6 +8,7 @@ import schemathesis
 from conftest import random_four_rooms_windows
 from hypothesis import HealthCheck, settings
 
+from experiments.renderers import register
 from rp_callback.queue import FeedbackQueue
 from webui.app import create_app
 from webui.settings import Settings
@@ -16,8 +17,9 @@ from webui.settings import Settings
 def _app():
     db = Path(tempfile.mkdtemp(prefix="fuzz-")) / "feedback.sqlite"
     queue = FeedbackQueue(db)
-    queue.enqueue(queue.ensure_run("fuzz", label_budget=50), random_four_rooms_windows(50), [0.5] * 50)
-    return create_app(Settings(db=db))
+    run = queue.ensure_run("fuzz", env_id="FourRooms-v0", label_budget=50)
+    queue.enqueue(run, random_four_rooms_windows(50), [0.5] * 50)
+    return create_app(Settings(db=db), renderers=[register])
 
 
 schema = schemathesis.openapi.from_asgi("/openapi.json", _app())

@@ -1,8 +1,8 @@
-"""The wheel is the library only, its console script is declared, and the library never imports the studies."""
+"""The wheel is the library only and its console script is declared (``test_dependencies.py``: the library
+never imports the studies)."""
 
 from __future__ import annotations
 
-import ast
 import shutil
 import subprocess
 import sys
@@ -105,28 +105,3 @@ def test_serving_without_the_web_extra_says_which_extra_to_install(
     monkeypatch.setitem(sys.modules, "uvicorn", None)  # import uvicorn now raises ModuleNotFoundError
     assert entry.cli(["serve", "--db", "unused.sqlite"]) == 2
     assert 'pip install "trajectory-feedback[web]"' in capsys.readouterr().err
-
-
-def _imported_tops(path: Path) -> set[str]:
-    tops = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Import):
-            tops |= {alias.name.split(".")[0] for alias in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            tops.add(node.module.split(".")[0])
-    return tops
-
-
-@pytest.mark.xfail(
-    reason="labeller/render.py imports experiments.envs (four rooms' walls and goal); the installed wheel "
-    "has no experiments/, so its four-rooms renderer must move into the library. Remove this mark then.",
-    strict=False,
-)
-def test_library_modules_never_import_the_studies() -> None:
-    offenders = {
-        str(path.relative_to(ROOT)): sorted(_imported_tops(path) & set(STUDIES))
-        for package in LIBRARY
-        for path in (ROOT / package).rglob("*.py")
-        if _imported_tops(path) & set(STUDIES)
-    }
-    assert offenders == {}

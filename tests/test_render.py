@@ -1,3 +1,5 @@
+"""Frames to GIFs, and the study envs' renderers (``experiments/renderers.py``)."""
+
 import io
 
 import numpy as np
@@ -5,20 +7,21 @@ import pytest
 from conftest import random_four_rooms_windows
 from PIL import Image
 
+from experiments.renderers import AGENT, TRAIL, FourRooms, FourRoomsRenderer
 from labeller.render import (
-    AGENT,
-    TRAIL,
     Clip,
-    FourRoomsRenderer,
     NoRendererError,
-    RendererEntry,
-    default_renderers,
+    Rendered,
+    RenderRequest,
     encode_gif,
+    encode_rgb,
+    fade_clip,
     real_states,
+    slow_motion_ms,
 )
 
 
-def _frames_and_durations(gif: bytes) -> tuple[int, list[int], int]:
+def frames_and_durations(gif: bytes) -> tuple[int, list[int], int]:
     im = Image.open(io.BytesIO(gif))
     durations = []
     for i in range(im.n_frames):
@@ -27,13 +30,18 @@ def _frames_and_durations(gif: bytes) -> tuple[int, list[int], int]:
     return im.n_frames, durations, im.info.get("loop", -1)
 
 
+def _request(states, context=None):
+    states = np.asarray(states)
+    return RenderRequest(states, np.ones(len(states), dtype=bool), "FourRooms-v0", context=context)
+
+
 def test_one_frame_per_real_step_even_when_the_agent_stands_still():
     states = np.array([[28, 1], [28, 1], [28, 1], [27, 1], [27, 1], [0, 0], [0, 0]], dtype=np.int64)
     mask = np.array([True] * 5 + [False] * 2)
     real = real_states(states, mask)
     clip = FourRoomsRenderer(cell_pixels=4)(real)
     assert clip.frames.shape[0] == 5 and clip.frames.dtype == np.uint8
-    n, durations, loop = _frames_and_durations(encode_gif(clip, frame_ms=100, last_frame_ms=900))
+    n, durations, loop = frames_and_durations(encode_gif(clip, frame_ms=100, last_frame_ms=900))
     assert n == 5
     assert durations == [100, 100, 100, 100, 900]
     assert loop == 0
@@ -51,38 +59,23 @@ def test_frame_i_shows_the_cell_recorded_at_step_i_and_a_faint_trail():
 
 
 def test_recorded_four_rooms_windows_render_with_their_length():
-    registry = default_renderers(cell_pixels=6)
+    renderer = FourRooms(cell_pixels=6)
     for w in random_four_rooms_windows(4):
-        real = real_states(w.render_states, w.mask)
-        entry = registry.find("", real)  # the callback stores no env id for a VecEnv: found by state shape
-        n, _, _ = _frames_and_durations(entry.gif(real))
-        assert n == w.length
+        gif = renderer(_request(real_states(w.render_states, w.mask))).to_gif(300, 1200)
+        assert frames_and_durations(gif)[0] == w.length
 
 
-def test_registry_by_id_prefix_fallback_and_refusal():
-    registry = default_renderers()
-    cells = np.zeros((3, 2), dtype=np.int64)
-    assert registry.find("experiments:FourRooms-v0", cells).name.startswith("four-rooms")
-    # qpos/qvel states of an unknown id fall back on the Hopper renderer; other shapes have none
-    assert registry.find("Hopper-v5", np.zeros((3, 12))).name.startswith("hopper")
-    with pytest.raises(NoRendererError, match="no renderer"):
-        registry.find("Walker2d-v5", np.zeros((3, 18)))
-    with pytest.raises(NoRendererError):
-        real_states(None, np.ones(3, dtype=bool))
-
-
-def test_a_new_renderer_can_be_registered():
-    registry = default_renderers()
-
-    def bars(states: np.ndarray) -> Clip:
-        frames = np.zeros((len(states), 8, 8), dtype=np.uint8)
-        for i in range(len(states)):
-            frames[i, :, : i + 1] = 1
-        return Clip(frames, np.array([(0, 0, 0), (255, 255, 255)], dtype=np.uint8))
-
-    registry.register("Hopper-v5", RendererEntry("hopper", "a hopper", lambda s: encode_gif(bars(s))))
-    entry = registry.find("Hopper-v5", np.zeros((4, 12)))
-    assert _frames_and_durations(entry.gif(np.zeros((4, 12))))[0] == 4
+def test_context_frames_come_first_faded_and_leave_no_trail():
+    px = 4
+    rendered = FourRooms(cell_pixels=px)(_request([[26, 1], [25, 1]], context=np.array([[28, 1], [27, 1]])))
+    clip = rendered.frames
+    assert isinstance(clip, Clip) and rendered.context_frames == 2 and len(clip.frames) == 4
+    assert clip.frames[2][27 * px + 1, 1 * px + 1] != TRAIL  # the context leaves no trail in the window
+    faded = fade_clip(clip, 2)
+    assert len(faded.palette) == 2 * len(clip.palette)
+    assert (faded.frames[:2] >= len(clip.palette)).all() and (faded.frames[2:] < len(clip.palette)).all()
+    assert (faded.palette[len(clip.palette) :] >= clip.palette).all()  # lighter
+    assert frames_and_durations(rendered.to_gif(200, 1000))[0] == 4
 
 
 def test_cells_off_the_map_are_refused():
@@ -90,10 +83,29 @@ def test_cells_off_the_map_are_refused():
         FourRoomsRenderer()(np.array([[3, 40]]))
 
 
-def test_default_registry_plays_at_the_configured_speed():
-    entry = default_renderers(cell_pixels=4, frame_ms=200, last_frame_ms=1500).find(
-        "FourRooms-v0", np.zeros((3, 2))
-    )
-    assert "200ms" in entry.name  # playback settings are part of the cache key
-    n, durations, loop = _frames_and_durations(entry.gif(np.array([[28, 1], [27, 1], [26, 1]])))
-    assert (n, durations, loop) == (3, [200, 200, 1500], 0)
+def test_rgb_frames_encode_with_the_context_faded():
+    frames = np.zeros((5, 12, 16, 3), dtype=np.uint8)
+    frames[:, :, :, 0] = np.arange(5)[:, None, None] * 40
+    gif = encode_rgb(frames, 40, 600, n_context=2)
+    n, durations, _ = frames_and_durations(gif)
+    assert n == 5 and durations == [40, 40, 40, 40, 600]
+    im = Image.open(io.BytesIO(gif))
+    first = np.asarray(im.convert("RGB"), dtype=int)
+    im.seek(3)
+    window = np.asarray(im.convert("RGB"), dtype=int)
+    assert first.mean() > 120 > window.mean()  # faded toward white
+
+
+def test_rendered_accepts_gif_bytes_or_frames_and_refuses_anything_else():
+    gif = encode_rgb(np.zeros((2, 4, 4, 3), dtype=np.uint8), 100, 100)
+    assert Rendered("x", gif=gif).to_gif(300, 1200) == gif
+    with pytest.raises(NoRendererError, match="not a GIF"):
+        Rendered("x", gif=b"PNG").to_gif(300, 1200)
+    with pytest.raises(NoRendererError, match="neither"):
+        Rendered("x").to_gif(300, 1200)
+
+
+def test_slow_motion_plays_a_window_for_at_least_a_second():
+    assert slow_motion_ms(0.008, 25) == 40  # Hopper: 25 steps, 5x slower
+    assert slow_motion_ms(0.02, 10) == 100  # CartPole
+    assert slow_motion_ms(0.2, 10) == 200  # Acrobot: real time is slow enough

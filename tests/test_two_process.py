@@ -17,6 +17,7 @@ from experiments.demo import DemoArgs, trainer_command, web_command
 from rp_callback.queue import FeedbackQueue
 
 ROOT = Path(__file__).resolve().parents[1]
+RENDERERS = "experiments.renderers:register"  # the study envs' renderers, as `make demo` passes them
 
 
 def _free_port() -> int:
@@ -44,7 +45,7 @@ def test_trainer_uses_labels_scored_over_http(tmp_path):
     db = runs / "t" / "feedback.sqlite"
     logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("web", "trainer")}  # noqa: SIM115
     web = subprocess.Popen(
-        [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port)],
+        [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port), "--renderer", RENDERERS],
         cwd=ROOT,
         stdout=logs["web"],
         stderr=subprocess.STDOUT,

@@ -9,6 +9,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 from pydantic import ValidationError
 
+from experiments.renderers import register
 from rp_callback.queue import FeedbackQueue
 from rp_callback.window import Window
 from webui.app import create_app
@@ -25,14 +26,14 @@ def db(tmp_path):
 @pytest.fixture
 def queue(db):
     q = FeedbackQueue(db)
-    run = q.ensure_run("rooms", label_budget=40)  # env id "" as the callback stores it for a VecEnv
+    run = q.ensure_run("rooms", env_id="FourRooms-v0", label_budget=40)
     windows = random_four_rooms_windows(6)
     q.enqueue(run, windows, priorities=[0.1, 0.5, 0.3, 0.9, 0.2, 0.4])
     return q
 
 
 def _client(db, **kw):
-    return TestClient(create_app(Settings(db=db, **kw)))
+    return TestClient(create_app(Settings(db=db, **kw), renderers=[register]))
 
 
 @pytest.fixture
@@ -53,7 +54,11 @@ def _label(client, window_id, score=7, who="ada", **kw):
 def test_next_gives_the_highest_priority_window_and_no_truth(client, queue):
     win = _next(client)
     assert win["id"] == 4  # priority 0.9
-    assert set(win) == {"id", "run_id", "length", "gif_url", "lease_expires", "legend"}
+    assert set(win) == {
+        *("id", "run_id", "run", "length", "gif_url", "lease_expires", "legend", "task"),
+        *("episode_step", "episode_end", "context_frames"),
+    }
+    assert win["run"] == "rooms" and win["task"] is None and win["context_frames"] == 0
     assert win["length"] == queue.window(4).length
     assert _next(client)["id"] == 4  # a reload gets the same lease back
 
@@ -182,11 +187,11 @@ def test_gif_has_one_frame_per_step_and_is_cached(client, queue):
         assert conn.exec_driver_sql("SELECT COUNT(*) FROM gifs").scalar_one() == 2
 
 
-def test_window_without_render_states_is_404_with_a_reason(client, queue):
+def test_a_window_without_render_states_gets_the_observation_plot(client, queue):
     w = queue.window(1)
     (wid,) = queue.enqueue(1, [Window(w.obs, w.actions, w.next_obs, w.mask)], [0.0])
     res = client.get(f"/api/windows/{wid}/gif")
-    assert res.status_code == 404 and "render states" in res.json()["detail"]
+    assert res.status_code == 200 and Image.open(io.BytesIO(res.content)).n_frames == w.length
 
 
 def test_stats_show_progress_and_rp_figures_but_never_ground_truth(client, queue):

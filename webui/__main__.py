@@ -27,7 +27,15 @@ def parse_args(argv: list[str] | None = None, prog: str = "python -m webui") -> 
     p.add_argument("--token", help="labeller token required on scores (or set WEBUI_TOKEN)")
     p.add_argument("--lease-seconds", type=float, help="how long a shown window stays with its labeller")
     p.add_argument("--run", help="serve only this run's windows")
-    p.add_argument("--frame-ms", type=int, help="GIF milliseconds per step")
+    p.add_argument(
+        "--renderer",
+        dest="renderers",
+        action="append",
+        metavar="MODULE[:FUNCTION]",
+        help="a renderer plug-in: import MODULE (it may register gymnasium envs), then call "
+        "FUNCTION(registry); repeatable",
+    )
+    p.add_argument("--frame-ms", type=int, help="GIF milliseconds per step, where the renderer sets none")
     p.add_argument("--log-level", default="warning", help="uvicorn log level (default warning)")
     args = vars(p.parse_args(argv))
     return {k: v for k, v in args.items() if v is not None}
@@ -40,6 +48,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
         import uvicorn
         from pydantic import ValidationError
 
+        from labeller.renderers import PluginError
         from webui.app import create_app
         from webui.settings import Settings
     except ModuleNotFoundError as e:
@@ -54,7 +63,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
         msgs = "; ".join(str(err["msg"]).removeprefix("Value error, ") for err in e.errors())
         print(f"{prog}: {msgs}", file=sys.stderr)
         return 2
-    app = create_app(settings)
+    try:
+        app = create_app(settings)
+    except PluginError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
     print(f"labelling page: http://{settings.host}:{settings.port}/  (queue {settings.db})", flush=True)
     access_log = log_level in ("info", "debug", "trace")
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level, access_log=access_log)

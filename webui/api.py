@@ -20,6 +20,7 @@ from webui.schemas import (
     SkipIn,
     SkipOut,
     StatsOut,
+    Unshown,
     ValidationErrorOut,
     WindowId,
     WindowOut,
@@ -34,6 +35,7 @@ MALFORMED: dict[int | str, dict[str, Any]] = {
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut, "description": "no such window"}}
 TOKEN: dict[int | str, dict[str, Any]] = {401: {"model": ErrorOut, "description": "labeller token missing"}}
 GIF_CACHE = "private, max-age=86400"  # a window's GIF never changes once built
+MAX_PASSED_OVER = 20  # windows that cannot be shown, passed over in one request (the rest: at the next)
 
 
 def _unknown(window_id: int) -> HTTPException:
@@ -52,13 +54,29 @@ def _labelled(window_id: int) -> HTTPException:
 def next_window(
     body: NextIn, queue: QueueDep, gifs: GifsDep, settings: SettingsDep, run_id: RunDep, writes: WriteLockDep
 ) -> NextOut:
-    """Leases the most uncertain waiting window to the labeller (or returns the one they already hold)."""
-    with writes:
-        window_id = queue.next_window(body.labeller, settings.lease_seconds, run_id=run_id)
-    if window_id is None:
-        return NextOut(window=None, retry_after_s=settings.poll_seconds)
-    window = WindowOut(**asdict(gifs.view(window_id)), gif_url=f"/api/windows/{window_id}/gif")
-    return NextOut(window=window, retry_after_s=settings.poll_seconds)
+    """Leases the most uncertain waiting window to the labeller (or returns the one they already hold).
+
+    Its GIF is made first: a window that cannot be shown goes back to the pool (nothing stored changes), is
+    listed in ``unshown`` with the reason, and the next one is offered instead.
+    """
+    unshown: list[Unshown] = []
+    for _ in range(MAX_PASSED_OVER):
+        with writes:
+            window_id = queue.next_window(
+                body.labeller, settings.lease_seconds, run_id=run_id, exclude=list(gifs.failed)
+            )
+        if window_id is None:
+            break
+        try:
+            view = gifs.view(window_id)
+        except NoRendererError as e:
+            with writes:
+                queue.release(window_id, body.labeller)
+            unshown.append(Unshown(id=window_id, detail=str(e)))
+            continue
+        window = WindowOut(**asdict(view), gif_url=f"/api/windows/{window_id}/gif")
+        return NextOut(window=window, retry_after_s=settings.poll_seconds, unshown=unshown)
+    return NextOut(window=None, retry_after_s=settings.poll_seconds, unshown=unshown)
 
 
 @router.get(
@@ -74,7 +92,7 @@ async def window_gif(window_id: WindowId, gifs: GifsDep) -> Response:
     except UnknownWindowError as e:
         raise _unknown(window_id) from e
     except NoRendererError as e:
-        raise HTTPException(404, f"window {window_id} cannot be replayed: {e}") from e
+        raise HTTPException(404, str(e)) from e
     return Response(content=data, media_type="image/gif", headers={"Cache-Control": GIF_CACHE})
 
 

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import threading
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from labeller.render import default_renderers
+from labeller.renderers import RendererPlugin, RendererRegistry, load_entry_points, load_plugin
 from rp_callback import __version__
 from rp_callback.queue import FeedbackQueue
 from webui.api import router
@@ -25,6 +26,7 @@ from webui.settings import Settings
 HERE = Path(__file__).parent
 MAX_BODY_BYTES = 64 * 1024  # a label or a skip is a few dozen bytes
 VERSION = __version__  # one version, read once from the package metadata
+log = logging.getLogger("webui")
 
 
 class BodyLimit:
@@ -91,12 +93,32 @@ async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(status_code=422, content={"detail": detail, "errors": fields})
 
 
-def create_app(settings: Settings) -> FastAPI:
+def renderer_registry(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> RendererRegistry:
+    """The built-in renderers, then every installed plug-in (entry points), ``settings.renderers``
+    (``--renderer``) and ``renderers``, in that order, so a later one replaces an earlier one for the same env.
+
+    Raises:
+        labeller.renderers.PluginError: a ``--renderer`` plug-in cannot be loaded (a broken installed one is
+            logged and left out).
+    """
+    registry = RendererRegistry()
+    for problem in load_entry_points(registry):
+        log.warning("renderer plug-in left out: %s", problem)
+    for spec in settings.renderers:
+        load_plugin(spec, registry)
+    for plugin in renderers:
+        plugin(registry)
+    return registry
+
+
+def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> FastAPI:
     """The labelling app: page, JSON API (documented at ``/docs``) and static files.
 
     Opens the queue at ``settings.db`` (WAL, busy timeout; created if missing unless ``create_db`` is off), so
-    the web server may start before the trainer.
+    the web server may start before the trainer. ``renderers``: plug-in functions called with the renderer
+    registry, as ``--renderer module:function`` is (``renderer_registry``).
     """
+    registry = renderer_registry(settings, renderers)
     queue = FeedbackQueue(settings.db, create=settings.create_db)
 
     @asynccontextmanager
@@ -117,7 +139,9 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.write_lock = threading.Lock()
     app.state.gifs = GifStore(
         queue,
-        default_renderers(settings.cell_pixels, settings.frame_ms, settings.last_frame_ms),
+        registry,
+        frame_ms=settings.frame_ms,
+        last_frame_ms=settings.last_frame_ms,
         memory_items=settings.gif_memory_items,
         write_lock=app.state.write_lock,
     )

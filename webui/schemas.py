@@ -112,10 +112,28 @@ class WindowOut(BaseModel):
 
     id: int
     run_id: int
-    length: int = Field(description="real steps in the window: the GIF has one frame per step")
+    run: str = Field(description="the name of the run the window comes from")
+    length: int = Field(
+        description="real steps in the window: the GIF has one frame per step after the context"
+    )
     gif_url: str
     lease_expires: float | None = Field(description="unix time when the window returns to the pool")
-    legend: str = Field(description="what the GIF's colours mean")
+    legend: str = Field(description="what the GIF shows")
+    task: str | None = Field(None, description="what good behaviour is in this run, as the trainer stated it")
+    episode_step: int | None = Field(
+        None, description="the window's first step within its episode (0: first)"
+    )
+    episode_end: bool | None = Field(None, description="the window's last step ended its episode")
+    context_frames: int = Field(
+        0, description="leading GIF frames (faded) that show the steps before the window"
+    )
+
+
+class Unshown(BaseModel):
+    """A window the page cannot show: it went back to the pool, and is not offered again by this server."""
+
+    id: int
+    detail: str = Field(description="why, and how to fix it")
 
 
 class NextOut(BaseModel):
@@ -123,6 +141,9 @@ class NextOut(BaseModel):
 
     window: WindowOut | None
     retry_after_s: float
+    unshown: list[Unshown] = Field(
+        default_factory=list, description="windows passed over on the way because they cannot be shown"
+    )
 
 
 class LabelOut(BaseModel):

@@ -38,8 +38,14 @@ class Settings(BaseSettings):
         None, description="serve only this run's windows (default: every run in the file)"
     )
     create_db: bool = Field(True, description="create the queue file if the trainer has not yet")
-    cell_pixels: int = Field(16, ge=2, le=64, description="four rooms: pixels per grid cell in the GIF")
-    frame_ms: int = Field(300, ge=20, le=10_000, description="GIF: milliseconds per step")
+    renderers: list[str] = Field(
+        default_factory=list,
+        description="renderer plug-ins, each module[:function]: the module is imported, then "
+        "function(registry) is called (labeller.renderers)",
+    )
+    frame_ms: int = Field(
+        300, ge=20, le=10_000, description="GIF: milliseconds per step, where the renderer sets none"
+    )
     last_frame_ms: int = Field(1200, ge=20, le=60_000, description="GIF: pause on the last step")
     gif_memory_items: int = Field(512, ge=0, description="GIFs also kept in memory (most recent first)")
     poll_seconds: float = Field(

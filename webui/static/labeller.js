@@ -27,7 +27,24 @@
     document.querySelectorAll("#scores button, #skip, #replay-button").forEach((b) => { b.disabled = !enabled; });
   }
 
-  function show(win) {
+  function position(win) {
+    const parts = [];
+    if (win.episode_step !== null && win.episode_step !== undefined) {
+      parts.push("Steps " + (win.episode_step + 1) + "-" + (win.episode_step + win.length) + " of its episode" +
+                 (win.episode_end ? ", which ended here." : "."));
+    }
+    if (win.context_frames) {
+      parts.push("The first " + win.context_frames + " faded frames show the steps just before it.");
+    }
+    return parts.join(" ");
+  }
+
+  function unshownNote(list) {
+    if (!list || !list.length) return "";
+    return list.map((u) => String(u.detail)).join(" ") + " ";
+  }
+
+  function show(win, unshown) {
     state.window = win;
     state.replays = 0;
     img.dataset.windowId = String(win.id);
@@ -35,7 +52,10 @@
     img.dataset.loaded = "false";
     img.src = win.gif_url;
     $("legend").textContent = win.legend;
-    say("Window " + win.id + ": " + win.length + " steps.");
+    $("position").textContent = position(win);
+    $("task").hidden = !win.task;
+    $("task").textContent = win.task ? "Task: " + win.task : "";
+    say(unshownNote(unshown) + "Window " + win.id + " (run " + win.run + "): " + win.length + " steps.");
     setButtons(true);
   }
 
@@ -44,12 +64,14 @@
     const res = await api("POST", "/api/next", { labeller: state.name });
     if (res.status === 401) return;
     if (!res.ok) { say(res.data && res.data.detail ? String(res.data.detail) : "The server did not answer; retrying."); }
-    if (res.ok && res.data.window) { show(res.data.window); return; }
+    if (res.ok && res.data.window) { show(res.data.window, res.data.unshown); return; }
     state.window = null;
     img.removeAttribute("src");
     delete img.dataset.windowId;
+    $("position").textContent = "";
+    $("task").hidden = true;
     setButtons(false);
-    if (res.ok) say("No windows waiting: the trainer queues them as it trains. Checking again shortly.");
+    if (res.ok) say(unshownNote(res.data.unshown) + "No windows waiting: the trainer queues them as it trains. Checking again shortly.");
     state.pollTimer = setTimeout(next, res.ok ? res.data.retry_after_s * 1000 || pollMs : pollMs);
   }
 

@@ -1,0 +1,210 @@
+"""The renderer contract (``labeller/renderers.py``): the registry, plug-ins by ``--renderer module:function`` and by
+entry point, and what a window the page cannot show does to the page."""
+
+from __future__ import annotations
+
+import io
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from PIL import Image
+
+from labeller.render import Clip, NoRendererError, Rendered, RenderRequest
+from labeller.renderers import (
+    ENTRY_POINT_GROUP,
+    PluginError,
+    RendererRegistry,
+    load_entry_points,
+    load_plugin,
+)
+from rp_callback.capture import CLASSIC, ENV, FRAMES, MUJOCO
+from rp_callback.queue import FeedbackQueue
+from rp_callback.window import Window
+from webui import __main__ as entry
+from webui.app import create_app
+from webui.settings import Settings
+
+
+class Bars:
+    """A renderer written the way a user writes one: one frame per step, a bar as long as the step's state."""
+
+    name = "bars-v1"
+
+    def __call__(self, request: RenderRequest) -> Rendered:
+        assert request.states is not None
+        frames = np.zeros((len(request.states), 8, 40), dtype=np.uint8)
+        for i, (x,) in enumerate(np.asarray(request.states, dtype=int)):
+            frames[i, :, : x + 1] = 1
+        return Rendered(
+            "white: the state", frames=Clip(frames, np.array([(0, 0, 0), (255, 255, 255)], np.uint8))
+        )
+
+
+class Broken:
+    name = "broken-v1"
+
+    def __call__(self, request: RenderRequest) -> Rendered:
+        raise ZeroDivisionError("a bug in the plug-in")
+
+
+def register_bars(registry: RendererRegistry) -> None:
+    registry.register("Bars-v0", Bars())
+
+
+def test_windows_find_their_renderer_by_what_their_states_are_never_by_shape():
+    registry = RendererRegistry()
+    register_bars(registry)
+    assert registry.renderer_for(ENV, "Bars-v0", True).name == "bars-v1"
+    assert registry.renderer_for(ENV, "mymodule:Bars-v0", True).name == "bars-v1"  # a module: prefix
+    assert registry.renderer_for(MUJOCO, "Walker2d-v5", True).name.startswith("gym-replay")
+    assert registry.renderer_for(CLASSIC, "CartPole-v1", True).name.startswith("gym-replay")
+    assert registry.renderer_for(FRAMES, "Anything-v0", True).name.startswith("recorded-frames")
+    assert registry.renderer_for(ENV, "Bars-v0", False).name.startswith("observation-plot")
+    with pytest.raises(NoRendererError) as e:  # (n, 2) integers are not taken for four rooms
+        registry.renderer_for(ENV, "Grid-v0", True)
+    msg = str(e.value)
+    assert "no renderer for env 'Grid-v0'" in msg and "registry.register('Grid-v0'" in msg
+    assert "--renderer" in msg and ENTRY_POINT_GROUP in msg and "Bars-v0" in msg
+    with pytest.raises(NoRendererError, match="no env id"):
+        registry.renderer_for(ENV, "", True)
+    with pytest.raises(TypeError, match="RenderRequest"):
+        registry.register("X-v0", object())  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def plugin_dir(tmp_path, monkeypatch):
+    """A package on sys.path as an install puts one: a module with a registration function, and its
+    distribution's metadata declaring it as an entry point."""
+    (tmp_path / "tf_bars_plugin.py").write_text(
+        textwrap.dedent(
+            """
+            import gymnasium as gym
+            from test_renderers import Bars
+
+            gym.register("BarsPlugin-v0", entry_point="gymnasium.envs.classic_control:CartPoleEnv")
+
+            def register(registry):
+                registry.register("BarsPlugin-v0", Bars())
+            """
+        )
+    )
+    info = tmp_path / "tf_bars_plugin-1.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: tf-bars-plugin\nVersion: 1.0\n")
+    (info / "entry_points.txt").write_text(f"[{ENTRY_POINT_GROUP}]\nbars = tf_bars_plugin:register\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield tmp_path
+    sys.modules.pop("tf_bars_plugin", None)
+
+
+def test_an_installed_package_ships_renderers_by_entry_point(plugin_dir):
+    registry = RendererRegistry()
+    assert load_entry_points(registry) == []
+    assert "BarsPlugin-v0" in registry.env_ids
+
+
+def test_a_broken_installed_plugin_is_left_out_and_named(plugin_dir):
+    info = plugin_dir / "tf_bars_plugin-1.0.dist-info" / "entry_points.txt"
+    info.write_text(f"[{ENTRY_POINT_GROUP}]\nbars = tf_bars_plugin:no_such_function\n")
+    problems = load_entry_points(RendererRegistry())
+    assert len(problems) == 1 and "'bars'" in problems[0] and "no_such_function" in problems[0]
+
+
+def test_renderer_option_imports_the_module_then_calls_the_function(plugin_dir):
+    registry = RendererRegistry()
+    load_plugin("tf_bars_plugin:register", registry)
+    assert registry.env_ids == ["BarsPlugin-v0"]
+    import gymnasium as gym
+
+    assert "BarsPlugin-v0" in gym.registry  # the import registered its env, as module:EnvId does
+    load_plugin("tf_bars_plugin", RendererRegistry())  # a module alone: imported only
+    for bad, why in (
+        ("no_such_module_xyz:register", "cannot import"),
+        ("tf_bars_plugin:nothing", "has no 'nothing'"),
+        (":register", "give module:function"),
+    ):
+        with pytest.raises(PluginError, match=why):
+            load_plugin(bad, registry)
+
+
+def test_the_command_line_refuses_a_renderer_it_cannot_load(tmp_path, capsys):
+    args = ["--db", str(tmp_path / "q.sqlite"), "--renderer", "no_such_module_xyz:register"]
+    assert entry.main(args) == 2
+    assert "cannot import 'no_such_module_xyz'" in capsys.readouterr().err
+    assert entry.parse_args(["--db", "x", "--renderer", "a:b", "--renderer", "c"])["renderers"] == [
+        "a:b",
+        "c",
+    ]
+
+
+def _windows(n: int, states: bool = True) -> list[Window]:
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(n):
+        obs = rng.normal(size=(5, 3)).astype(np.float32)
+        rs = rng.integers(0, 30, size=(5, 1)) if states else None
+        out.append(Window(obs, np.zeros(5, dtype=np.int64), obs + 0.1, np.ones(5, dtype=bool), rs))
+    return out
+
+
+def test_a_window_that_cannot_be_shown_is_released_named_and_passed_over(tmp_path):
+    """A renderer that raises, an env with no renderer, states that do not fit, an env not installed: the page
+    gets the next window with a reason for each one passed over; nothing stored changes."""
+    db = tmp_path / "q.sqlite"
+    queue = FeedbackQueue(db)
+    runs = {name: queue.ensure_run(name, env_id=env) for name, env in (
+        ("bars", "Bars-v0"), ("broken", "Broken-v0"), ("nobody", "Nobody-v0"), ("cart", "CartPole-v1"),
+        ("gone", "NotInstalled-v3"),
+    )}  # fmt: skip
+    queue.enqueue(runs["bars"], _windows(1), [0.1])
+    queue.enqueue(runs["broken"], _windows(1), [0.9])
+    queue.enqueue(runs["nobody"], _windows(1), [0.8])
+    queue.enqueue(runs["cart"], _windows(1), [0.7], render_kind=CLASSIC)  # 1 number a state, CartPole has 4
+    queue.enqueue(runs["gone"], _windows(1), [0.6], render_kind=CLASSIC)
+
+    def plugin(registry: RendererRegistry) -> None:
+        registry.register("Bars-v0", Bars())
+        registry.register("Broken-v0", Broken())
+
+    client = TestClient(create_app(Settings(db=db), renderers=[plugin]))
+    res = client.post("/api/next", json={"labeller": "ada"}).json()
+    assert res["window"]["id"] == 1 and res["window"]["run"] == "bars"
+    unshown = {u["id"]: u["detail"] for u in res["unshown"]}
+    assert set(unshown) == {2, 3, 4, 5}
+    assert (
+        "renderer 'broken-v1' for env 'Broken-v0' failed" in unshown[2] and "ZeroDivisionError" in unshown[2]
+    )
+    assert "no renderer for env 'Nobody-v0'" in unshown[3]
+    assert "do not fit CartPole-v1" in unshown[4]
+    assert "no env 'NotInstalled-v3' in the web process" in unshown[5]
+    counts = queue.counts()
+    assert counts["pending"] == 4 and counts["leased"] == 1  # released, not leased forever; nothing lost
+    assert client.get("/api/windows/2/gif").status_code == 404
+    assert "ZeroDivisionError" in client.get("/api/windows/2/gif").json()["detail"]
+    gif = client.get(f"/api/windows/{res['window']['id']}/gif")
+    assert Image.open(io.BytesIO(gif.content)).n_frames == 5
+    client.post("/api/windows/1/label", json={"score": 6, "labeller": "ada"})
+    again = client.post("/api/next", json={"labeller": "ada"}).json()
+    assert again["window"] is None and again["unshown"] == []  # the server does not offer them again
+    # a fixed page (here: the renderer registered) shows the same windows, as stored
+    fixed = TestClient(
+        create_app(Settings(db=db), renderers=[plugin, lambda r: r.register("Nobody-v0", Bars())])
+    )
+    assert fixed.post("/api/next", json={"labeller": "bo"}).json()["window"]["id"] == 3
+
+
+def test_the_observation_plot_draws_any_window_with_one_frame_a_step():
+    from labeller.fallback import MAX_LINES, ObservationPlot
+
+    obs = np.random.default_rng(0).normal(size=(7, 20))
+    obs[:, 3] = 0.0  # a constant value, and a NaN, do not break it
+    obs[2, 5] = np.nan
+    request = RenderRequest(None, np.ones(7, dtype=bool), "", obs=obs, next_obs=obs + 1)
+    rendered = ObservationPlot()(request)
+    assert isinstance(rendered.frames, Clip) and len(rendered.frames.frames) == 7
+    assert f"{MAX_LINES} of 20 values" in rendered.legend
+    gif = rendered.to_gif(300, 1200)
+    assert Image.open(io.BytesIO(gif)).n_frames == 7

@@ -96,7 +96,7 @@ class FourRooms:
         assert request.states is not None
         context = np.zeros((0, 2), dtype=np.int64) if request.context is None else request.context
         clip = FourRoomsRenderer(self.cell_pixels)(np.concatenate([context, request.states]), len(context))
-        return Rendered(legend=FOUR_ROOMS_LEGEND, frames=clip, context_frames=len(context))
+        return Rendered(FOUR_ROOMS_LEGEND, frames=clip, context_frames=len(context), progress_bar=False)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,6 @@
-"""Frames -> a looping GIF, in the web process (the trainer never renders).
+"""What a renderer is given and returns (``RenderRequest``, ``Rendered``, ``Renderer``; the registry and the
+plug-ins are in ``labeller.renderers``), and frames -> a looping GIF, in the web process (the trainer never
+renders).
 
 Two kinds of frames: palette-indexed ``Clip`` s, written as they are (a few milliseconds a window), and RGB
 frames, quantised to one shared palette. Either may start with *context* frames, the steps just before the
@@ -83,6 +85,8 @@ class Rendered:
             steps before the window (the page fades them), then one frame per step of the window.
         frame_ms: milliseconds per frame; None: the page's ``--frame-ms``.
         context_frames: how many leading frames show the steps before the window.
+        progress_bar: draw a bar under ``frames`` that shows how far the window has played (it also keeps
+            every frame distinct: a GIF encoder merges identical frames); off for frames with their own.
     """
 
     legend: str
@@ -90,6 +94,7 @@ class Rendered:
     frames: Clip | Sequence[np.ndarray] | np.ndarray | None = None
     frame_ms: int | None = None
     context_frames: int = 0
+    progress_bar: bool = True
 
     def to_gif(self, frame_ms: int, last_frame_ms: int) -> bytes:
         """The GIF bytes: ``gif`` as given, or ``frames`` encoded with their context faded.
@@ -103,10 +108,11 @@ class Rendered:
             return self.gif
         ms = self.frame_ms or frame_ms
         if isinstance(self.frames, Clip):
-            return encode_gif(fade_clip(self.frames, self.context_frames), ms, last_frame_ms)
+            clip = with_bar(self.frames, self.context_frames) if self.progress_bar else self.frames
+            return encode_gif(fade_clip(clip, self.context_frames), ms, last_frame_ms)
         if self.frames is None or not len(self.frames):
             raise NoRendererError("the renderer returned neither GIF bytes nor frames")
-        return encode_rgb(self.frames, ms, last_frame_ms, self.context_frames)
+        return encode_rgb(self.frames, ms, last_frame_ms, self.context_frames, self.progress_bar)
 
 
 class Renderer(Protocol):
@@ -120,6 +126,25 @@ class Renderer(Protocol):
 def durations(n: int, frame_ms: int, last_frame_ms: int) -> list[int]:
     """Per-frame GIF delays: ``frame_ms`` each, the last one held ``last_frame_ms`` (at least ``frame_ms``)."""
     return [frame_ms] * (n - 1) + [max(frame_ms, last_frame_ms)]
+
+
+def bar_widths(n: int, n_context: int, width: int) -> list[int]:
+    """Pixels of the progress bar played at each frame: none in the context, full at the last frame."""
+    return [round(max(0, i - n_context + 1) * width / max(n - n_context, 1)) for i in range(n)]
+
+
+def with_bar(clip: Clip, n_context: int = 0) -> Clip:
+    """The clip with a progress bar under each frame, in two colours added to its palette (where they fit)."""
+    k = len(clip.palette)
+    if k + 2 > 128:  # the faded copy of the palette must still fit in 256 colours
+        return clip
+    n, h, w = clip.frames.shape
+    frames = np.empty((n, h + BAR_PX, w), dtype=np.uint8)
+    frames[:, :h] = clip.frames
+    frames[:, h:] = k
+    for i, played in enumerate(bar_widths(n, n_context, w)):
+        frames[i, h:, :played] = k + 1
+    return Clip(frames, np.concatenate([clip.palette, np.array([BAR_EMPTY, BAR_PLAYED], dtype=np.uint8)]))
 
 
 def fade_clip(clip: Clip, n_context: int) -> Clip:
@@ -155,34 +180,40 @@ def encode_gif(clip: Clip, frame_ms: int = 250, last_frame_ms: int = 1000) -> by
 
 
 def encode_rgb(
-    frames: Sequence[np.ndarray] | np.ndarray, frame_ms: int, last_frame_ms: int, n_context: int = 0
+    frames: Sequence[np.ndarray] | np.ndarray,
+    frame_ms: int,
+    last_frame_ms: int,
+    n_context: int = 0,
+    progress_bar: bool = True,
 ) -> bytes:
     """Looping GIF bytes from (H, W, 3) uint8 frames, the first ``n_context`` faded, each with a bar under it
     that shows how far the window has played.
 
     The bar also keeps every frame distinct: a GIF encoder merges identical frames, and the GIF would have
-    fewer frames than the window has steps. All frames share one 64-colour palette, quantised once over all of
-    them (3-4x faster than per frame).
+    fewer frames than the window has steps. All frames share one 64-colour palette, made once for all of them.
     """
     n = len(frames)
     if n == 0:
         raise NoRendererError("a window with no real steps has nothing to replay")
-    with_bar = [np.asarray(f, dtype=np.uint8)[..., :3] for f in frames]
-    h, w = with_bar[0].shape[:2]
-    if any(f.shape[:2] != (h, w) for f in with_bar):
-        raise NoRendererError(f"frames of different sizes: {sorted({f.shape for f in with_bar})}")
-    strip = np.empty((n, h + BAR_PX, w, 3), dtype=np.uint8)
-    for i, f in enumerate(with_bar):
+    rgb = [np.asarray(f, dtype=np.uint8)[..., :3] for f in frames]
+    h, w = rgb[0].shape[:2]
+    if any(f.shape[:2] != (h, w) for f in rgb):
+        raise NoRendererError(f"frames of different sizes: {sorted({f.shape for f in rgb})}")
+    bar = BAR_PX if progress_bar else 0
+    strip = np.empty((n, h + bar, w, 3), dtype=np.uint8)
+    for i, (f, played) in enumerate(zip(rgb, bar_widths(n, n_context, w), strict=True)):
         strip[i, :h] = f
         strip[i, h:] = BAR_EMPTY
-        strip[i, h:, : round(max(0, i - n_context + 1) * w / max(n - n_context, 1))] = BAR_PLAYED
+        strip[i, h:, :played] = BAR_PLAYED
     if n_context:
         strip[:n_context] = (strip[:n_context].astype(np.float32) * (1 - FADE) + 255 * FADE).astype(np.uint8)
-    h = h + BAR_PX
+    h = h + bar
     strip = strip.reshape(n * h, w, 3)
-    quant = Image.fromarray(strip).quantize(
-        colors=64, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE
-    )
+    # The palette from every 4th row and column (a sixteenth of the pixels), then every pixel mapped to it:
+    # a third of the time of quantising the whole strip.
+    sample = Image.fromarray(np.ascontiguousarray(strip[::4, ::4]))
+    palette_image = sample.quantize(colors=64, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
+    quant = Image.fromarray(strip).quantize(palette=palette_image, dither=Image.Dither.NONE)
     idx, palette = np.asarray(quant), quant.getpalette()
     assert palette is not None  # a quantised image always has one
     images = []
@@ -198,7 +229,7 @@ def encode_rgb(
         append_images=images[1:],
         duration=durations(n, frame_ms, last_frame_ms),
         loop=0,
-        optimize=True,
+        optimize=False,  # the palette is already the frames' own
     )
     return buf.getvalue()
 

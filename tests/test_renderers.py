@@ -208,3 +208,21 @@ def test_the_observation_plot_draws_any_window_with_one_frame_a_step():
     assert f"{MAX_LINES} of 20 values" in rendered.legend
     gif = rendered.to_gif(300, 1200)
     assert Image.open(io.BytesIO(gif)).n_frames == 7
+
+
+def test_the_readme_renderer_snippet_draws_every_step_and_names_the_entry_point_group():
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = next(b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "class CorridorRenderer" in b)
+    namespace: dict = {"__name__": "corridor_render"}
+    exec(compile(code, "README.md", "exec"), namespace)
+    registry = RendererRegistry()
+    namespace["register"](registry)
+    states = np.array([[3], [3], [4], [4], [4]])  # standing still: frames that would be identical
+    renderer = registry.renderer_for(ENV, "Corridor-v0", True)
+    gif = renderer(RenderRequest(states, np.ones(5, dtype=bool), "Corridor-v0")).to_gif(300, 1200)
+    assert Image.open(io.BytesIO(gif)).n_frames == 5
+    assert f'[project.entry-points."{ENTRY_POINT_GROUP}"]' in readme
+    assert "--renderer corridor_render:register" in readme

@@ -8,6 +8,7 @@ keeps it out of ``ps``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from rp_callback import __version__
@@ -57,6 +58,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
         print(f"{prog}: {WEB_EXTRA} ({e})", file=sys.stderr)
         return 2
     log_level = str(args.pop("log_level"))
+    if args.get("renderers") and "" not in sys.path:  # a console script: import plug-ins from here too,
+        sys.path.insert(0, os.getcwd())  # as `python -m webui` and uvicorn's module:app do
     try:
         settings = Settings(**args)  # type: ignore[arg-type]
     except ValidationError as e:

@@ -16,7 +16,16 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from rp_callback import TrajectoryFeedbackCallback
-from rp_callback.capture import CLASSIC, ENV, FRAME_PALETTE, FRAMES, MUJOCO, RenderCapture, env_spec, to_palette
+from rp_callback.capture import (
+    CLASSIC,
+    ENV,
+    FRAME_PALETTE,
+    FRAMES,
+    MUJOCO,
+    RenderCapture,
+    env_spec,
+    to_palette,
+)
 from rp_callback.queue import FeedbackQueue
 from rp_callback.window import WindowBuffer
 
@@ -186,7 +195,9 @@ def test_windows_carry_context_steps_and_their_place_in_the_episode():
 
 
 def test_context_and_episode_place_reach_the_queue(tmp_path):
-    queue, run = run_ppo(make_vec_env("CartPole-v1", n_envs=2, seed=0), tmp_path / "q.sqlite", context_steps=2)
+    queue, run = run_ppo(
+        make_vec_env("CartPole-v1", n_envs=2, seed=0), tmp_path / "q.sqlite", context_steps=2
+    )
     windows = [w for _, w in queued(queue, run)]
     later = [w for w in windows if w.episode_step]
     assert later and all(w.context_states is not None and w.context_states.shape == (2, 4) for w in later)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 import types
 import warnings
 from pathlib import Path
@@ -281,6 +282,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self._run_id is None:  # a later learn() with this callback goes on in the run it opened
             self._run_id = self._open_run()
             self._asked = self.queue.digests(self._run_id)  # a resumed run's windows count as asked
+        self.queue.finish_run(self._run_id, finished=False)  # training (again): its windows are offered
         self.gate.asked = self.queue.asked(self.run_id)  # a resumed run keeps its spent budget
         if self.config.reset_agent:  # a resumed run that already reset its agent does not reset it again
             done = self.queue.latest_figures(self.run_id).get("agent_resets", 0.0) if self.resume else 0.0
@@ -482,6 +484,13 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 self._finish_fit()  # the run's last model is complete, saved and used to re-shape the replay buffer
                 self.figures.update(self._fit_figures)
                 self._fit_figures = {}
+            if len(self.labels) > self._labels_at_fit:  # every label given while the run was live is fit
+                self.figures.update(self.update_reward_model())
+            assert self.queue is not None
+            self.queue.finish_run(self.run_id)  # the page offers its windows no more, and says so
+            self.queue.record_figures(
+                self.run_id, self.num_timesteps, {"labels_used": float(len(self.labels)), "finished": 1.0}
+            )
         self._worker = None  # the process's worker stays up for later runs
 
     # --- shaping the learner's reward ----------------------------------------------------------------------
@@ -573,6 +582,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         figures = self._ask_for_labels()
         if self.scorer is not None:
             self._score_pending()
+        figures.update(self._wait_for_labels())
         self._read_new_labels()
         figures.update(self._fit_if_due())
         if self.config.reset_agent and not self.figures["agent_resets"] and self._labels_complete():
@@ -588,6 +598,38 @@ class TrajectoryFeedbackCallback(BaseCallback):
         """Cuts the windows completed since the last sync and queues the ones the gate picks."""
         self._take_windows()
         return self._gate_candidates() if self._candidates else {}
+
+    def _wait_for_labels(self) -> dict[str, float]:
+        """``wait_for_labels``: while someone is labelling (a window on their screen, or a label in the last
+        ``labeller_idle`` seconds), holds training while more than ``label_lag`` asked windows are
+        unanswered, up to ``max_label_wait`` seconds, so the agent never outruns the people scoring. With
+        nobody at the page, training goes on. The page sees the wait (figure ``waiting_for_labels``) and
+        the trainer's heartbeat while it lasts."""
+        assert self.queue is not None
+        pace = self.config.wait_for_labels
+        if not (self.scorer is None if pace is None else pace):
+            return {}
+        t0 = time.monotonic()
+        deadline, beat = t0 + self.config.max_label_wait, 0.0
+        while True:
+            counts = self.queue.counts(self.run_id)
+            waiting = counts["pending"] + counts["leased"]
+            now = time.monotonic()
+            if waiting <= self.config.label_lag or now >= deadline:
+                break
+            if not self.queue.someone_labelling(self.run_id, self.config.labeller_idle):
+                break
+            if now - beat >= 2.0:  # the page tells a live trainer that waits from a dead one
+                self.queue.record_figures(
+                    self.run_id,
+                    self.num_timesteps,
+                    {"waiting_for_labels": float(waiting), "heartbeat": time.time()},
+                )
+                beat = now
+            time.sleep(0.25)
+        waited = time.monotonic() - t0
+        self.figures["label_wait_seconds"] = self.figures.get("label_wait_seconds", 0.0) + waited
+        return {"waiting_for_labels": 0.0, "label_wait_seconds": self.figures["label_wait_seconds"]}
 
     def _read_new_labels(self) -> None:
         """Adds the labels that arrived since the last sync to the training set."""

@@ -100,6 +100,13 @@ class FeedbackConfig:
     reset_agent: bool = False  # off-policy: once the budget is spent and every label is in and fitted,
     # re-initialise the agent's networks and optimisers once, keeping its (re-shaped) replay buffer, so it
     # learns from the finished reward rather than carrying what it learned while the reward was changing
+    wait_for_labels: bool | None = (
+        None  # while someone is labelling, hold the agent at a sync while more than
+    )
+    # label_lag asked windows are unanswered, so training never outruns them; None: on when people score
+    label_lag: int = 10  # asked windows that may wait for an answer before the trainer waits too
+    max_label_wait: float = 60.0  # seconds a sync waits for labels at most (then training goes on)
+    labeller_idle: float = 120.0  # seconds without a label or a window on screen: nobody is labelling
     sync_every: int | None = (
         None  # env transitions between gate/label syncs; None: every rollout (PPO) or 1000
     )
@@ -131,6 +138,8 @@ class FeedbackConfig:
             raise ValueError(f"short_windows must be 'mask' or 'drop', got {self.short_windows!r}")
         if self.reset_agent and self.label_budget is None:
             raise ValueError("reset_agent waits for the label budget to be spent; set a label_budget")
+        if self.label_lag < 0 or self.max_label_wait < 0:
+            raise ValueError("label_lag and max_label_wait must be >= 0")
         if self.retrain_every < 1:
             raise ValueError(f"retrain_every must be >= 1, got {self.retrain_every}")
 

@@ -82,8 +82,9 @@ def _create_schema(engine: Engine) -> None:
         conn.commit()
 
 
-# Schema 3: what the page replays a window with.
-REPLAY_COLUMNS = {
+# Schema 3: what the page replays a window with, and when a run finished.
+ADDED_COLUMNS = {
+    "runs": (("finished_at", "FLOAT"),),
     "windows": (
         ("render_kind", "VARCHAR NOT NULL DEFAULT ''"),
         ("context_states", "BLOB"),
@@ -99,8 +100,8 @@ def _migrate(conn: Any) -> None:
 
     Schema 1 had no ``runs.asked``: it is added and set to the windows each run has queued; nor
     ``windows.digest``: it is added empty (those windows are not recognised when seen again). Schema 2 had
-    none of the columns the page replays a window with (``REPLAY_COLUMNS``): they are added empty, and an
-    older window's render states count as the env's own.
+    none of the columns the page replays a window with, nor ``runs.finished_at`` (``ADDED_COLUMNS``): they
+    are added empty, and an older window's render states count as the env's own.
     """
     if "digest" not in {row[1] for row in conn.exec_driver_sql("PRAGMA table_info(windows)")}:
         conn.exec_driver_sql("ALTER TABLE windows ADD COLUMN digest VARCHAR")
@@ -111,7 +112,7 @@ def _migrate(conn: Any) -> None:
         conn.exec_driver_sql(
             "UPDATE runs SET asked = (SELECT count(*) FROM windows WHERE windows.run_id = runs.id)"
         )
-    for table, new in REPLAY_COLUMNS.items():
+    for table, new in ADDED_COLUMNS.items():
         have = {row[1] for row in conn.exec_driver_sql(f"PRAGMA table_info({table})")}
         for name, decl in new:
             if name not in have:

@@ -147,6 +147,30 @@ class FeedbackQueue:
         with Session(self.engine) as s:
             return s.exec(select(RunRow).where(RunRow.name == name)).first()
 
+    def finish_run(self, run_id: int, finished: bool = True) -> None:
+        """Marks the run's training ended (or, ``finished=False``, going again): ``next_window`` offers no
+        window of a finished run. Its windows stay as they are, and a score for one is still stored."""
+        with self.engine.begin() as conn:
+            conn.execute(
+                text("UPDATE runs SET finished_at = :t WHERE id = :r"),
+                {"t": time.time() if finished else None, "r": run_id},
+            )
+
+    def someone_labelling(self, run_id: int, idle_seconds: float = 120.0) -> bool:
+        """Whether someone is labelling the run: a window of it on their screen (a live lease), or a label
+        given in the last ``idle_seconds``."""
+        now = time.time()
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                text(
+                    "SELECT EXISTS (SELECT 1 FROM windows WHERE run_id = :r AND status = 'leased' AND "
+                    "lease_expires >= :now) OR EXISTS (SELECT 1 FROM labels WHERE run_id = :r AND "
+                    "created_at >= :since)"
+                ),
+                {"r": run_id, "now": now, "since": now - idle_seconds},
+            ).scalar_one()
+        return bool(row)
+
     def runs(self) -> list[RunRow]:
         """Every run, oldest first."""
         with Session(self.engine) as s:
@@ -254,12 +278,15 @@ class FeedbackQueue:
     ) -> int | None:
         """Leases the most uncertain available window to ``labeller`` and returns its id; None if none.
 
-        Available: pending, or leased to someone whose lease has expired, and not in ``exclude`` (windows the
-        page could not show). A labeller who already holds a live lease gets that window again (a page reload
+        Available: of a run whose training has not finished (``finish_run``), pending or leased to someone
+        whose lease has expired, and not in ``exclude`` (windows the page could not show). A labeller who already holds a live lease gets that window again (a page reload
         does not burn another window).
         """
         now = time.time()
         run_clause = "" if run_id is None else "AND run_id = :run"
+        run_clause += (
+            " AND run_id NOT IN (SELECT id FROM runs WHERE finished_at IS NOT NULL)"  # live runs only
+        )
         if exclude:
             run_clause += " AND id NOT IN (SELECT value FROM json_each(:exclude))"
         excluded = json.dumps([int(i) for i in exclude])

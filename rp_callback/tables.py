@@ -5,7 +5,8 @@ from __future__ import annotations
 from sqlmodel import Field, SQLModel
 
 SCHEMA_VERSION = 3  # 2: runs.asked (the run's spent budget), windows.digest (to ask about a window once);
-# 3: what the page replays a window with (windows.render_kind, context_states, episode_step, episode_end; gifs.legend)
+# 3: what the page replays a window with (windows.render_kind, context_states, episode_step, episode_end; gifs.legend),
+# runs.finished_at
 STATUSES = ("pending", "leased", "labelled", "skipped", "expired")
 
 
@@ -20,6 +21,7 @@ class RunRow(SQLModel, table=True):
     asked: int = 0  # windows queued for the run so far: its spent budget, shared by all its trainers
     config_json: str = "{}"
     created_at: float = 0.0
+    finished_at: float | None = None  # when its training ended: the page offers its windows no more
 
 
 class WindowRow(SQLModel, table=True):

@@ -405,9 +405,9 @@ def test_human_mode_trains_on_env_reward_until_labels_arrive(tmp_path):
     )
     model.learn(256, callback=fb)
     assert not fb.reward_model.trained and fb.queue.counts(fb.run_id)["pending"] == 20
-    # a person scores windows (here through the queue, as the web page does); the next sync picks them up
-    for _ in range(12):
-        wid = fb.queue.next_window("alice")
+    # a person scores windows (here through the queue, by id: the run between two learn() calls is finished,
+    # so the page offers none, but a score for a window is still stored); the next sync picks them up
+    for wid, _ in fb.queue.pending(fb.run_id)[:12]:
         fb.queue.label(wid, 6, "alice")
     model.learn(128, callback=fb, reset_num_timesteps=False)
     assert fb.reward_model.trained and len(fb.labels) == 12

@@ -558,3 +558,69 @@ def test_the_truth_diagnostic_is_measured_on_a_sample_of_the_whole_run(tmp_path)
     assert "rp_truth_corr_all" in fb.figures and -1 <= fb.figures["rp_truth_corr_all"] <= 1
     assert fb._truth_seen == fb.figures["windows_seen"] > 300
     assert len(fb._reservoir) == min(500, fb._truth_seen)  # all of them, or a sample of 500
+
+
+def test_with_people_scoring_the_trainer_waits_for_labels_and_uses_every_one(tmp_path):
+    """A person (a thread scoring through its own queue connection, slowly) never falls behind: the trainer
+    holds at a sync while too many asked windows are unanswered; once training ends the run offers no more
+    windows, and every label given while it was live was fit."""
+    import threading
+    import time
+
+    db = tmp_path / "q.sqlite"
+    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=db, scorer=None, truth_key="progress", label_budget=24, label_lag=2, max_label_wait=20,
+        retrain_every=5, max_epochs=5, budget_horizon=0.5,
+    )  # fmt: skip
+    assert fb.config.wait_for_labels is None  # on, since people score
+    given: list[float] = []
+    done = threading.Event()
+
+    def person() -> None:
+        queue, scorer = FeedbackQueue(db), SimulatedScorer("discrete", -10, 10)
+        while not done.is_set():
+            wid = queue.next_window("ann", lease_seconds=30)
+            if wid is None:
+                time.sleep(0.05)
+                continue
+            time.sleep(0.1)  # looking at the window
+            queue.label(wid, scorer.score(queue.window(wid)), "ann")
+            given.append(time.time())
+
+    t = threading.Thread(target=person, daemon=True)
+    t.start()
+    model.learn(4096, callback=fb)
+    time.sleep(0.5)  # the person would go on if windows were still offered
+    done.set()
+    t.join(5)
+    queue = FeedbackQueue(db)
+    finished = queue.runs()[0].finished_at
+    assert finished is not None and queue.next_window("bob") is None
+    assert fb.figures["label_wait_seconds"] > 0.5 and fb.figures["windows_queued"] == 24
+    live = [g for g in given if g <= finished]
+    assert len(fb.labels) == len(live) == len(given) == 24  # every label, and all of them fit
+    assert fb.reward_model.n_labels == 24
+
+
+def test_a_simulated_scorer_does_not_wait_and_a_later_learn_reopens_the_run(tmp_path):
+    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -10, 10), truth_key="progress",
+        label_budget=10, max_epochs=3,
+    )  # fmt: skip
+    model.learn(512, callback=fb)
+    assert "label_wait_seconds" not in fb.figures
+    queue = FeedbackQueue(tmp_path / "q.sqlite")
+    assert queue.runs()[0].finished_at is not None
+
+    class Look(BaseCallback):
+        def _on_step(self) -> bool:
+            self.live = queue.runs()[0].finished_at is None
+            return True
+
+    look = Look()
+    model.learn(256, callback=CallbackList([fb, look]), reset_num_timesteps=False)
+    assert look.live and queue.runs()[0].finished_at is not None  # live while it trains, finished again

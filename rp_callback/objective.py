@@ -116,7 +116,7 @@ def fit_calibration(
     Minimises ``sum (a r + b - y)^2 + prior * (m2 (a - 1)^2 + b^2)`` over the labeller's windows, with m2 the
     mean squared return of all windows: the pull of ``prior`` windows that sit on the pooled map. Closed form,
     finite for any data (a labeller with one label, or with one score for everything, stays near the pooled
-    map), and ``a`` is kept at least ``MIN_SLOPE``.
+    map), and ``a`` is kept at least ``MIN_SLOPE``. The maps come back on the pooled scale (``_pooled``).
     """
     m2 = float(np.mean(returns.astype(np.float64) ** 2)) if len(returns) else 1.0
     out: dict[str, tuple[float, float]] = {}
@@ -129,4 +129,17 @@ def fit_calibration(
         else:
             a, b = np.linalg.solve(lhs, rhs)
         out[name] = (max(float(a), MIN_SLOPE), float(b))
-    return out
+    return _pooled(out, {name: int((groups == i).sum()) for i, name in enumerate(names)})
+
+
+def _pooled(maps: dict[str, tuple[float, float]], counts: dict[str, int]) -> dict[str, tuple[float, float]]:
+    """The maps put on the pooled scale: the label-weighted mean slope 1 and mean offset 0.
+
+    The model's own scale is free (a map and the model can trade a factor), so without this the two drift
+    together from fit to fit; with it the pooled scale is the average labeller's, and a run with one
+    labeller is fit exactly as without calibration.
+    """
+    n = sum(counts.values())
+    a_mean = sum(counts[k] * a for k, (a, _) in maps.items()) / n
+    b_mean = sum(counts[k] * b for k, (_, b) in maps.items()) / n
+    return {k: (max(a / a_mean, MIN_SLOPE), b - b_mean) for k, (a, b) in maps.items()}

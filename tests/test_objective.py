@@ -104,7 +104,9 @@ def test_calibration_stays_finite_for_labellers_that_say_little():
     cal = fit_calibration(r, targets, groups, ["same", "once", "other"], prior=10.0)
     for a, b in cal.values():
         assert np.isfinite(a) and np.isfinite(b) and a >= 0.05
-    assert cal["once"][0] == pytest.approx(1.0, abs=0.15)  # a single label leaves the pooled map nearly as is
+    counts = {"same": 7, "once": 1, "other": 1}  # on the pooled scale: the label-weighted mean slope is 1
+    assert sum(counts[k] * a for k, (a, _) in cal.items()) / 9 == pytest.approx(1.0)
+    assert 0.5 < cal["once"][0] < 2.0 and abs(cal["once"][1]) < 0.5  # one label: near the pooled map
 
 
 @pytest.mark.parametrize("options", [{"calibration": "affine"}, {"rank_weight": 0.5}, {"loss": "student_t"}])

@@ -24,7 +24,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 # Four-rooms PPO with the callback. SCORER=human (default) also serves the labelling page;
-# SCORER=discrete|continuous|noisy runs headless with a simulated scorer.
+# SCORER=discrete|continuous|noisy|panel|stuck-is-bad runs headless with a simulated scorer (panel: three people).
 demo: venv
 	$(PY) -m experiments.demo --scorer $(SCORER) $(if $(STEPS),--steps $(STEPS)) --budget $(BUDGET) --seed $(SEED) --port $(PORT)
 

@@ -21,7 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 
-SCORERS = ("human", "discrete", "continuous", "noisy")
+from labeller.people import SCORERS as PEOPLE
+
+SCORERS = ("human", *PEOPLE)  # PEOPLE: the simulated scorers, "panel" (three people) among them
 RENDERERS = "experiments.renderers:register"
 
 

@@ -200,9 +200,14 @@ def trained(tmp_path):
         )  # fmt: skip
         env = make_vec_env(env_id, n_envs=1, seed=0)
         PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0).learn(128, callback=cb)
+    queue = FeedbackQueue(db, create=False)
+    for (
+        run
+    ) in queue.runs():  # the page offers windows of live runs only: these go on, as a later learn() would
+        queue.finish_run(run.id, finished=False)  # type: ignore[arg-type]
     app = create_app(Settings(db=db, frame_ms=100), renderers=[register_corridor])
     for url in serve(app):
-        yield url, FeedbackQueue(db, create=False)
+        yield url, queue
 
 
 def test_windows_of_a_users_env_and_of_zero_code_envs_are_labelled_in_the_browser(trained):

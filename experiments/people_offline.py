@@ -1,6 +1,6 @@
 """Offline: how well each fitting option learns four rooms' potential from labellers who are people.
 
-    python -m experiments.people_offline            # writes results/people_offline/{summary.json,*.png}
+    python -m experiments.people_offline      # writes results/people_offline/{summary.json,table.md,*.png}
 
 Two parts, each fitting reward models on scored windows (no agent is trained):
 
@@ -181,6 +181,24 @@ def plot(cal: dict[str, Any], opts: dict[str, dict[str, list[float]]]) -> None:
     fig.savefig(OUT / "people_offline.png", dpi=110)
 
 
+def table(summary: dict[str, Any]) -> str:
+    """The markdown table of the learned potential's correlation, mean (min) over seeds, per labeller."""
+    corr = summary["potential_correlation"]
+    labellers = list(corr)
+    lines = ["| option | " + " | ".join(labellers) + " |", "|---" * (len(labellers) + 1) + "|"]
+    for option in OPTIONS:
+        cells = [f"{np.mean(corr[lab][option]):.2f} ({np.min(corr[lab][option]):.2f})" for lab in labellers]
+        lines.append(f"| {option} | " + " | ".join(cells) + " |")
+    cal = summary["calibration"]
+    lines += ["", "| person | true slope | estimated | true offset | estimated |", "|---|---|---|---|---|"]
+    for i, name in enumerate(cal["people"]):
+        lines.append(
+            f"| {name} | {cal['true_slope'][i]:.2f} | {cal['slope_on_true_scale'][i]:.2f} | "
+            f"{cal['true_offset'][i]:.2f} | {cal['offset_on_true_scale'][i]:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def main(a: Args | None = None) -> None:
     a = a or Args()
     torch.set_num_threads(1)
@@ -197,6 +215,7 @@ def main(a: Args | None = None) -> None:
         },
     }
     (OUT / "summary.json").write_text(json.dumps(summary, indent=1))
+    (OUT / "table.md").write_text(table(summary))
     plot(cal, opts)
 
 

@@ -103,3 +103,20 @@ def random_four_rooms_windows(n: int, window_len: int = 10, seed: int = 0, truth
     from experiments.envs import random_walk_windows
 
     return random_walk_windows(n, window_len, seed, truth)  # type: ignore[arg-type]
+
+
+def fitted_four_rooms_model(k: int = 3) -> Any:
+    """A potential-form model over four rooms, fit on 60 random-walk windows scored by the discrete scorer."""
+    from experiments.envs import FourRoomsEnv
+    from labeller.scorer import SimulatedScorer
+    from rp_callback import RewardModel, RewardNetConfig
+    from rp_callback.trainer import LabelSet, fit_reward_model
+
+    env = FourRoomsEnv()
+    model = RewardModel(env.observation_space, env.action_space, RewardNetConfig(ensemble_size=k))
+    labels = LabelSet()
+    scorer = SimulatedScorer("discrete", -10, 10)
+    for w in random_four_rooms_windows(60):
+        labels.add(w, scorer.score(w))
+    fit_reward_model(model, *labels.batch(), np.random.default_rng(0))
+    return model

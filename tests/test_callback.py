@@ -4,7 +4,14 @@ import os
 import numpy as np
 import pytest
 import torch
-from conftest import ImageEnv, NoTruthEnv, PointEnv, random_four_rooms_windows, sac_feedback
+from conftest import (
+    ImageEnv,
+    NoTruthEnv,
+    PointEnv,
+    fitted_four_rooms_model,
+    random_four_rooms_windows,
+    sac_feedback,
+)
 from stable_baselines3 import DQN, PPO, SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
@@ -15,17 +22,6 @@ from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
 from rp_callback.config import FeedbackConfig
 from rp_callback.replay import shape_replay_buffer
 from rp_callback.trainer import LabelSet, fit_reward_model
-
-
-def _frozen_four_rooms_model() -> RewardModel:
-    env = FourRoomsEnv()
-    model = RewardModel(env.observation_space, env.action_space, RewardNetConfig(ensemble_size=3))
-    labels = LabelSet()
-    scorer = SimulatedScorer("discrete", -10, 10)
-    for w in random_four_rooms_windows(60):
-        labels.add(w, scorer.score(w))
-    fit_reward_model(model, *labels.batch(), np.random.default_rng(0))
-    return model
 
 
 class Recorder(BaseCallback):
@@ -71,7 +67,7 @@ class Recorder(BaseCallback):
 
 
 def test_ppo_rollout_buffer_holds_env_reward_plus_scaled_prediction_and_keeps_timeout_bootstrap():
-    rm = _frozen_four_rooms_model()
+    rm = fitted_four_rooms_model()
     env = make_vec_env("FourRooms-v0", n_envs=2, seed=0, env_kwargs={"max_steps": 6})  # many time-outs
     model = PPO("MlpPolicy", env, n_steps=32, batch_size=32, n_epochs=1, gamma=0.9, seed=0)
     rec = Recorder()
@@ -128,7 +124,7 @@ def test_ppo_returns_are_computed_once_per_rollout_from_the_shaped_rewards(monke
         shape(cb, recompute)
 
     monkeypatch.setattr(TrajectoryFeedbackCallback, "_shape_rollout", counted_shape)
-    rm = _frozen_four_rooms_model()
+    rm = fitted_four_rooms_model()
     model = PPO(
         "MlpPolicy", make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_steps=32, batch_size=32, seed=0
     )

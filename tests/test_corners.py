@@ -16,18 +16,17 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import PointEnv, random_four_rooms_windows, sac_feedback
+from conftest import PointEnv, fitted_four_rooms_model, random_four_rooms_windows, sac_feedback
 from gymnasium import spaces
 from stable_baselines3 import A2C, DQN, PPO, SAC, TD3
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize
 
-from experiments.envs import FourRoomsEnv
 from labeller.scorer import SimulatedScorer
 from rp_callback import FeedbackConfig, RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
 from rp_callback.queue import FeedbackQueue
-from rp_callback.trainer import LabelSet, fit_reward_model
+from rp_callback.trainer import fit_reward_model
 
 
 class RewardPointEnv(PointEnv):
@@ -38,15 +37,12 @@ class RewardPointEnv(PointEnv):
         return obs, -abs(float(obs[0])), term, trunc, info
 
 
-def _four_rooms_model(k: int = 3) -> RewardModel:
-    env = FourRoomsEnv()
-    model = RewardModel(env.observation_space, env.action_space, RewardNetConfig(ensemble_size=k))
-    labels = LabelSet()
-    scorer = SimulatedScorer("discrete", -10, 10)
-    for w in random_four_rooms_windows(60):
-        labels.add(w, scorer.score(w))
-    fit_reward_model(model, *labels.batch(), np.random.default_rng(0))
-    return model
+def _scored_ppo(db, env=None, n_steps=256, **kw):
+    """PPO on four rooms (or ``env``) with a callback whose windows the discrete scorer labels in-process."""
+    env = env if env is not None else make_vec_env("FourRooms-v0", n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=128, n_epochs=1, seed=0)
+    kw.setdefault("scorer", SimulatedScorer("discrete", -10, 10))
+    return model, TrajectoryFeedbackCallback(db=db, truth_key="progress", **kw)
 
 
 def _point_model(form: str = "potential") -> RewardModel:
@@ -114,7 +110,7 @@ def test_memory_optimised_replay_shapes_episode_ends_against_the_terminal_state_
     )
     if algo == "DQN":  # many episode ends: time-outs every 12 steps
         env = make_vec_env("FourRooms-v0", n_envs=2, seed=0, env_kwargs={"max_steps": 12})
-        model, rm = DQN("MlpPolicy", env, **kw), _four_rooms_model()
+        model, rm = DQN("MlpPolicy", env, **kw), fitted_four_rooms_model()
     else:
         model, rm = SAC("MlpPolicy", make_vec_env(PointEnv, n_envs=2, seed=0), **kw), _point_model()
     fb = TrajectoryFeedbackCallback(db=None, reward_model=rm, reward_scale=1.0)
@@ -182,12 +178,12 @@ def test_on_policy_under_vec_normalize_adds_the_prediction_on_raw_observations_t
 
 def test_frame_stacked_flat_observations_are_windows_of_the_stacked_vector(tmp_path):
     """VecFrameStack on a flat observation: the model and the windows take the stacked vector the agent sees."""
-    env = VecFrameStack(make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_stack=3)
-    model = PPO("MlpPolicy", env, n_steps=256, batch_size=128, n_epochs=1, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -10, 10), truth_key="progress",
-        label_budget=30, max_epochs=5,
-    )  # fmt: skip
+    model, fb = _scored_ppo(
+        tmp_path / "q.sqlite",
+        env=VecFrameStack(make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_stack=3),
+        label_budget=30,
+        max_epochs=5,
+    )
     model.learn(2048, callback=fb)
     assert fb.figures["fits"] >= 1 and fb.reward_model.observation_space.shape == (12,)
     for s in FeedbackQueue(tmp_path / "q.sqlite").labels_since(0):
@@ -243,16 +239,8 @@ def test_each_window_keeps_its_validation_split_for_the_whole_run(tmp_path, monk
         return real(model, batch, targets, rng, held_out, labellers)
 
     monkeypatch.setattr(cb, "fit_reward_model", spy)
-    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
-    model = PPO("MlpPolicy", env, n_steps=256, batch_size=128, n_epochs=1, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite",
-        scorer=SimulatedScorer("discrete", -10, 10),
-        truth_key="progress",
-        label_budget=60,
-        retrain_every=10,
-        max_epochs=5,
-        background_fit=False,
+    model, fb = _scored_ppo(
+        tmp_path / "q.sqlite", label_budget=60, retrain_every=10, max_epochs=5, background_fit=False
     )
     model.learn(6144, callback=fb)
     assert len(seen) >= 3
@@ -364,7 +352,7 @@ def test_a_scorer_that_loses_a_race_for_a_window_labels_the_rest(tmp_path, monke
 
 
 def test_a_frozen_reward_model_for_other_spaces_is_refused():
-    fb = TrajectoryFeedbackCallback(db=None, reward_model=_four_rooms_model(k=2))
+    fb = TrajectoryFeedbackCallback(db=None, reward_model=fitted_four_rooms_model(k=2))
     model = SAC("MlpPolicy", make_vec_env(PointEnv, n_envs=1, seed=0), seed=0)
     with pytest.raises(ValueError, match="observation space"):
         model.learn(10, callback=fb)
@@ -511,11 +499,7 @@ class HalfwayScorer:
 
 
 def test_a_scorer_with_only_name_and_score_labels_the_run(tmp_path):
-    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
-    model = PPO("MlpPolicy", env, n_steps=256, batch_size=128, n_epochs=1, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite", scorer=HalfwayScorer(), truth_key="progress", label_budget=20, max_epochs=5
-    )
+    model, fb = _scored_ppo(tmp_path / "q.sqlite", scorer=HalfwayScorer(), label_budget=20, max_epochs=5)
     model.learn(1024, callback=fb)
     scored = FeedbackQueue(tmp_path / "q.sqlite").labels_since(0)
     assert len(scored) >= 5 and fb.figures["fits"] >= 1
@@ -534,12 +518,12 @@ class StandStill(gym.Wrapper):
 
 
 def test_an_identical_window_is_never_asked_twice(tmp_path):
-    env = make_vec_env(lambda: StandStill(gym.make("FourRooms-v0")), n_envs=2, seed=0)
-    model = PPO("MlpPolicy", env, n_steps=256, batch_size=128, n_epochs=1, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -10, 10), truth_key="progress",
-        label_budget=50, max_epochs=5,
-    )  # fmt: skip
+    model, fb = _scored_ppo(
+        tmp_path / "q.sqlite",
+        env=make_vec_env(lambda: StandStill(gym.make("FourRooms-v0")), n_envs=2, seed=0),
+        label_budget=50,
+        max_epochs=5,
+    )
     model.learn(2048, callback=fb)
     queue = FeedbackQueue(tmp_path / "q.sqlite")
     digests = [s.window.digest() for s in queue.labels_since(0)] + [w.digest() for _, w in queue.pending()]
@@ -548,12 +532,7 @@ def test_an_identical_window_is_never_asked_twice(tmp_path):
 
 
 def test_the_truth_diagnostic_is_measured_on_a_sample_of_the_whole_run(tmp_path):
-    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
-    model = PPO("MlpPolicy", env, n_steps=256, batch_size=128, n_epochs=1, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -10, 10), truth_key="progress",
-        label_budget=40, max_epochs=5,
-    )  # fmt: skip
+    model, fb = _scored_ppo(tmp_path / "q.sqlite", label_budget=40, max_epochs=5)
     model.learn(4096, callback=fb)
     assert "rp_truth_corr_all" in fb.figures and -1 <= fb.figures["rp_truth_corr_all"] <= 1
     assert fb._truth_seen == fb.figures["windows_seen"] > 300
@@ -605,12 +584,7 @@ def test_with_people_scoring_the_trainer_waits_for_labels_and_uses_every_one(tmp
 
 
 def test_a_simulated_scorer_does_not_wait_and_a_later_learn_reopens_the_run(tmp_path):
-    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
-    model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -10, 10), truth_key="progress",
-        label_budget=10, max_epochs=3,
-    )  # fmt: skip
+    model, fb = _scored_ppo(tmp_path / "q.sqlite", n_steps=128, label_budget=10, max_epochs=3)
     model.learn(512, callback=fb)
     assert "label_wait_seconds" not in fb.figures
     queue = FeedbackQueue(tmp_path / "q.sqlite")

@@ -487,6 +487,15 @@ class FeedbackQueue:
             with self.fast_engine.begin() as conn:
                 conn.execute(insert(FigureRow), rows)
 
+    def last_figure_at(self, run_id: int | None = None) -> float | None:
+        """When the trainer last recorded a figure (its heartbeat), or None if it never did."""
+        with Session(self.engine) as s:
+            q = select(func.max(FigureRow.created_at))
+            if run_id is not None:
+                q = q.where(FigureRow.run_id == run_id)
+            value = s.exec(q).one()
+            return None if value is None else float(value)
+
     def latest_figures(self, run_id: int | None = None) -> dict[str, float]:
         """The most recent value of each trainer figure."""
         with Session(self.engine) as s:

@@ -205,6 +205,23 @@ def test_stats_show_progress_and_rp_figures_but_never_ground_truth(client, queue
     assert "truth" not in client.get("/api/stats").text and "truth" not in client.get("/").text
 
 
+def test_stats_say_when_the_trainer_waits_and_when_the_run_has_finished(client, queue):
+    s = client.get("/api/stats").json()
+    assert (s["finished"], s["waiting_for_labels"], s["trainer_seen_s"], s["labels_used"]) == (
+        False,
+        False,
+        None,
+        None,
+    )
+    queue.record_figures(1, 500, {"waiting_for_labels": 6.0, "labels_used": 3.0})
+    s = client.get("/api/stats").json()
+    assert s["waiting_for_labels"] and s["labels_used"] == 3 and 0 <= s["trainer_seen_s"] < 5
+    queue.finish_run(1)
+    s = client.get("/api/stats").json()
+    assert s["finished"] and not s["waiting_for_labels"]
+    assert _next(client) is None  # a finished run's windows are offered no more
+
+
 def test_run_scope(db, queue):
     other = queue.ensure_run("other", label_budget=5)
     queue.enqueue(other, random_four_rooms_windows(1, seed=3), [5.0])

@@ -181,6 +181,10 @@ class StatsOut(BaseModel):
     skipped: int
     label_budget: int | None
     labels_per_minute: float = Field(description="over the last five minutes")
+    labels_used: int | None = Field(None, description="labels the reward model was last fit on")
+    finished: bool = Field(False, description="every run shown has finished training: no window is offered")
+    waiting_for_labels: bool = Field(False, description="the trainer holds training until labels come back")
+    trainer_seen_s: float | None = Field(None, description="seconds since the trainer last reported")
     metrics: list[Metric]
 
 

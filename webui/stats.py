@@ -18,7 +18,6 @@ PAGE_METRICS: dict[str, str] = {
     "rp_val_loss": "RP validation loss",
     "rp_train_loss": "RP training loss",
     "fits": "RP fits",
-    "labels_used": "labels used by the RP",
     "windows_queued": "windows queued",
     "success": "agent success rate",
     "eval_success": "agent success rate",
@@ -46,6 +45,8 @@ def page_stats(queue: FeedbackQueue, run_id: int | None, run_name: str | None) -
     runs = [r for r in queue.runs() if run_id is None or r.id == run_id]
     budgets = [r.label_budget for r in runs if r.label_budget is not None]
     latest = queue.latest_figures(run_id)
+    last = queue.last_figure_at(run_id)
+    finished = bool(runs) and all(r.finished_at is not None for r in runs)
     return StatsOut(
         run=run_name,
         labelled=counts["labelled"],
@@ -54,6 +55,10 @@ def page_stats(queue: FeedbackQueue, run_id: int | None, run_name: str | None) -
         skipped=counts["skipped"],
         label_budget=sum(budgets) if budgets else None,
         labels_per_minute=round(labels_per_minute(queue, run_id), 2),
+        labels_used=int(latest["labels_used"]) if "labels_used" in latest else None,
+        finished=finished,
+        waiting_for_labels=not finished and latest.get("waiting_for_labels", 0.0) > 0,
+        trainer_seen_s=None if last is None else round(max(0.0, time.time() - last), 1),
         metrics=[
             Metric(key=k, label=label, value=latest[k]) for k, label in PAGE_METRICS.items() if k in latest
         ],

@@ -50,6 +50,7 @@
     img.dataset.windowId = String(win.id);
     img.dataset.length = String(win.length);
     img.dataset.loaded = "false";
+    img.hidden = false;
     img.src = win.gif_url;
     $("legend").textContent = win.legend;
     $("position").textContent = position(win);
@@ -67,11 +68,16 @@
     if (res.ok && res.data.window) { show(res.data.window, res.data.unshown); return; }
     state.window = null;
     img.removeAttribute("src");
+    img.hidden = true;  // no broken-image icon while nothing is waiting
     delete img.dataset.windowId;
     $("position").textContent = "";
     $("task").hidden = true;
     setButtons(false);
-    if (res.ok) say(unshownNote(res.data.unshown) + "No windows waiting: the trainer queues them as it trains. Checking again shortly.");
+    const s = state.stats;
+    const idle = s && s.finished
+      ? "This run has finished: " + (s.labels_used === null ? 0 : s.labels_used) + " of the labels were used by its reward model. Thank you."
+      : "No windows waiting: the trainer queues them as it trains. Checking again shortly.";
+    if (res.ok) say(unshownNote(res.data.unshown) + idle);
     state.pollTimer = setTimeout(next, res.ok ? res.data.retry_after_s * 1000 || pollMs : pollMs);
   }
 
@@ -128,6 +134,12 @@
       $("stat-leased").textContent = String(s.leased);
       $("stat-skipped").textContent = String(s.skipped);
       $("stat-rate").textContent = s.labels_per_minute.toFixed(1);
+      state.stats = s;
+      $("stat-used").textContent = s.labels_used === null ? "none yet" : String(s.labels_used);
+      $("stat-trainer").textContent = s.finished ? "finished"
+        : s.trainer_seen_s === null ? "not started"
+        : s.trainer_seen_s > 120 ? "not heard from for " + Math.round(s.trainer_seen_s / 60) + " min"
+        : s.waiting_for_labels ? "waiting for your labels" : "training";
       const dl = $("metrics");
       dl.replaceChildren();
       for (const m of s.metrics) {

@@ -1,11 +1,12 @@
 """Labellers who are people (issue: real labellers are not a perfect scorer): four rooms, 200 labels.
 
-    python -m experiments.study_labellers --seeds 5       # 9 conditions x 5 seeds, 300K transitions each
+    python -m experiments.study_labellers --seeds 5       # 12 conditions x 5 seeds, 300K transitions each
     python -m experiments.study_labellers --quick         # a smoke run
 
 The labellers (``labeller.people``): the noise-free ``discrete`` scorer; ``noisy`` with 1 score point of
 Gaussian noise; the three-person ``panel`` (harsh: the lower half of the scale; generous: the upper half;
-careless: noise 1.5 and 10% random scores), each window labelled by one of them under their name. Each with
+careless: noise 1.5 and 10% random scores), each window labelled by one of them under their name; ``stuck-is-bad``, who scores a window where the agent
+stands still 1-3 whatever its progress, as people do. Each with
 the library's plain fit (MSE, one pooled scale) and with the fit for people (``calibration="affine"``: one
 map of the scale per labeller, fitted with the model; ``rank_weight=0.5``: half of the loss from the order of
 each labeller's own scores), and with calibration alone. ``experiments.people_offline`` compares more
@@ -23,7 +24,12 @@ from typing import Any
 from experiments.core_study import FEEDBACK_NOW, study_main
 
 PEOPLE_FIT = {"calibration": "affine", "rank_weight": 0.5}
-LABELLERS = {"discrete": {}, "noisy-1": {"scorer": "noisy", "noise_std": 1.0}, "panel": {"scorer": "panel"}}
+LABELLERS = {
+    "discrete": {},
+    "noisy-1": {"scorer": "noisy", "noise_std": 1.0},
+    "panel": {"scorer": "panel"},
+    "stuck-is-bad": {"scorer": "stuck-is-bad"},
+}
 FITS = {"": {}, "-people-fit": PEOPLE_FIT, "-calibrated": {"calibration": "affine"}}
 CONDITIONS = {
     f"{name}{suffix}": {**FEEDBACK_NOW, **labeller, **fit}

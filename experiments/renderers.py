@@ -16,23 +16,31 @@ from experiments.envs import GOAL, four_rooms_walls
 from labeller.render import Clip, NoRendererError, Rendered, RenderRequest
 from labeller.renderers import RendererRegistry
 
-# Palette indices of the four-rooms frames.
-FLOOR, WALL, GOAL_CELL, AGENT, TRAIL, BAR_BG, BAR_FG = range(7)
+# Palette indices of the four-rooms frames; the trail has TRAIL_SHADES shades, oldest first.
+FLOOR, WALL, GOAL_CELL, AGENT, BUMP, START, BAR_BG, BAR_FG = range(8)
+TRAIL_SHADES = 4
+TRAIL = 8  # the first trail shade (the oldest cells); TRAIL + TRAIL_SHADES - 1 the newest
 FOUR_ROOMS_PALETTE = np.array(
     [
         (245, 245, 245),  # floor
         (60, 60, 70),  # wall
         (40, 170, 60),  # goal
         (220, 50, 40),  # agent
-        (246, 196, 188),  # where the agent has been in this window
+        (245, 150, 20),  # agent, on a step that did not move it (a bump into a wall)
+        (120, 120, 220),  # where the window started
         (215, 215, 222),  # progress bar, empty
         (90, 110, 200),  # progress bar, played
+        (250, 228, 224),  # trail: visited early in the window ...
+        (245, 200, 192),
+        (238, 168, 156),
+        (230, 135, 120),  # ... visited just now
     ],
     dtype=np.uint8,
 )
 FOUR_ROOMS_LEGEND = (
-    "red: the agent; pink: where it went in this clip; green: the goal; dark: walls. "
-    "The blue bar shows how far the clip has played."
+    "The first frame is where the window starts. Red: the agent (orange on a step that bumped into a wall); "
+    "the trail is darker where it went more recently; blue: where it started; green: the goal; dark: "
+    "walls. The blue bar shows how far the clip has played."
 )
 HOPPER_LEGEND = (
     "The Hopper, slowed down so the window lasts about a second; the camera is fixed, so forward progress "
@@ -57,7 +65,12 @@ class FourRoomsRenderer:
     goal: tuple[int, int] = GOAL
 
     def __call__(self, states: np.ndarray, n_context: int = 0) -> Clip:
-        """Frames for (n, 2) agent cells: frame i shows the agent in the cell recorded at step i."""
+        """Frames for (n, 2) agent cells: frame i shows the agent in the cell recorded at step i.
+
+        The first ``n_context`` cells are context (steps before the window, the last of them where it starts):
+        they leave no trail and an empty bar. Within the window the trail's shade orders the cells by when
+        they were visited, and a step that left the agent where it was draws it in the bump colour.
+        """
         cells = np.asarray(states, dtype=np.int64).reshape(len(states), 2)
         rows, cols = self.walls.shape
         if cells.size and (cells.min() < 0 or cells[:, 0].max() >= rows or cells[:, 1].max() >= cols):
@@ -70,15 +83,29 @@ class FourRoomsRenderer:
         n = len(cells) - n_context
         frames = np.empty((len(cells), rows * self.cell_pixels + bar_h, width), dtype=np.uint8)
         goal = tuple(self.goal)
+        visited = np.full((rows, cols), -1)  # the window step at which each cell was last left
+        start = tuple(cells[n_context - 1]) if n_context else None
         for i, (r, c) in enumerate(cells):
-            grid = (base if i >= n_context else np.where(base == TRAIL, FLOOR, base)).copy()
-            grid[r, c] = AGENT
+            grid = base.copy()
+            if i >= n_context:
+                age = np.where(visited >= 0, i - visited, -1)
+                shade = (
+                    TRAIL
+                    + TRAIL_SHADES
+                    - 1
+                    - np.minimum(TRAIL_SHADES - 1, (age - 1) * TRAIL_SHADES // max(n, 1))
+                )
+                grid = np.where((visited >= 0) & (base == FLOOR), shade, grid).astype(np.uint8)
+            if start is not None and i >= n_context and start != (r, c):
+                grid[start] = START
+            bumped = i > 0 and i >= n_context and (r, c) == tuple(cells[i - 1])
+            grid[r, c] = BUMP if bumped else AGENT
             frames[i, : rows * self.cell_pixels] = np.kron(grid, block)
             frames[i, rows * self.cell_pixels :] = BAR_BG
             played = max(0, i - n_context + 1)
             frames[i, rows * self.cell_pixels :, : round(played * width / max(n, 1))] = BAR_FG
-            if (r, c) != goal and i >= n_context:
-                base[r, c] = TRAIL  # later frames show this cell faintly
+            if (r, c) != goal and i >= n_context - 1:
+                visited[r, c] = i  # the start cell, and every cell the window goes through
         return Clip(frames=frames, palette=FOUR_ROOMS_PALETTE)
 
 
@@ -90,12 +117,17 @@ class FourRooms:
 
     @property
     def name(self) -> str:
-        return f"four-rooms-{self.cell_pixels}px-v2"
+        return f"four-rooms-{self.cell_pixels}px-v3"
 
     def __call__(self, request: RenderRequest) -> Rendered:
+        """The window's frames, led by a frame of where it starts (its first observation's cell, or the last
+        context step's)."""
         assert request.states is not None
-        context = np.zeros((0, 2), dtype=np.int64) if request.context is None else request.context
-        clip = FourRoomsRenderer(self.cell_pixels)(np.concatenate([context, request.states]), len(context))
+        context = np.zeros((0, 2), dtype=np.int64) if request.context is None else np.asarray(request.context)
+        lead = context  # the context, or else the start cell: drawn first, with no trail and an empty bar
+        if not len(context) and request.obs is not None and len(request.obs):
+            lead = np.rint(np.asarray(request.obs)[:1, :2] * 30).astype(np.int64)  # obs: (row, col, ..) / 30
+        clip = FourRoomsRenderer(self.cell_pixels)(np.concatenate([lead, request.states]), len(lead))
         return Rendered(FOUR_ROOMS_LEGEND, frames=clip, context_frames=len(context), progress_bar=False)
 
 

@@ -109,7 +109,7 @@ def test_score_with_the_keyboard_and_get_the_next_window(served):
             assert first == 6 and row.length == 6  # highest priority first
             gif = page.request.get(url + page.get_attribute("#replay", "src"))
             assert gif.headers["content-type"] == "image/gif"
-            assert Image.open(io.BytesIO(gif.body())).n_frames == row.length
+            assert Image.open(io.BytesIO(gif.body())).n_frames == row.length + 1  # the start, then each step
             assert page.eval_on_selector("#replay", "img => img.naturalWidth") >= 400  # big enough to judge
             assert page.inner_text("#labeller-name") == NAME
             assert page.evaluate("localStorage.getItem('labeller')") == NAME

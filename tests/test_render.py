@@ -7,7 +7,7 @@ import pytest
 from conftest import random_four_rooms_windows
 from PIL import Image
 
-from experiments.renderers import AGENT, TRAIL, FourRooms, FourRoomsRenderer
+from experiments.renderers import AGENT, BUMP, FLOOR, START, TRAIL, TRAIL_SHADES, FourRooms, FourRoomsRenderer
 from labeller.render import (
     Clip,
     NoRendererError,
@@ -53,16 +53,31 @@ def test_frame_i_shows_the_cell_recorded_at_step_i_and_a_faint_trail():
     clip = FourRoomsRenderer(cell_pixels=px)(states)
     last = clip.frames[-1]
     assert last[26 * px + 1, 1 * px + 1] == AGENT
-    assert last[27 * px + 1, 1 * px + 1] == TRAIL and last[28 * px + 1, 1 * px + 1] == TRAIL
+    newer, older = last[27 * px + 1, 1 * px + 1], last[28 * px + 1, 1 * px + 1]
+    assert TRAIL <= older < newer < TRAIL + TRAIL_SHADES  # the trail is darker where the agent went later
     assert clip.frames[0][28 * px + 1, 1 * px + 1] == AGENT
-    assert clip.frames[0][27 * px + 1, 1 * px + 1] != TRAIL  # the future is not drawn
+    assert clip.frames[0][27 * px + 1, 1 * px + 1] == FLOOR  # the future is not drawn
+
+
+def test_the_window_starts_with_its_start_cell_and_a_bump_shows():
+    px = 4
+    obs = np.array([[28, 1, 11, 27], [27, 1, 11, 27], [27, 1, 11, 27]], dtype=np.float32) / 30
+    request = RenderRequest(np.array([[27, 1], [27, 1], [26, 1]]), np.ones(3, bool), "FourRooms-v0", obs=obs)
+    rendered = FourRooms(cell_pixels=px)(request)
+    frames = rendered.frames.frames
+    assert len(frames) == 4 and rendered.context_frames == 0  # frame 0: where the window starts
+    assert frames[0][28 * px + 1, 1 * px + 1] == AGENT
+    assert frames[2][27 * px + 1, 1 * px + 1] == BUMP  # the second step did not move the agent
+    assert frames[3][28 * px + 1, 1 * px + 1] == START
 
 
 def test_recorded_four_rooms_windows_render_with_their_length():
     renderer = FourRooms(cell_pixels=6)
     for w in random_four_rooms_windows(4):
-        gif = renderer(_request(real_states(w.render_states, w.mask))).to_gif(300, 1200)
-        assert frames_and_durations(gif)[0] == w.length
+        states = real_states(w.render_states, w.mask)
+        request = RenderRequest(states, w.mask, "FourRooms-v0", obs=w.obs[w.mask])
+        gif = renderer(request).to_gif(300, 1200)
+        assert frames_and_durations(gif)[0] == w.length + 1  # where it starts, then one frame a step
 
 
 def test_context_frames_come_first_faded_and_leave_no_trail():

@@ -180,7 +180,7 @@ def test_gif_has_one_frame_per_step_and_is_cached(client, queue):
         res = client.get(f"/api/windows/{wid}/gif")
         assert res.status_code == 200
         assert res.headers["content-type"] == "image/gif"
-        assert Image.open(io.BytesIO(res.content)).n_frames == length
+        assert Image.open(io.BytesIO(res.content)).n_frames == length + 1  # the start, then each step
     again = client.get("/api/windows/1/gif")
     assert again.content == client.get("/api/windows/1/gif").content
     with queue.engine.connect() as conn:

@@ -305,10 +305,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
         run_dir = self.checkpoint_path.parent if self.resume and self.checkpoint_path else None
         # Kept across learn() calls; transitions stored before the callback count as env reward.
         saved = load_env_rewards(run_dir) if run_dir else None
+        attached = False  # first attach (or a resume): the stored rewards are not this model's yet
         if saved is not None and saved.shape == rb.rewards.shape and not self._env_rewards.size:
-            self._env_rewards = saved.astype(np.float32)
+            self._env_rewards, attached = saved.astype(np.float32), True
         elif self._env_rewards.shape != rb.rewards.shape:
-            self._env_rewards = rb.rewards.copy()
+            self._env_rewards, attached = rb.rewards.copy(), True
         if rb.optimize_memory_usage and self._terminal_next is None:
             self._terminal_next = (load_terminal_next(run_dir) if run_dir else None) or {}
         # A flush shapes what was stored since the last one, so it comes before the buffer wraps round: it
@@ -316,14 +317,21 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._flush_every = max(1, min(RELABEL_EVERY, rb.buffer_size - 1))
         self._unshaped_from, self._steps_since_flush = rb.pos, 0
         assert self.reward_model is not None
-        if self.reward_model.trained and (rb.full or rb.pos):  # stored before this callback was attached
-            shape_replay_buffer(
-                self.model,  # type: ignore[arg-type]
-                self._env_rewards,
-                self.reward_model,
-                self.config,
-                terminal_next=self._terminal_next,
-            )
+        # Stored before this callback was attached; a later learn() finds its buffer shaped already.
+        if attached and self.reward_model.trained and (rb.full or rb.pos):
+            self._shape_replay()
+
+    def _shape_replay(self, positions: np.ndarray | None = None) -> float:
+        """Off-policy: gives the stored transitions at ``positions`` (None: all) the current learned reward."""
+        assert self.reward_model is not None
+        return shape_replay_buffer(
+            self.model,  # type: ignore[arg-type]
+            self._env_rewards,
+            self.reward_model,
+            self.config,
+            positions,
+            terminal_next=self._terminal_next,
+        )
 
     def _open_run(self) -> int:
         """The run's id in the queue: created, or for ``resume`` found and checked against this callback."""
@@ -532,14 +540,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._unshaped_from, self._steps_since_flush = end, 0
         if self.reward_model.trained and start != end:
             positions = np.arange(start, end if end > start else end + rb.buffer_size) % rb.buffer_size
-            shape_replay_buffer(
-                self.model,  # type: ignore[arg-type]
-                self._env_rewards,
-                self.reward_model,
-                self.config,
-                positions,
-                terminal_next=self._terminal_next,
-            )
+            self._shape_replay(positions)
 
     # --- the work, handed to the parts ---------------------------------------------------------------------
     def _collect(
@@ -823,13 +824,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self.reward_model.save(self.checkpoint_path)
         if self.off_policy:
             self._unshaped_from, self._steps_since_flush = self.model.replay_buffer.pos, 0  # type: ignore[attr-defined]
-            out["replay_shaping_ms"] = shape_replay_buffer(
-                self.model,  # type: ignore[arg-type]
-                self._env_rewards,
-                self.reward_model,
-                self.config,
-                terminal_next=self._terminal_next,
-            )
+            out["replay_shaping_ms"] = self._shape_replay()
         pending = self.queue.pending(self.run_id)
         if pending:
             _, pvar = self.reward_model.predict_windows(stack_windows([w for _, w in pending]))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -57,6 +58,10 @@ class Window:
 
     def digest(self) -> str:
         """A hash of the window's real steps (obs, actions, next obs): equal for identical windows."""
+        return self._digest
+
+    @functools.cached_property
+    def _digest(self) -> str:  # computed once: the gate, the callback and the queue each ask for it
         m = self.mask.astype(bool)
         h = hashlib.blake2b(digest_size=16)
         for part in (self.obs[m], self.actions[m], self.next_obs[m]):

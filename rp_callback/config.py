@@ -116,6 +116,8 @@ class FeedbackConfig:
     truth_key: str | None = "dense_reward"  # info key of the per-step truth (simulated scorers, diagnostics)
     nonfinite: Literal["skip", "raise"] = "skip"  # NaN/inf in a window: drop it (counted) or raise
     seed: int = 0  # seeds the ensemble's initialisation, bootstraps and the gate's uniform picks
+    task: str = ""  # one line for the people scoring: what the agent should do (stored with the run)
+    rubric: str = ""  # how to score a window, e.g. what one where the agent does not move deserves
     net: RewardNetConfig = field(default_factory=RewardNetConfig)
 
     def __post_init__(self) -> None:

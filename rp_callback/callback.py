@@ -7,6 +7,7 @@ import os
 import time
 import types
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from rp_callback.capture import CaptureMode, RenderCapture, env_spec
 from rp_callback.checkpoint import load_env_rewards, load_terminal_next
 from rp_callback.config import FeedbackConfig
+from rp_callback.examples import LabelExample
 from rp_callback.fit_worker import FitWorker
 from rp_callback.queue import AlreadyLabelledError, FeedbackQueue, RunExistsError
 from rp_callback.replay import shape_replay_buffer
@@ -98,7 +100,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
             ``rp_callback.checkpoint.load_agent``). The run's window length, env and spaces must match.
         config: a full ``FeedbackConfig``; keyword ``options`` override its fields (and ``RewardNetConfig``'s).
         task: one line telling a labeller what good behaviour is in this run; stored with the run, shown on
-            the page above the score buttons.
+            the page above the score buttons (or ``FeedbackConfig.task``; its ``rubric`` is shown beside it).
+        examples: windows a first-time labeller sees, each with the score it deserves under the rubric and
+            why (``rp_callback.examples``); stored with the run.
         capture: what is recorded so the page can redraw a window where the env puts no
             ``info["render_state"]`` (``rp_callback.capture``): ``"state"`` MuJoCo and classic-control states,
             ``"frames"`` also small frames of other envs made with ``render_mode="rgb_array"``, ``"off"`` nothing.
@@ -122,6 +126,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         resume: bool = False,
         verbose: int = 0,
         task: str | None = None,
+        examples: Sequence[LabelExample] = (),
         capture: CaptureMode = "state",
         context_steps: int = 0,
         **options: Any,
@@ -132,6 +137,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if context_steps < 0:
             raise ValueError(f"context_steps must be >= 0, got {context_steps}")
         self.task, self.capture_mode, self.context_steps = task, capture, context_steps
+        self.examples = tuple(examples)
         self.config = (config or FeedbackConfig()).with_overrides(
             window_len=window_len,
             label_budget=label_budget,
@@ -342,7 +348,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
             "action_space": space_to_dict(self.model.action_space),
         }
         # What the page replays and shows a window with; not checked on resume.
-        shown = {"env_spec": env_spec(self.training_env), "task": self.task}
+        shown = {
+            "env_spec": env_spec(self.training_env),
+            "task": self.task or self.config.task,
+            "rubric": self.config.rubric,
+            "examples": [e.to_json() for e in self.examples],
+        }
         row = self.queue.run(self.run_name) if self.resume else None
         if row is None:
             try:
@@ -488,14 +499,15 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._shape_new_transitions()
         if self.train_reward_model:
             self.sync()
+            assert self.queue is not None
+            self.queue.finish_run(self.run_id)  # the page offers its windows no more, and says so
+            self._read_new_labels()  # labels given while the last sync fitted: the run was still live
             if self._fit is not None:
                 self._finish_fit()  # the run's last model is complete, saved and used to re-shape the replay buffer
                 self.figures.update(self._fit_figures)
                 self._fit_figures = {}
             if len(self.labels) > self._labels_at_fit:  # every label given while the run was live is fit
                 self.figures.update(self.update_reward_model())
-            assert self.queue is not None
-            self.queue.finish_run(self.run_id)  # the page offers its windows no more, and says so
             self.queue.record_figures(
                 self.run_id, self.num_timesteps, {"labels_used": float(len(self.labels)), "finished": 1.0}
             )

@@ -29,6 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
+from experiments import four_rooms_rubric as rubric
 from experiments.callbacks import PeriodicEval, make_feedback
 from experiments.cli import parse_args
 from experiments.envs import DenseShaping, FourRoomsEnv, Truth
@@ -192,6 +193,9 @@ def feedback_callback(a: Args, out: Path) -> TrajectoryFeedbackCallback | None:
         label_budget=a.budget,
         run_name=out.name,
         prior_scale=None if a.prior_scale < 0 else a.prior_scale,
+        task=rubric.TASK,  # what the page tells the people scoring, with three examples
+        rubric=rubric.RUBRIC,
+        examples=rubric.examples(a.window_len),
     )
 
 

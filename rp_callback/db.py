@@ -1,45 +1,128 @@
-"""The one place an engine is made: SQLite in WAL mode, so a trainer and a web server share one file."""
+"""The one place an engine is made: a SQLite file in WAL mode (a trainer and a web server share one file), or
+a PostgreSQL server named by a SQLAlchemy URL (many trainers and web workers on many machines share one)."""
 
 from __future__ import annotations
 
+import re
 import sqlite3
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import event
-from sqlalchemy.engine import Engine
+from sqlalchemy import event, inspect, text
+from sqlalchemy.engine import URL, Engine, make_url
+from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, OperationalError
 from sqlmodel import SQLModel, create_engine
 
 from rp_callback.tables import SCHEMA_VERSION
 
 BUSY_TIMEOUT_MS = 15_000
+CONNECT_TIMEOUT_S = 10  # a server that does not answer within this is reported, not waited on
+SERVER_DRIVERS = {
+    "postgresql": ("psycopg",)
+}  # backend -> the drivers tested (SQLAlchemy 2.1's default first)
+POSTGRES_EXTRA = 'pip install "trajectory-feedback[postgres]", or "psycopg[binary]"'
+SCHEMA_TABLE = "queue_schema"  # a server's SQLite ``user_version``: one row, the schema version
+SCHEMA_LOCK = 0x52505142  # the advisory lock key under which one process at a time creates the schema
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+_SUPPORTED = "pass a file path (runs/x/feedback.sqlite), sqlite:///path, or postgresql+psycopg://user:password@host:5432/db"
 
 
 class QueueFileError(RuntimeError):
-    """The queue file cannot be used as it is (not SQLite, a newer schema, not writable)."""
+    """The queue database cannot be used as it is (not SQLite, a newer schema, not writable, an unknown URL
+    scheme, a missing driver, a server that cannot be reached)."""
 
 
-def make_engine(
-    path: str | Path, create: bool = True, synchronous: str = "FULL", check: bool = True
-) -> Engine:
-    """Opens (and by default creates) the queue file at ``path``; checks it before touching it.
+def is_url(db: str | Path) -> bool:
+    """Whether ``db`` is a SQLAlchemy URL (``scheme://...``) rather than a file path."""
+    return isinstance(db, str) and bool(_URL.match(db))
 
-    Args:
-        path: the SQLite file.
-        create: create it if missing.
-        synchronous: SQLite's ``synchronous`` for this engine's connections: "FULL" (each commit is on disk
-            before it returns: labels) or "NORMAL" (in WAL mode, survives a process crash but maybe not a power
-            cut: leases, enqueued windows, figures).
-        check: check an existing file first (skip for a second engine on a file already checked).
+
+def database(db: str | Path) -> Path | URL:
+    """Where a ``db=`` argument points: a SQLite file (a path, or a ``sqlite:///path`` URL) or a server URL.
 
     Raises:
-        QueueFileError: the directory is not writable, the file is not a SQLite database, or it was written
-            by a newer schema version. The file is left untouched in each case.
-        FileNotFoundError: ``create=False`` and there is no file.
+        QueueFileError: a URL of a backend or driver this package does not support, an in-memory SQLite URL
+            (it cannot be shared), or a supported driver that is not installed. The message says what to pass.
     """
-    path = Path(path)
+    if not is_url(db):
+        return Path(db)
+    try:
+        url = make_url(str(db))
+    except ArgumentError as e:
+        raise QueueFileError(f"{db!r} is not a database URL SQLAlchemy can read ({e}); {_SUPPORTED}") from e
+    backend, shown = url.get_backend_name(), url.render_as_string(hide_password=True)
+    if backend == "sqlite":
+        if not url.database or url.database == ":memory:":
+            raise QueueFileError(
+                f"{shown} is an in-memory database, which no other process can see; {_SUPPORTED}"
+            )
+        return Path(url.database)
+    drivers = SERVER_DRIVERS.get(backend)
+    try:
+        if drivers is None:
+            raise NoSuchModuleError(backend)
+        driver = url.get_driver_name()
+    except NoSuchModuleError as e:
+        hint = " (PostgreSQL's is postgresql://)" if backend == "postgres" else ""
+        raise QueueFileError(
+            f"unsupported database URL scheme {url.drivername!r} in {shown}{hint}; {_SUPPORTED}"
+        ) from e
+    if driver not in drivers:
+        raise QueueFileError(
+            f"the {driver} driver in {shown} is not supported; use {backend}+{drivers[0]}://... ({drivers[0]}: "
+            f"{POSTGRES_EXTRA})"
+        )
+    try:
+        url.get_dialect().import_dbapi()
+    except ImportError as e:
+        raise QueueFileError(
+            f"{shown} needs the {driver} driver, which is not installed: {POSTGRES_EXTRA}"
+        ) from e
+    return url
+
+
+def describe(db: str | Path) -> str:
+    """``db`` as it can be shown in a message or a log: a URL's password hidden."""
+    if is_url(db):
+        try:
+            return make_url(str(db)).render_as_string(hide_password=True)
+        except ArgumentError:
+            return "<an unreadable database URL>"
+    return str(db)
+
+
+def connection_lost(e: BaseException) -> bool:
+    """Whether ``e`` says the connection to a database server failed or dropped (worth a reconnect and a
+    retry), rather than that the statement was refused."""
+    return isinstance(e, OperationalError) or (isinstance(e, DBAPIError) and e.connection_invalidated)
+
+
+def make_engine(db: str | Path, create: bool = True, synchronous: str = "FULL", check: bool = True) -> Engine:
+    """Opens (and by default creates) the queue at ``db``; checks it before touching it.
+
+    Args:
+        db: the SQLite file, or a server's SQLAlchemy URL (``postgresql+psycopg://user@host:5432/db``; the
+            database must exist, its tables are created).
+        create: create the file (or the server's tables) if missing.
+        synchronous: "FULL" (each commit is on disk before it returns: labels) or "NORMAL" (survives a process
+            crash, maybe not a power cut or a server crash: leases, enqueued windows, figures). SQLite's
+            ``synchronous``; on a server, ``synchronous_commit`` on or off.
+        check: check an existing database first (skip for a second engine on a database already checked).
+
+    Raises:
+        QueueFileError: the directory is not writable, the file is not a SQLite database, it was written by a
+            newer schema version, the URL is not supported, or the server cannot be reached. The database is
+            left untouched in each case.
+        FileNotFoundError: ``create=False`` and there is no queue yet.
+    """
+    if synchronous not in ("FULL", "NORMAL"):
+        raise ValueError(f"synchronous must be 'FULL' or 'NORMAL', got {synchronous!r}")
+    where = database(db)
+    if isinstance(where, URL):
+        return _server_engine(where, create, synchronous, check)
+    path = where
     if not path.exists():
         if not create:
             raise FileNotFoundError(
@@ -58,11 +141,75 @@ def make_engine(
     engine = create_engine(
         f"sqlite:///{path}", connect_args={"timeout": BUSY_TIMEOUT_MS / 1000, "check_same_thread": False}
     )
-    if synchronous not in ("FULL", "NORMAL"):
-        raise ValueError(f"synchronous must be 'FULL' or 'NORMAL', got {synchronous!r}")
     event.listen(engine, "connect", lambda conn, rec: _on_connect(conn, rec, synchronous))
     _create_schema(engine)
     return engine
+
+
+def _server_engine(url: URL, create: bool, synchronous: str, check: bool) -> Engine:
+    """An engine on a database server; its pool tests a connection before lending it (``pool_pre_ping``), so
+    a server restart costs a reconnect, not an error."""
+    shown = url.render_as_string(hide_password=True)
+    engine = create_engine(url, pool_pre_ping=True, connect_args={"connect_timeout": CONNECT_TIMEOUT_S})
+    if synchronous == "NORMAL":
+        event.listen(engine, "connect", _commit_without_flush)
+    if check:
+        try:
+            with engine.begin() as conn:
+                _server_schema(conn, shown, create)
+        except OperationalError as e:
+            engine.dispose()
+            reason = str(e.orig).strip().splitlines()[0] if e.orig is not None else str(e)
+            raise QueueFileError(
+                f"cannot open the queue database {shown}: {reason}; check the URL, that the server is "
+                "running and reachable, and that the database exists (createdb NAME)"
+            ) from e
+        except BaseException:
+            engine.dispose()
+            raise
+    return engine
+
+
+def _commit_without_flush(dbapi_conn: Any, _record: Any) -> None:
+    cur = dbapi_conn.cursor()
+    cur.execute("SET synchronous_commit TO off")
+    cur.close()
+    dbapi_conn.commit()
+
+
+def _server_schema(conn: Any, shown: str, create: bool) -> None:
+    """Checks the server's schema version and creates the missing tables, one process at a time.
+
+    The advisory lock is the server's ``BEGIN IMMEDIATE``: processes opening a fresh database at once wait
+    for each other, and one creates the schema. Every table is created in this transaction, so a process
+    killed midway leaves none.
+    """
+    conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": SCHEMA_LOCK})
+    seen = inspect(conn)
+    version = (
+        conn.execute(text(f"SELECT max(version) FROM {SCHEMA_TABLE}")).scalar_one()
+        if seen.has_table(SCHEMA_TABLE)
+        else None
+    )
+    if version is not None and version > SCHEMA_VERSION:
+        raise QueueFileError(
+            f"{shown} was written by a newer version of this package (schema {version}, this one reads up to "
+            f"{SCHEMA_VERSION}); it is left untouched: upgrade the package or use another database"
+        )
+    has_queue = seen.has_table("runs")
+    if has_queue and version is None:
+        raise QueueFileError(
+            f"{shown} has a table named runs but no {SCHEMA_TABLE}: it belongs to something else; it is left "
+            "untouched: give the queue a database of its own (createdb NAME)"
+        )
+    if not has_queue and not create:
+        raise FileNotFoundError(f"no queue in {shown}; start a training run with db={shown!r} first")
+    if version == SCHEMA_VERSION:
+        return
+    SQLModel.metadata.create_all(conn)
+    conn.execute(text(f"CREATE TABLE IF NOT EXISTS {SCHEMA_TABLE} (version INTEGER NOT NULL)"))
+    conn.execute(text(f"DELETE FROM {SCHEMA_TABLE}"))
+    conn.execute(text(f"INSERT INTO {SCHEMA_TABLE} (version) VALUES (:v)"), {"v": SCHEMA_VERSION})
 
 
 def _create_schema(engine: Engine) -> None:

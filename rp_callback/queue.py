@@ -1,33 +1,41 @@
-"""The SQLite queue between a trainer and its scorers (simulated, or people in the browser).
+"""The queue between trainers and their scorers (simulated, or people in the browser): a SQLite file, or a
+PostgreSQL database that many trainers and web workers share.
 
 Every write that others rely on is a single atomic statement or one short transaction whose first statement
-writes, so concurrent processes never see half a label and never hand one window to two labellers.
+writes (locks the row it reads), so concurrent processes never see half a label and never hand one window to
+two labellers. On a server, a lost connection is retried for ``reconnect_seconds`` without storing anything
+twice (``_retrying``), then reported as ``QueueUnavailableError``.
 """
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ParamSpec, TypeVar
 
 import numpy as np
-from sqlalchemy import func, insert, text
+from sqlalchemy import bindparam, func, insert, text
+from sqlalchemy.dialects.postgresql import insert as postgresql_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.engine import Engine
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlmodel import Session, col, select
 
 from rp_callback.config import SCORE_HIGH, SCORE_LOW
-from rp_callback.db import make_engine
+from rp_callback.db import connection_lost, database, describe, make_engine
 from rp_callback.faults import crash_point
-from rp_callback.tables import FigureRow, LabelRow, RunRow, SkipRow, WindowRow
+from rp_callback.tables import FigureRow, GifRow, LabelRow, RunRow, SkipRow, WindowRow
 from rp_callback.window import Window
 
 _LATEST_LABEL_SQL = f"SELECT max(id) FROM {LabelRow.__tablename__}"  # see FeedbackQueue.latest_label_id
+T = TypeVar("T")
+P = ParamSpec("P")
 
 
 class UnknownWindowError(KeyError):
@@ -50,6 +58,11 @@ class InvalidScoreError(ValueError):
     """A score outside 1..10 or not a finite number."""
 
 
+class QueueUnavailableError(RuntimeError):
+    """The database server could not be reached for ``reconnect_seconds``; the call stored nothing it could
+    not repeat, so making it again once the server is back is safe."""
+
+
 @dataclass(frozen=True)
 class ScoredWindow:
     """A label read back from the queue: its id (for ``labels_since``), the window, the 1..10 score and who
@@ -60,6 +73,63 @@ class ScoredWindow:
     score: float
     window: Window
     labeller: str = ""
+
+
+@dataclass(frozen=True)
+class WindowMeta:
+    """What the page needs to know about a window to draw and show it (never its truth).
+
+    ``env_id`` is the window's, or else its run's; ``render_kind`` as stored ("": the env's own states);
+    ``gif_*`` describe the cached GIF, if one was stored (``store_gif``).
+    """
+
+    run_id: int
+    run: str
+    length: int
+    lease_expires: float | None
+    env_id: str
+    render_kind: str
+    has_render_states: bool
+    episode_step: int | None
+    episode_end: bool | None
+    gif_key: str | None
+    gif_legend: str
+    gif_context_frames: int
+
+
+@dataclass(frozen=True)
+class ReplayArrays:
+    """A window's arrays a renderer draws from (``Window``'s shapes; no truth)."""
+
+    render_states: np.ndarray | None
+    mask: np.ndarray
+    actions: np.ndarray
+    obs: np.ndarray
+    next_obs: np.ndarray
+    context_states: np.ndarray | None
+
+
+_WINDOW_META = text(
+    "SELECT w.run_id, r.name, w.length, w.lease_expires, w.env_id, r.env_id, w.render_kind, "
+    "w.render_states IS NOT NULL, w.episode_step, w.episode_end, g.key, g.legend, g.context_frames "
+    "FROM windows AS w JOIN runs AS r ON r.id = w.run_id LEFT JOIN gifs AS g ON g.window_id = w.id "
+    "WHERE w.id = :id"
+)
+_REPLAY_ARRAYS = text(
+    "SELECT render_states, mask, actions, obs, next_obs, context_states FROM windows WHERE id = :id"
+)
+
+
+def _reconnecting(method: Callable[P, T]) -> Callable[P, T]:
+    """A queue method that is safe to repeat whole, retried as ``FeedbackQueue._retrying`` says."""
+
+    @functools.wraps(method)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> T:
+        queue = args[0]
+        assert isinstance(queue, FeedbackQueue)
+        return queue._retrying(lambda _attempt: method(*args, **kwargs))
+
+    return wrapper
 
 
 def to_npy(x: np.ndarray) -> bytes:
@@ -85,18 +155,65 @@ def validate_score(score: Any) -> float:
 
 
 class FeedbackQueue:
-    """Windows waiting for scores, and the scores, in one SQLite file (created if missing).
+    """Windows waiting for scores, and the scores, in one database (created if missing).
 
     Args:
-        path: the database file; the trainer and the web server open the same one.
-        create: create the file if it does not exist (the web server opens with ``create=False``).
+        db: a SQLite file, or a server's SQLAlchemy URL (``postgresql+psycopg://user:password@host/db``); the
+            trainers and the web server open the same one.
+        create: create the file (or the server's tables) if missing (the web server may open with
+            ``create=False``).
+        reconnect_seconds: on a server, how long a call whose connection failed or dropped keeps
+            reconnecting and retrying before it raises ``QueueUnavailableError``.
+
+    Raises:
+        rp_callback.db.QueueFileError: ``db`` cannot be used (see ``rp_callback.db.make_engine``).
     """
 
-    def __init__(self, path: str | Path, create: bool = True) -> None:
-        self.path = Path(path)
-        self.engine: Engine = make_engine(self.path, create=create)  # labels: on disk before acknowledged
+    def __init__(self, db: str | Path, create: bool = True, reconnect_seconds: float = 30.0) -> None:
+        where = database(db)
+        self.path: Path | None = where if isinstance(where, Path) else None  # the SQLite file, if one
+        self.where = str(where) if self.path is not None else describe(str(db))  # for messages: no password
+        self.reconnect_seconds = reconnect_seconds
+        target = self.path if self.path is not None else str(db)
+        self.engine: Engine = make_engine(target, create=create)  # labels: on disk before acknowledged
         # Leases, enqueued windows and figures can be redone, so they skip the per-commit disk flush.
-        self.fast_engine: Engine = make_engine(self.path, synchronous="NORMAL", check=False)
+        self.fast_engine: Engine = make_engine(target, synchronous="NORMAL", check=False)
+        self.dialect = self.engine.dialect.name  # "sqlite" or "postgresql"
+
+    @property
+    def short_name(self) -> str:
+        """The queue as the page names it: the file's name, or a server database's name and host."""
+        if self.path is not None:
+            return self.path.name
+        url = self.engine.url
+        return f"{url.database} on {url.host or 'localhost'}"
+
+    def __repr__(self) -> str:
+        return f"FeedbackQueue({self.where!r})"
+
+    def _retrying(self, attempt: Callable[[int], T]) -> T:
+        """Runs ``attempt(0)``, and on a server ``attempt(1)``, ``attempt(2)``... while the connection is lost,
+        for up to ``reconnect_seconds``. Each attempt is one transaction: a lost one either committed or left
+        nothing, and an attempt after the first checks which (``enqueue``, ``label_many``). SQLite waits out
+        its own locks (the busy timeout) and is not retried here."""
+        if self.path is not None:
+            return attempt(0)
+        deadline, pause, n = time.monotonic() + self.reconnect_seconds, 0.05, 0
+        while True:
+            try:
+                return attempt(n)
+            except DBAPIError as e:
+                if not connection_lost(e):
+                    raise
+                if time.monotonic() + pause > deadline:
+                    raise QueueUnavailableError(
+                        f"lost the connection to the queue database {self.where} and could not get it back "
+                        f"within {self.reconnect_seconds:g} s ({str(e.orig or e).strip().splitlines()[0]}); "
+                        "check that the server is running and reachable. Whatever this call did was stored "
+                        "once or not at all, so making it again is safe"
+                    ) from e
+            time.sleep(pause)
+            pause, n = min(2.0, pause * 2), n + 1
 
     # --- runs ----------------------------------------------------------------------------------------------
     def ensure_run(
@@ -114,6 +231,7 @@ class FeedbackQueue:
             assert row is not None and row.id is not None
             return row.id
 
+    @_reconnecting
     def create_run(
         self,
         name: str,
@@ -142,11 +260,13 @@ class FeedbackQueue:
             assert row.id is not None
             return row.id
 
+    @_reconnecting
     def run(self, name: str) -> RunRow | None:
         """The run named ``name``, or None."""
         with Session(self.engine) as s:
             return s.exec(select(RunRow).where(RunRow.name == name)).first()
 
+    @_reconnecting
     def finish_run(self, run_id: int, finished: bool = True) -> None:
         """Marks the run's training ended (or, ``finished=False``, going again): ``next_window`` offers no
         window of a finished run. Its windows stay as they are, and a score for one is still stored."""
@@ -156,6 +276,7 @@ class FeedbackQueue:
                 {"t": time.time() if finished else None, "r": run_id},
             )
 
+    @_reconnecting
     def someone_labelling(self, run_id: int, idle_seconds: float = 120.0) -> bool:
         """Whether someone is labelling the run: a window of it on their screen (a live lease), or a label
         given in the last ``idle_seconds``."""
@@ -171,11 +292,13 @@ class FeedbackQueue:
             ).scalar_one()
         return bool(row)
 
+    @_reconnecting
     def runs(self) -> list[RunRow]:
         """Every run, oldest first."""
         with Session(self.engine) as s:
             return list(s.exec(select(RunRow).order_by(RunRow.id)))  # type: ignore[arg-type]
 
+    @_reconnecting
     def asked(self, run_id: int) -> int:
         """How many windows the run has queued so far (its spent label budget), over all its trainers."""
         with Session(self.engine) as s:
@@ -204,7 +327,21 @@ class FeedbackQueue:
             raise ValueError(f"{len(windows)} windows but {len(priorities)} priorities")
         if not windows:
             return []
-        now = time.time()
+        now = time.time()  # also the batch's mark: a retry finds the batch if the lost attempt committed it
+        return self._retrying(
+            lambda attempt: self._enqueue(run_id, windows, priorities, env_id, render_kind, now, attempt > 0)
+        )
+
+    def _enqueue(
+        self,
+        run_id: int,
+        windows: Sequence[Window],
+        priorities: Sequence[float],
+        env_id: str,
+        render_kind: str,
+        now: float,
+        retry: bool,
+    ) -> list[int]:
         with self.fast_engine.begin() as conn:
             # The first statement writes, so the transaction holds the write lock before it reads the budget.
             spent = conn.execute(
@@ -213,6 +350,13 @@ class FeedbackQueue:
             ).one_or_none()
             if spent is None:
                 raise UnknownRunError(f"no run with id {run_id}; create it with ensure_run first")
+            if retry:
+                done = conn.execute(
+                    text("SELECT id FROM windows WHERE run_id = :r AND created_at = :t ORDER BY id"),
+                    {"r": run_id, "t": now},
+                ).scalars()
+                if ids := [int(i) for i in done]:
+                    return ids  # the attempt whose answer was lost committed this batch
             asked, budget = int(spent[0]), spent[1]
             room = len(windows) if budget is None else max(0, min(len(windows), int(budget) - asked))
             if room == 0:
@@ -241,21 +385,28 @@ class FeedbackQueue:
                 }
                 for w, p in zip(windows[:room], priorities[:room], strict=True)
             ]
-            conn.execute(insert(WindowRow), rows)
-            # The batch holds the write lock from its first row on, so its rowids are consecutive.
-            last = int(conn.execute(text("SELECT last_insert_rowid()")).scalar_one())
+            if self.path is not None:
+                conn.execute(insert(WindowRow), rows)
+                # The batch holds the write lock from its first row on, so its rowids are consecutive.
+                last = int(conn.execute(text("SELECT last_insert_rowid()")).scalar_one())
+                ids = list(range(last - len(rows) + 1, last + 1))
+            else:
+                stmt = insert(WindowRow).returning(col(WindowRow.id), sort_by_parameter_order=True)
+                ids = [int(i) for i in conn.execute(stmt, rows).scalars() if i is not None]
             conn.execute(
                 text("UPDATE runs SET asked = asked + :n WHERE id = :r"), {"n": len(rows), "r": run_id}
             )
             crash_point("enqueue")  # inside the transaction: a crash here must leave no half batch
-        return list(range(last - len(rows) + 1, last + 1))
+        return ids
 
+    @_reconnecting
     def digests(self, run_id: int) -> set[str]:
         """The digests (``Window.digest``) of every window the run has queued."""
         with Session(self.engine) as s:
             q = select(WindowRow.digest).where(WindowRow.run_id == run_id)
             return {d for d in s.exec(q) if d is not None}
 
+    @_reconnecting
     def window(self, window_id: int) -> Window:
         """The window with this id, arrays restored exactly; raises UnknownWindowError."""
         with Session(self.engine) as s:
@@ -264,11 +415,13 @@ class FeedbackQueue:
                 raise UnknownWindowError(f"no window with id {window_id}")
             return _row_to_window(row)
 
+    @_reconnecting
     def window_row(self, window_id: int) -> WindowRow | None:
         """The raw row (status, lease, priority, arrays), or None."""
         with Session(self.engine) as s:
             return s.get(WindowRow, window_id)
 
+    @_reconnecting
     def next_window(
         self,
         labeller: str,
@@ -287,29 +440,39 @@ class FeedbackQueue:
         run_clause += (
             " AND run_id NOT IN (SELECT id FROM runs WHERE finished_at IS NOT NULL)"  # live runs only
         )
+        params: dict[str, Any] = {"exp": now + lease_seconds, "who": labeller, "now": now, "run": run_id}
         if exclude:
-            run_clause += " AND id NOT IN (SELECT value FROM json_each(:exclude))"
-        excluded = json.dumps([int(i) for i in exclude])
+            run_clause += " AND id NOT IN :exclude"
+            params["exclude"] = [int(i) for i in exclude]
+        # SQLite runs one writer at a time, so the inner SELECT sees no lease being taken. A server runs them
+        # side by side: each inner SELECT locks the row it picks and passes over rows another is taking.
+        lock = "" if self.path is not None else " FOR UPDATE SKIP LOCKED"
+
+        def statement(sql: str) -> Any:
+            stmt = text(sql)
+            return stmt.bindparams(bindparam("exclude", expanding=True)) if exclude else stmt
+
         with self.fast_engine.begin() as conn:
             held = conn.execute(
-                text(
+                statement(
                     f"UPDATE windows SET lease_expires = :exp WHERE id = (SELECT id FROM windows WHERE status = 'leased' "
-                    f"AND lease_owner = :who AND lease_expires >= :now {run_clause} ORDER BY priority DESC LIMIT 1) RETURNING id"
+                    f"AND lease_owner = :who AND lease_expires >= :now {run_clause} ORDER BY priority DESC LIMIT 1{lock}) RETURNING id"
                 ),
-                {"exp": now + lease_seconds, "who": labeller, "now": now, "run": run_id, "exclude": excluded},
+                params,
             ).scalar_one_or_none()
             if held is not None:
                 return int(held)
             got = conn.execute(
-                text(
+                statement(
                     f"UPDATE windows SET status = 'leased', lease_owner = :who, lease_expires = :exp WHERE id = ("
                     f"SELECT id FROM windows WHERE (status = 'pending' OR (status = 'leased' AND lease_expires < :now)) "
-                    f"{run_clause} ORDER BY priority DESC, id ASC LIMIT 1) RETURNING id"
+                    f"{run_clause} ORDER BY priority DESC, id ASC LIMIT 1{lock}) RETURNING id"
                 ),
-                {"exp": now + lease_seconds, "who": labeller, "now": now, "run": run_id, "exclude": excluded},
+                params,
             ).scalar_one_or_none()
         return None if got is None else int(got)
 
+    @_reconnecting
     def release(self, window_id: int, labeller: str) -> None:
         """Gives a window leased to ``labeller`` back to the pool (pending, no lease); any other state is kept."""
         with self.fast_engine.begin() as conn:
@@ -321,6 +484,7 @@ class FeedbackQueue:
                 {"i": int(window_id), "who": labeller},
             )
 
+    @_reconnecting
     def pending(self, run_id: int | None = None, limit: int | None = None) -> list[tuple[int, Window]]:
         """Pending windows (not leased), most uncertain first, with their ids."""
         with Session(self.engine) as s:
@@ -332,6 +496,7 @@ class FeedbackQueue:
                 q = q.limit(limit)
             return [(int(r.id), _row_to_window(r)) for r in s.exec(q)]  # type: ignore[arg-type]
 
+    @_reconnecting
     def update_priorities(self, ids: Sequence[int], priorities: Sequence[float]) -> None:
         """Re-prioritises windows still pending or leased (after the reward model changed)."""
         with self.fast_engine.begin() as conn:
@@ -340,6 +505,7 @@ class FeedbackQueue:
                 [{"p": float(p), "i": int(i)} for i, p in zip(ids, priorities, strict=True)],
             )
 
+    @_reconnecting
     def expire(self, ids: Sequence[int]) -> None:
         """Takes still-pending windows out of the pool (the model no longer needs them)."""
         with self.fast_engine.begin() as conn:
@@ -366,7 +532,12 @@ class FeedbackQueue:
         checked = [(int(i), validate_score(s)) for i, s in scores]
         if not labeller or len(labeller) > 200:
             raise ValueError("labeller must be a non-empty name of at most 200 characters")
-        now = time.time()
+        now = time.time()  # also the labels' mark: a retry finds them if the lost attempt committed them
+        return self._retrying(lambda attempt: self._label_many(checked, labeller, seconds, now, attempt > 0))
+
+    def _label_many(
+        self, checked: list[tuple[int, float]], labeller: str, seconds: float | None, now: float, retry: bool
+    ) -> list[int]:
         out = []
         try:
             with self.engine.begin() as conn:
@@ -395,15 +566,36 @@ class FeedbackQueue:
                         )
                     )
                     out.append(int(res.inserted_primary_key[0]))  # type: ignore[index]
-        except IntegrityError as e:
+        except (AlreadyLabelledError, IntegrityError) as e:
+            stored = self._labels_stored_at(checked, labeller, now) if retry else None
+            if stored is not None:
+                return stored  # the attempt whose answer was lost committed these labels
+            if isinstance(e, AlreadyLabelledError):
+                raise
             raise AlreadyLabelledError(f"a window in {[i for i, _ in checked]} is already labelled") from e
         return out
 
+    def _labels_stored_at(
+        self, checked: list[tuple[int, float]], labeller: str, now: float
+    ) -> list[int] | None:
+        """The ids of these labels if one transaction at ``now`` stored every one of them, else None."""
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                text("SELECT window_id, id, score FROM labels WHERE labeller = :who AND created_at = :t"),
+                {"who": labeller, "t": now},
+            ).all()
+        stored = {int(w): (int(i), float(s)) for w, i, s in rows}
+        if any(stored.get(w, (0, None))[1] != s for w, s in checked):
+            return None
+        return [stored[w][0] for w, _ in checked]
+
+    @_reconnecting
     def label_of(self, window_id: int) -> LabelRow | None:
         """The window's stored label, or None."""
         with Session(self.engine) as s:
             return s.exec(select(LabelRow).where(LabelRow.window_id == int(window_id))).first()
 
+    @_reconnecting
     def skip(self, window_id: int, labeller: str) -> None:
         """Records "can't tell": the window is set aside (status ``skipped``) and not shown again."""
         with self.engine.begin() as conn:
@@ -424,6 +616,7 @@ class FeedbackQueue:
                 insert(SkipRow).values(window_id=int(window_id), labeller=labeller, created_at=time.time())
             )
 
+    @_reconnecting
     def latest_label_id(self, run_id: int | None = None) -> int:
         """The newest label's id (0 when there is none): a cheap check before ``labels_since``.
 
@@ -434,7 +627,7 @@ class FeedbackQueue:
         sql, params = (
             (_LATEST_LABEL_SQL, ())
             if run_id is None
-            else (_LATEST_LABEL_SQL + " WHERE run_id = ?", (run_id,))
+            else (_LATEST_LABEL_SQL + (" WHERE run_id = ?" if self.path else " WHERE run_id = %s"), (run_id,))
         )
         conn = self.engine.raw_connection()
         try:
@@ -445,6 +638,7 @@ class FeedbackQueue:
         finally:
             conn.close()  # back to the pool
 
+    @_reconnecting
     def labels_since(self, after_label_id: int = 0, run_id: int | None = None) -> list[ScoredWindow]:
         """Labels with id > ``after_label_id``, oldest first, each with its window."""
         with Session(self.engine) as s:
@@ -461,6 +655,7 @@ class FeedbackQueue:
                 for lab, win in s.exec(q)
             ]
 
+    @_reconnecting
     def counts(self, run_id: int | None = None) -> dict[str, int]:
         """Number of windows in each status, and ``labels``."""
         with Session(self.engine) as s:
@@ -475,6 +670,7 @@ class FeedbackQueue:
             return out
 
     # --- trainer figures -----------------------------------------------------------------------------------
+    @_reconnecting
     def record_figures(self, run_id: int, step: int, figures: dict[str, float]) -> None:
         """Stores finite trainer figures for the page (one transaction)."""
         now = time.time()
@@ -487,6 +683,7 @@ class FeedbackQueue:
             with self.fast_engine.begin() as conn:
                 conn.execute(insert(FigureRow), rows)
 
+    @_reconnecting
     def last_figure_at(self, run_id: int | None = None) -> float | None:
         """When the trainer last recorded a figure (its heartbeat), or None if it never did."""
         with Session(self.engine) as s:
@@ -496,6 +693,7 @@ class FeedbackQueue:
             value = s.exec(q).one()
             return None if value is None else float(value)
 
+    @_reconnecting
     def latest_figures(self, run_id: int | None = None) -> dict[str, float]:
         """The most recent value of each trainer figure."""
         with Session(self.engine) as s:
@@ -505,6 +703,82 @@ class FeedbackQueue:
             subq = sub.subquery()
             rows = s.exec(select(FigureRow).join(subq, FigureRow.id == subq.c.mid))  # type: ignore[arg-type]
             return {r.key: r.value for r in rows}
+
+    # --- what the page draws: window details, arrays and the GIF cache ----------------------------------------
+    @_reconnecting
+    def window_meta(self, window_id: int) -> WindowMeta | None:
+        """What the page needs to draw and show the window, with its cached GIF's details; None if no window."""
+        with self.engine.connect() as conn:
+            row = conn.execute(_WINDOW_META, {"id": int(window_id)}).first()
+        if row is None:
+            return None
+        run_id, run, length, lease, w_env, r_env, kind, has, ep_step, ep_end, key, legend, ctx = row
+        return WindowMeta(
+            run_id=int(run_id),
+            run=run,
+            length=int(length),
+            lease_expires=lease,
+            env_id=w_env or r_env,
+            render_kind=kind or "",
+            has_render_states=bool(has),
+            episode_step=ep_step,
+            episode_end=None if ep_end is None else bool(ep_end),
+            gif_key=key,
+            gif_legend=legend or "",
+            gif_context_frames=int(ctx or 0),
+        )
+
+    @_reconnecting
+    def replay_arrays(self, window_id: int) -> ReplayArrays:
+        """The arrays a renderer draws the window from; raises UnknownWindowError."""
+        with self.engine.connect() as conn:
+            row = conn.execute(_REPLAY_ARRAYS, {"id": int(window_id)}).first()
+        if row is None:
+            raise UnknownWindowError(f"no window with id {window_id}")
+        states, mask, actions, obs, next_obs, context = row
+        return ReplayArrays(
+            render_states=None if states is None else from_npy(states),
+            mask=from_npy(mask),
+            actions=from_npy(actions),
+            obs=from_npy(obs),
+            next_obs=from_npy(next_obs),
+            context_states=None if context is None else from_npy(context),
+        )
+
+    @_reconnecting
+    def run_config(self, run_id: int) -> dict[str, Any]:
+        """The config the run was created with (its task, env spec, spaces); {} if none or unreadable."""
+        with self.engine.connect() as conn:
+            raw = conn.execute(
+                text("SELECT config_json FROM runs WHERE id = :id"), {"id": int(run_id)}
+            ).scalar_one_or_none()
+        try:
+            config = json.loads(raw or "{}")
+        except ValueError:
+            return {}
+        return config if isinstance(config, dict) else {}
+
+    @_reconnecting
+    def cached_gif(self, window_id: int, key: str) -> bytes | None:
+        """The window's stored GIF if it was built with ``key`` (renderer and playback), else None."""
+        with self.engine.connect() as conn:
+            gif = conn.execute(
+                select(GifRow.gif).where(GifRow.window_id == int(window_id), GifRow.key == key)
+            ).scalar_one_or_none()
+        return None if gif is None else bytes(gif)
+
+    @_reconnecting
+    def store_gif(
+        self, window_id: int, key: str, gif: bytes, legend: str = "", context_frames: int = 0
+    ) -> None:
+        """Stores (or replaces) the window's GIF, so every web worker serves it without building it again."""
+        now = time.time()
+        values = {"key": key, "gif": gif, "legend": legend, "context_frames": int(context_frames)}
+        upsert = sqlite_insert if self.path is not None else postgresql_insert
+        stmt = upsert(GifRow).values(window_id=int(window_id), created_at=now, **values)
+        stmt = stmt.on_conflict_do_update(index_elements=["window_id"], set_={**values, "created_at": now})
+        with self.fast_engine.begin() as conn:
+            conn.execute(stmt)
 
 
 def _row_to_window(row: WindowRow) -> Window:

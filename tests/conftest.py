@@ -120,3 +120,131 @@ def fitted_four_rooms_model(k: int = 3) -> Any:
         labels.add(w, scorer.score(w))
     fit_reward_model(model, *labels.batch(), np.random.default_rng(0))
     return model
+
+
+# --- PostgreSQL: a throwaway server for the tests that run on both databases ------------------------------
+def _postgres_bin(name: str) -> str | None:
+    """A PostgreSQL server program: on PATH, or where Debian's ``postgresql`` package puts it."""
+    import glob
+    import shutil
+
+    found = shutil.which(name)
+    if found:
+        return found
+    versions = sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"), key=lambda p: int(p.split("/")[4]))
+    return versions[-1] if versions else None
+
+
+class PostgresServer:
+    """A cluster of its own (temp data directory, free loopback port), run as the ``postgres`` user when the
+    tests run as root (``initdb`` refuses root); ``database()`` makes a fresh empty database per test."""
+
+    def __init__(self) -> None:
+        import os
+        import socket
+        import tempfile
+
+        self.initdb, self.pg_ctl = _postgres_bin("initdb"), _postgres_bin("pg_ctl")
+        if self.initdb is None or self.pg_ctl is None:
+            raise FileNotFoundError(
+                "no PostgreSQL server programs (initdb, pg_ctl): apt-get install postgresql"
+            )
+        self.as_postgres = os.geteuid() == 0
+        self.dir = tempfile.mkdtemp(prefix="rp-postgres-")
+        self.data, self.log = f"{self.dir}/data", f"{self.dir}/server.log"
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        self.count = 0
+
+    def _run(self, *cmd: str) -> None:
+        import subprocess
+
+        prefix = ["runuser", "-u", "postgres", "--"] if self.as_postgres else []
+        subprocess.run(
+            [*prefix, *cmd], check=True, stdin=subprocess.DEVNULL, capture_output=True, timeout=120
+        )
+
+    def start(self) -> None:
+        import os
+        import shutil
+
+        if self.as_postgres:
+            shutil.chown(self.dir, "postgres", "postgres")
+        os.chmod(self.dir, 0o755)
+        self._run(self.initdb, "-D", self.data, "-U", "postgres", "-A", "trust", "-E", "UTF8", "--no-sync")
+        self.resume()
+
+    def resume(self) -> None:
+        """Starts the server (again); ``-l`` keeps it off the caller's pipes."""
+        # fsync off: the cluster is thrown away, and a power cut is not what these tests simulate
+        options = (
+            f"-p {self.port} -c listen_addresses=127.0.0.1 -c unix_socket_directories='' "
+            "-c max_connections=300 -c fsync=off -c full_page_writes=off"
+        )
+        self._run(self.pg_ctl, "-D", self.data, "-l", self.log, "-o", options, "-w", "-t", "60", "start")
+
+    def stop(self, mode: str = "fast") -> None:
+        self._run(self.pg_ctl, "-D", self.data, "-m", mode, "-w", "stop")
+
+    def url(self, name: str = "postgres") -> str:
+        return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/{name}"
+
+    def admin(self, sql: str) -> None:
+        import psycopg
+
+        with psycopg.connect(self.url().replace("+psycopg", ""), autocommit=True) as conn:
+            conn.execute(sql)
+
+    def database(self) -> str:
+        """The URL of a new empty database."""
+        self.count += 1
+        name = f"t{self.count}"
+        self.admin(f"CREATE DATABASE {name}")
+        return self.url(name)
+
+    def drop(self, url: str) -> None:
+        self.admin(f"DROP DATABASE IF EXISTS {url.rsplit('/', 1)[1]} WITH (FORCE)")
+
+    def close(self) -> None:
+        import contextlib
+        import shutil
+        import subprocess
+
+        with contextlib.suppress(subprocess.CalledProcessError):  # not running
+            self.stop("immediate")
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def postgres() -> Any:
+    """The tests' PostgreSQL server, started once. Missing server programs skip the PostgreSQL cases, except
+    under CI (``CI`` set), where ``.ci/run`` installs them and their absence is a failure."""
+    import os
+
+    try:
+        server = PostgresServer()
+        import psycopg  # noqa: F401
+    except (FileNotFoundError, ImportError) as e:
+        if os.environ.get("CI"):
+            raise
+        pytest.skip(f"PostgreSQL cases skipped: {e}")
+    try:
+        server.start()
+    except BaseException:
+        server.close()
+        raise
+    yield server
+    server.close()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Any) -> Any:
+    """A fresh queue database, once as a SQLite file and once on the PostgreSQL server (a ``str``)."""
+    if request.param == "sqlite":
+        yield str(tmp_path / "q.sqlite")
+        return
+    server = request.getfixturevalue("postgres")
+    url = server.database()
+    yield url
+    server.drop(url)

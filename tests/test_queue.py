@@ -18,8 +18,9 @@ from rp_callback.window import Window
 
 
 @pytest.fixture
-def queue(tmp_path):
-    return FeedbackQueue(tmp_path / "q.sqlite")
+def queue(db_url):
+    """A fresh queue, once on a SQLite file and once on the PostgreSQL server (``conftest.db_url``)."""
+    return FeedbackQueue(db_url)
 
 
 def _fill(queue, n=5):
@@ -75,7 +76,7 @@ def test_lease_highest_priority_first_and_expiry(queue):
     assert queue.next_window("erin", lease_seconds=60) is None
 
 
-def test_labels_validated_durable_and_once(queue):
+def test_labels_validated_durable_and_once(queue, db_url):
     run, windows, ids = _fill(queue, 3)
     lid = queue.label(ids[0], 7, "alice", seconds=2.5)
     with pytest.raises(AlreadyLabelledError):
@@ -102,11 +103,11 @@ def test_labels_validated_durable_and_once(queue):
         "labels": 2,
     }
     # another connection (another process) sees the label at once
-    con = sqlite3.connect(queue.path)
-    assert con.execute(
-        "SELECT score, labeller, seconds FROM labels WHERE window_id = ?", (ids[0],)
-    ).fetchone() == (7.0, "alice", 2.5)
-    assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    other = FeedbackQueue(db_url, create=False)
+    stored = other.label_of(ids[0])
+    assert (stored.score, stored.labeller, stored.seconds) == (7.0, "alice", 2.5)
+    if queue.path is not None:
+        assert sqlite3.connect(queue.path).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
 
 def test_label_many_is_all_or_nothing(queue):
@@ -151,14 +152,20 @@ def test_unwritable_newer_and_corrupt_files_are_refused_untouched(tmp_path):
 def test_labels_commit_with_a_full_sync_and_leases_without(queue):
     from sqlalchemy import text
 
+    sync, labels, leases = (
+        ("PRAGMA synchronous", 2, 1)  # FULL, NORMAL
+        if queue.path is not None
+        else ("SHOW synchronous_commit", "on", "off")
+    )
     with queue.engine.connect() as conn:
-        assert conn.execute(text("PRAGMA synchronous")).scalar_one() == 2  # FULL
+        assert conn.execute(text(sync)).scalar_one() == labels
     with queue.fast_engine.connect() as conn:
-        assert conn.execute(text("PRAGMA synchronous")).scalar_one() == 1  # NORMAL
+        assert conn.execute(text(sync)).scalar_one() == leases
 
 
-def test_processes_opening_a_fresh_file_at_once_all_get_the_schema(tmp_path):
-    """A trainer and a web server often create the queue file at the same moment; neither may fail."""
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_processes_opening_a_fresh_file_at_once_all_get_the_schema(tmp_path, backend, request):
+    """A trainer and a web server often create the queue at the same moment; neither may fail."""
     import subprocess
     import sys
 
@@ -170,12 +177,16 @@ def test_processes_opening_a_fresh_file_at_once_all_get_the_schema(tmp_path):
         "while not go.exists(): pass\n"
         "FeedbackQueue(sys.argv[1]).ensure_run('r', env_id='FourRooms-v0', label_budget=1)\n"
     )
-    n = 6
+    n = 6 if backend == "sqlite" else 4  # a server round: one fresh database
     ready = [tmp_path / f"ready{i}" for i in range(n)]
     procs = []
-    for rnd in range(2):
+    for rnd in range(2 if backend == "sqlite" else 1):
         go = tmp_path / f"go{rnd}"
-        path = tmp_path / f"q{rnd}.sqlite"
+        path = (
+            str(tmp_path / f"q{rnd}.sqlite")
+            if backend == "sqlite"
+            else request.getfixturevalue("postgres").database()
+        )
         for r in ready:
             r.unlink(missing_ok=True)
         procs = [
@@ -232,6 +243,52 @@ def test_a_run_name_is_created_once_and_its_budget_is_enforced_in_the_queue(queu
     assert queue.enqueue(run, windows, [0.0] * 5) == [] and queue.counts(run)["pending"] == 7
     with pytest.raises(UnknownRunError):
         queue.enqueue(999, windows, [0.0] * 5)
+
+
+def test_concurrent_labellers_each_get_a_window_of_their_own(queue, db_url):
+    """Leases are taken atomically: labellers asking at the same instant, each with a connection of their own
+    (as web workers and processes are), never get the same window, and every window goes to someone."""
+    import threading
+
+    run = queue.ensure_run("r", env_id="FourRooms-v0")
+    ids = queue.enqueue(run, random_four_rooms_windows(24), priorities=[0.0] * 24)
+    queues = [FeedbackQueue(db_url, create=False) for _ in range(6)]
+    got: list[int] = []
+    start = threading.Barrier(len(queues))
+
+    def labeller(q, who):
+        start.wait()
+        for _ in range(4):
+            got.append(q.next_window(f"{who}-{_}", lease_seconds=60))
+
+    threads = [threading.Thread(target=labeller, args=(q, f"l{i}")) for i, q in enumerate(queues)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert sorted(got) == sorted(ids)
+    assert queue.next_window("late") is None
+
+
+def test_trainers_of_one_run_never_queue_more_than_its_budget_together(queue, db_url):
+    import threading
+
+    run = queue.create_run("shared", label_budget=17)
+    queues = [FeedbackQueue(db_url, create=False) for _ in range(5)]
+    start = threading.Barrier(len(queues))
+    added: list[int] = []
+
+    def trainer(q, seed):
+        start.wait()
+        for k in range(3):
+            added.extend(q.enqueue(run, random_four_rooms_windows(2, seed=seed * 10 + k), [0.0, 0.0]))
+
+    threads = [threading.Thread(target=trainer, args=(q, i)) for i, q in enumerate(queues)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert len(added) == len(set(added)) == 17 == queue.asked(run) == queue.counts(run)["pending"]
 
 
 def test_a_schema_1_file_gets_each_runs_spent_budget(tmp_path):

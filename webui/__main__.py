@@ -1,5 +1,8 @@
 """Serve the labelling page: ``python -m webui --db runs/rooms/feedback.sqlite [--host 127.0.0.1] [--port 8000]``.
 
+``--db`` is the queue file, or a database URL (``postgresql+psycopg://user@host:5432/db``) that many trainers
+write; ``--workers N`` serves from N processes, which share one GIF cache in the queue.
+
 Installed, the same is ``trajectory-feedback serve --db ...`` (``trajectory-feedback --version`` prints the
 package's version). The token can come from the environment (``WEBUI_TOKEN``) instead of ``--token``, which
 keeps it out of ``ps``.
@@ -8,12 +11,15 @@ keeps it out of ``ps``.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
+from typing import Any
 
 from rp_callback import __version__
 
 WEB_MODULES = {"fastapi", "jinja2", "pydantic", "pydantic_settings", "starlette", "uvicorn"}
+WORKER_SETTINGS = "TRAJECTORY_FEEDBACK_WORKER_SETTINGS"  # how --workers hands the settings to each process
 WEB_EXTRA = (
     'the labelling page needs the web extra: pip install "trajectory-feedback[web]" (".[web]" in a checkout)'
 )
@@ -22,7 +28,13 @@ WEB_EXTRA = (
 def parse_args(argv: list[str] | None = None, prog: str = "python -m webui") -> dict[str, object]:
     """The command line as ``Settings`` fields (only those given, so ``WEBUI_*`` variables fill the rest)."""
     p = argparse.ArgumentParser(prog=prog, description=__doc__)
-    p.add_argument("--db", required=True, help="the SQLite queue file the trainer writes")
+    p.add_argument(
+        "--db",
+        required=True,
+        help="the queue the trainers write: a SQLite file, or a database URL "
+        "(postgresql+psycopg://user:password@host:5432/db)",
+    )
+    p.add_argument("--workers", type=int, help="server processes (default 1); they share the GIF cache")
     p.add_argument("--host", help="address to bind (default 127.0.0.1; anything else needs --token)")
     p.add_argument("--port", type=int, help="TCP port (default 8000)")
     p.add_argument("--token", help="labeller token required on scores (or set WEBUI_TOKEN)")
@@ -66,15 +78,47 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
         msgs = "; ".join(str(err["msg"]).removeprefix("Value error, ") for err in e.errors())
         print(f"{prog}: {msgs}", file=sys.stderr)
         return 2
+    from rp_callback.db import QueueFileError, describe
+
     try:
-        app = create_app(settings)
-    except PluginError as e:
+        app = create_app(settings)  # in this process too: a bad plug-in or database stops here, once
+    except (PluginError, QueueFileError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
-    print(f"labelling page: http://{settings.host}:{settings.port}/  (queue {settings.db})", flush=True)
+    shown = describe(settings.db)
+    print(f"labelling page: http://{settings.host}:{settings.port}/  (queue {shown})", flush=True)
     access_log = log_level in ("info", "debug", "trace")
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level, access_log=access_log)
+    run: dict[str, Any] = dict(
+        host=settings.host, port=settings.port, log_level=log_level, access_log=access_log
+    )
+    if settings.workers == 1:
+        uvicorn.run(app, **run)
+        return 0
+    app.state.queue.engine.dispose()  # each worker opens its own connections
+    app.state.queue.fast_engine.dispose()
+    os.environ[WORKER_SETTINGS] = json.dumps(_plain(settings))  # the environment: the token stays out of ps
+    uvicorn.run("webui.__main__:worker_app", factory=True, workers=settings.workers, **run)
     return 0
+
+
+def _plain(settings: Any) -> dict[str, Any]:
+    """The settings as JSON-able values, the token in clear (``model_dump`` would mask it)."""
+    values = settings.model_dump(mode="json")
+    values["token"] = None if settings.token is None else settings.token.get_secret_value()
+    return values
+
+
+def worker_app() -> Any:
+    """The app of one ``--workers`` process, from the settings ``main`` put in the environment."""
+    from webui.app import create_app
+    from webui.settings import Settings
+
+    raw = os.environ.get(WORKER_SETTINGS)
+    if raw is None:
+        raise RuntimeError(
+            f"worker_app is started by `python -m webui --workers N`, which sets {WORKER_SETTINGS}"
+        )
+    return create_app(Settings(**json.loads(raw)))
 
 
 def cli(argv: list[str] | None = None) -> int:

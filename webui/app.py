@@ -160,7 +160,7 @@ def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> 
                 "token_required": settings.token is not None,
                 "poll_ms": int(settings.poll_seconds * 1000),
                 "run": settings.run,
-                "db_name": settings.db.name,
+                "db_name": queue.short_name,
             },
         )
 

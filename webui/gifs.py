@@ -1,39 +1,21 @@
-"""Each window's replay GIF: built by its renderer on first request, then kept in the queue file.
+"""Each window's replay GIF: built by its renderer on first request, then kept in the queue's database, so
+every web worker serves the one GIF built once.
 
-Also what the page shows about a window (``view``), read from the same columns and the run's stored config
-(its task and env spec).
+Also what the page shows about a window (``view``), read through the queue's API (``window_meta``,
+``run_config``) like everything else the page reads.
 """
 
 from __future__ import annotations
 
-import json
 import threading
-import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import text
-from sqlalchemy.dialects.sqlite import insert
-
 from labeller.render import NoRendererError, Rendered, RenderRequest, real_states
 from labeller.renderers import Renderer, RendererRegistry
 from rp_callback.capture import ENV
-from rp_callback.queue import FeedbackQueue, UnknownWindowError, from_npy
-from rp_callback.tables import GifRow
-
-# Only the columns a GIF or the page needs; the window's truth is never read here.
-META = text(
-    "SELECT w.run_id, w.length, w.lease_expires, w.env_id, r.env_id, w.render_kind, "
-    "w.render_states IS NOT NULL, w.episode_step, w.episode_end, r.name, g.key, g.legend, g.context_frames "
-    "FROM windows AS w JOIN runs AS r ON r.id = w.run_id LEFT JOIN gifs AS g ON g.window_id = w.id "
-    "WHERE w.id = :id"
-)
-ARRAYS = text(
-    "SELECT render_states, mask, actions, obs, next_obs, context_states FROM windows WHERE id = :id"
-)
-CACHED_GIF = text("SELECT gif FROM gifs WHERE window_id = :id AND key = :key")
-RUN_CONFIG = text("SELECT config_json FROM runs WHERE id = :id")
+from rp_callback.queue import FeedbackQueue, UnknownWindowError, WindowMeta
 
 
 @dataclass(frozen=True)
@@ -49,22 +31,6 @@ class WindowView:
     task: str | None
     episode_step: int | None
     episode_end: bool | None
-    context_frames: int
-
-
-@dataclass(frozen=True)
-class _Meta:
-    run_id: int
-    length: int
-    lease_expires: float | None
-    env_id: str
-    kind: str
-    has_states: bool
-    episode_step: int | None
-    episode_end: bool | None
-    run: str
-    cached_key: str | None
-    legend: str
     context_frames: int
 
 
@@ -156,7 +122,7 @@ class GifStore:
             context_frames=built.context_frames,
         )
 
-    def _get(self, window_id: int) -> tuple[_Meta, _Built]:
+    def _get(self, window_id: int) -> tuple[WindowMeta, _Built]:
         meta = self._meta(window_id)
         failed = self.failed.get(window_id)
         if failed is not None:
@@ -180,46 +146,26 @@ class GifStore:
                 while len(self._memory) > self.memory_items:
                     self._memory.popitem(last=False)
 
-    def _meta(self, window_id: int) -> _Meta:
-        with self.queue.engine.connect() as conn:
-            row = conn.execute(META, {"id": window_id}).first()
-        if row is None:
+    def _meta(self, window_id: int) -> WindowMeta:
+        meta = self.queue.window_meta(window_id)
+        if meta is None:
             raise UnknownWindowError(f"no window with id {window_id}")
-        run_id, length, lease, w_env, r_env, kind, has, ep_step, ep_end, run, key, legend, ctx = row
-        return _Meta(
-            run_id,
-            length,
-            lease,
-            w_env or r_env,
-            kind or ENV,
-            bool(has),
-            ep_step,
-            None if ep_end is None else bool(ep_end),
-            run,
-            key,
-            legend or "",
-            int(ctx or 0),
-        )
+        return meta
 
     def _config(self, run_id: int) -> dict[str, Any]:
         """The run's stored config (its task and env spec); a run's config never changes once written."""
         if run_id not in self._configs:
-            with self.queue.engine.connect() as conn:
-                raw = conn.execute(RUN_CONFIG, {"id": run_id}).scalar_one_or_none()
-            try:
-                self._configs[run_id] = json.loads(raw or "{}")
-            except ValueError:
-                self._configs[run_id] = {}
+            self._configs[run_id] = self.queue.run_config(run_id)
         return self._configs[run_id]
 
-    def _cached_or_built(self, window_id: int, meta: _Meta) -> _Built:
-        renderer = self.renderers.renderer_for(meta.kind, meta.env_id, meta.has_states)
+    def _cached_or_built(self, window_id: int, meta: WindowMeta) -> _Built:
+        kind = meta.render_kind or ENV
+        renderer = self.renderers.renderer_for(kind, meta.env_id, meta.has_render_states)
         key = self.key(renderer)
-        if meta.cached_key == key:
-            with self.queue.engine.connect() as conn:
-                cached = conn.execute(CACHED_GIF, {"id": window_id, "key": key}).scalar_one_or_none()
+        if meta.gif_key == key:
+            cached = self.queue.cached_gif(window_id, key)  # built by this worker or another
             if cached is not None:
-                return _Built(bytes(cached), meta.legend, meta.context_frames)
+                return _Built(cached, meta.gif_legend, meta.gif_context_frames)
         request = self._request(window_id, meta)
         try:
             rendered = renderer(request)
@@ -237,33 +183,22 @@ class GifStore:
         self._store(window_id, key, built)
         return built
 
-    def _request(self, window_id: int, meta: _Meta) -> RenderRequest:
-        with self.queue.engine.connect() as conn:
-            row = conn.execute(ARRAYS, {"id": window_id}).one()
-        states, mask_b, actions, obs, next_obs, context = row
-        mask = from_npy(mask_b).astype(bool)
+    def _request(self, window_id: int, meta: WindowMeta) -> RenderRequest:
+        arrays = self.queue.replay_arrays(window_id)
+        mask = arrays.mask.astype(bool)
         return RenderRequest(
-            states=real_states(None if states is None else from_npy(states), mask),
+            states=real_states(arrays.render_states, mask),
             mask=mask,
             env_id=meta.env_id,
             env_spec=self._config(meta.run_id).get("env_spec"),
-            kind=meta.kind,
-            actions=from_npy(actions)[mask],
-            obs=from_npy(obs)[mask],
-            next_obs=from_npy(next_obs)[mask],
-            context=None if context is None else from_npy(context),
+            kind=meta.render_kind or ENV,
+            actions=arrays.actions[mask],
+            obs=arrays.obs[mask],
+            next_obs=arrays.next_obs[mask],
+            context=arrays.context_states,
             episode_step=meta.episode_step,
         )
 
     def _store(self, window_id: int, key: str, built: _Built) -> None:
-        now = time.time()
-        values = {
-            "key": key,
-            "gif": built.gif,
-            "legend": built.legend,
-            "context_frames": built.context_frames,
-        }
-        stmt = insert(GifRow).values(window_id=window_id, created_at=now, **values)
-        stmt = stmt.on_conflict_do_update(index_elements=["window_id"], set_={**values, "created_at": now})
-        with self._write_lock, self.queue.engine.begin() as conn:
-            conn.execute(stmt)
+        with self._write_lock:
+            self.queue.store_gif(window_id, key, built.gif, built.legend, built.context_frames)

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import ipaddress
-from pathlib import Path
+import os
+from typing import Any
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from rp_callback.db import QueueFileError, database
 
 
 def is_loopback(host: str) -> bool:
@@ -27,7 +30,10 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="WEBUI_", frozen=True, extra="forbid")
 
-    db: Path = Field(description="the SQLite queue file the trainer writes (created if missing)")
+    db: str = Field(
+        description="the queue the trainers write: a SQLite file (created if missing) or a database URL "
+        "(postgresql+psycopg://user:password@host:5432/db)"
+    )
     host: str = Field("127.0.0.1", description="address to bind; anything but loopback needs a token")
     port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
     token: SecretStr | None = Field(
@@ -51,6 +57,26 @@ class Settings(BaseSettings):
     poll_seconds: float = Field(
         2.0, gt=0, description="page: wait before asking again when nothing is queued"
     )
+
+    workers: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="server processes (uvicorn workers); they share the GIF cache in the queue",
+    )
+
+    @field_validator("db", mode="before")
+    @classmethod
+    def _db_is_a_file_or_a_url(cls, value: Any) -> Any:
+        value = os.fspath(value) if isinstance(value, os.PathLike) else value
+        if isinstance(value, str):
+            if not value.strip():
+                raise ValueError("db must not be empty: pass the queue file or a database URL")
+            try:
+                database(value)  # an unknown URL scheme or a missing driver is reported here, before serving
+            except QueueFileError as e:
+                raise ValueError(str(e)) from e
+        return value
 
     @model_validator(mode="after")
     def _exposure_needs_token(self) -> Settings:

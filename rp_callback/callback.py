@@ -157,7 +157,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.run_name = run_name
         self.queue = self._open_queue(db)
         if checkpoint_path is None and self.queue is not None:
-            checkpoint_path = self.queue.path.parent / "rp.pt"
+            if self.queue.path is None and self.train_reward_model:
+                raise ValueError(
+                    f"db={self.queue.where!r} is a database server, so there is no folder to save the reward "
+                    "model beside: pass checkpoint_path=... (a file of this run's own)"
+                )
+            checkpoint_path = None if self.queue.path is None else self.queue.path.parent / "rp.pt"
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         self.resume = resume
         if resume and self.reward_model is None and self.checkpoint_path and self.checkpoint_path.is_file():
@@ -198,7 +203,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         row = self.queue.run(self.run_name)
         if row is not None:
             raise ValueError(
-                f"{self.queue.path} already holds a run named {self.run_name!r} ({row.asked} windows queued): "
+                f"{self.queue.where} already holds a run named {self.run_name!r} ({row.asked} windows queued): "
                 f"pass resume=True to continue it, or a new run_name=... (or another db) to start a fresh run"
             )
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
@@ -373,7 +378,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         for key, mine in {**config, "env_id": self.env_id, "label_budget": self.config.label_budget}.items():
             if key in stored and stored[key] != mine and not (key == "env_id" and not (mine and stored[key])):
                 raise ValueError(
-                    f"run {self.run_name!r} in {self.queue.path} was recorded with {names.get(key, key)} "
+                    f"run {self.run_name!r} in {self.queue.where} was recorded with {names.get(key, key)} "
                     f"{stored[key]}, but this callback has {mine}: resume it with the same settings and env, "
                     "or start a fresh run under a new run_name"
                 )

@@ -80,10 +80,13 @@ def make_feedback(
         fields: the names of its fields that are the callback's options under the same name
             (``FeedbackConfig`` and ``RewardNetConfig`` fields, ``seed``...); the others the study passes
             in ``options``, where it renames or converts them.
-        run_dir: the run's folder, where the label queue ``feedback.sqlite`` and the reward model ``rp.pt``
-            go; None with a frozen ``reward_model=`` in ``options`` (offline: nothing is collected).
+        run_dir: the run's folder, where the label queue ``feedback.sqlite`` (unless ``options`` has a
+            ``db=``: a file or a database URL) and the reward model ``rp.pt`` go; None with a frozen
+            ``reward_model=`` in ``options`` (offline: nothing is collected).
         options: the callback's other arguments (``scorer``, ``label_budget``, ``run_name``, ...).
     """
     settings = {name: getattr(args, name) for name in fields}
-    db = None if run_dir is None else run_dir / "feedback.sqlite"
+    db = options.pop("db", None) or (None if run_dir is None else run_dir / "feedback.sqlite")
+    if run_dir is not None:  # beside a queue file, and in the run's folder with a database server
+        options.setdefault("checkpoint_path", run_dir / "rp.pt")
     return TrajectoryFeedbackCallback(db=db, **{**settings, **options})

@@ -84,6 +84,7 @@ class Args:
     reward_model: str = ""  # path to a frozen rp.pt: offline mode
     name: str = ""  # run directory name under --runs (default from the settings)
     runs: str = "runs"
+    db: str = ""  # the label queue: a file or a database URL (postgresql+psycopg://...); "": <run dir>/feedback.sqlite
     progress_bar: bool = True
     fresh: bool = False  # delete an existing run directory first
     resume: bool = False  # continue runs/<name>/: its PPO checkpoint, label queue and reward model
@@ -192,6 +193,7 @@ def feedback_callback(a: Args, out: Path) -> TrajectoryFeedbackCallback | None:
         resume=a.resume,
         label_budget=a.budget,
         run_name=out.name,
+        db=a.db or None,
         prior_scale=None if a.prior_scale < 0 else a.prior_scale,
         task=rubric.TASK,  # what the page tells the people scoring, with three examples
         rubric=rubric.RUBRIC,

@@ -123,6 +123,29 @@ class Renderer(Protocol):
     def __call__(self, request: RenderRequest) -> Rendered: ...
 
 
+def draw_gif(
+    renderer: Renderer, request: RenderRequest, frame_ms: int, last_frame_ms: int, after: str = ""
+) -> tuple[bytes, Rendered]:
+    """``renderer``'s GIF of ``request`` and what it returned.
+
+    Raises:
+        NoRendererError: the renderer cannot draw it, or it has a bug (it raised, or returned something that
+            is not a ``Rendered``): a plug-in's bug costs one picture, not the page. ``after`` ends the message.
+    """
+    try:
+        rendered = renderer(request)
+        if not isinstance(rendered, Rendered):
+            raise TypeError(f"it returned {type(rendered).__name__}, not labeller.renderers.Rendered")
+        return rendered.to_gif(frame_ms, last_frame_ms), rendered
+    except NoRendererError:
+        raise
+    except Exception as e:
+        raise NoRendererError(
+            f"renderer {renderer.name!r} for env {request.env_id!r} failed: {e!r}; fix the renderer (or its "
+            f"plug-in) and restart the page{after}"
+        ) from e
+
+
 def durations(n: int, frame_ms: int, last_frame_ms: int) -> list[int]:
     """Per-frame GIF delays: ``frame_ms`` each, the last one held ``last_frame_ms`` (at least ``frame_ms``)."""
     return [frame_ms] * (n - 1) + [max(frame_ms, last_frame_ms)]

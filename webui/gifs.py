@@ -12,7 +12,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
-from labeller.render import NoRendererError, Rendered, RenderRequest, real_states
+from labeller.render import NoRendererError, RenderRequest, draw_gif, real_states
 from labeller.renderers import Renderer, RendererRegistry
 from rp_callback.capture import ENV
 from rp_callback.queue import FeedbackQueue, UnknownWindowError, WindowMeta
@@ -167,18 +167,8 @@ class GifStore:
             if cached is not None:
                 return _Built(cached, meta.gif_legend, meta.gif_context_frames)
         request = self._request(window_id, meta)
-        try:
-            rendered = renderer(request)
-            if not isinstance(rendered, Rendered):
-                raise TypeError(f"it returned {type(rendered).__name__}, not labeller.renderers.Rendered")
-            data = rendered.to_gif(self.frame_ms, self.last_frame_ms)
-        except NoRendererError:
-            raise
-        except Exception as e:  # a plug-in's bug must cost one window, not the page
-            raise NoRendererError(
-                f"renderer {renderer.name!r} for env {meta.env_id!r} failed: {e!r}; fix the renderer (or its "
-                "plug-in) and restart the page; the window stays in the queue"
-            ) from e
+        after = "; the window stays in the queue"
+        data, rendered = draw_gif(renderer, request, self.frame_ms, self.last_frame_ms, after)
         built = _Built(data, rendered.legend, int(rendered.context_frames))
         self._store(window_id, key, built)
         return built

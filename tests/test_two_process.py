@@ -1,5 +1,6 @@
-"""The trainer and the web server as separate processes over one SQLite file; a scripted client scores windows
-over HTTP as they appear (the callback in human mode, ``scorer=None``), and the trainer uses those labels."""
+"""The trainer and the web server as separate processes over one queue (a SQLite file, or a PostgreSQL
+database); a scripted client scores windows over HTTP as they appear (the callback in human mode,
+``scorer=None``), and the trainer uses those labels."""
 
 import csv
 import os
@@ -40,12 +41,15 @@ def _wait_until_up(client: httpx.Client, server: subprocess.Popen, timeout: floa
 
 
 @pytest.mark.slow
-def test_trainer_uses_labels_scored_over_http(tmp_path):
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_trainer_uses_labels_scored_over_http(tmp_path, backend, request):
     runs, port = tmp_path / "runs", _free_port()
-    db = runs / "t" / "feedback.sqlite"
+    db = str(runs / "t" / "feedback.sqlite")
+    if backend == "postgresql":
+        db = request.getfixturevalue("postgres").database()
     logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("web", "trainer")}  # noqa: SIM115
     web = subprocess.Popen(
-        [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port), "--renderer", RENDERERS],
+        [sys.executable, "-m", "webui", "--db", db, "--port", str(port), "--renderer", RENDERERS],
         cwd=ROOT,
         stdout=logs["web"],
         stderr=subprocess.STDOUT,
@@ -77,6 +81,8 @@ def test_trainer_uses_labels_scored_over_http(tmp_path):
                     str(runs),
                     "--name",
                     "t",
+                    "--db",
+                    db,
                 ],
                 cwd=ROOT,
                 stdout=logs["trainer"],
@@ -169,7 +175,7 @@ def test_demo_stops_both_processes_on_ctrl_c_and_keeps_the_run(tmp_path):
                 == 201
             )
         demo.send_signal(signal.SIGINT)
-        assert demo.wait(30) == 130
+        assert demo.wait(30) == 0  # stopping the demo is how it is used: not an error
     finally:
         if demo.poll() is None:
             demo.kill()

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -21,6 +21,7 @@ from rp_callback.queue import FeedbackQueue
 from webui.api import router
 from webui.deps import SettingsDep
 from webui.gifs import GifStore
+from webui.intro import Intros
 from webui.settings import Settings
 
 HERE = Path(__file__).parent
@@ -145,6 +146,7 @@ def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> 
         memory_items=settings.gif_memory_items,
         write_lock=app.state.write_lock,
     )
+    app.state.intros = Intros(app.state.gifs)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_middleware(BodyLimit)
     app.include_router(router)
@@ -163,5 +165,9 @@ def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> 
                 "db_name": queue.short_name,
             },
         )
+
+    @app.get("/favicon.ico", include_in_schema=False)
+    def favicon() -> FileResponse:  # browsers ask for it whatever the page links
+        return FileResponse(HERE / "static" / "favicon.svg", media_type="image/svg+xml")
 
     return app

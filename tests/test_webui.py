@@ -55,8 +55,8 @@ def test_next_gives_the_highest_priority_window_and_no_truth(client, queue):
     win = _next(client)
     assert win["id"] == 4  # priority 0.9
     assert set(win) == {
-        *("id", "run_id", "run", "length", "gif_url", "lease_expires", "legend", "task"),
-        *("episode_step", "episode_end", "context_frames"),
+        *("id", "run_id", "run", "length", "gif_url", "lease_expires", "legend", "task", "rubric"),
+        *("examples", "episode_step", "episode_end", "context_frames"),
     }
     assert win["run"] == "rooms" and win["task"] is None and win["context_frames"] == 0
     assert win["length"] == queue.window(4).length
@@ -216,10 +216,21 @@ def test_stats_say_when_the_trainer_waits_and_when_the_run_has_finished(client, 
     queue.record_figures(1, 500, {"waiting_for_labels": 6.0, "labels_used": 3.0})
     s = client.get("/api/stats").json()
     assert s["waiting_for_labels"] and s["labels_used"] == 3 and 0 <= s["trainer_seen_s"] < 5
+    held = _next(client)["id"]
     queue.finish_run(1)
     s = client.get("/api/stats").json()
     assert s["finished"] and not s["waiting_for_labels"]
-    assert _next(client) is None  # a finished run's windows are offered no more
+    assert _next(client) is None  # a finished run's windows are offered no more ...
+    assert (s["pending"], s["leased"]) == (0, 0)  # ... so none of them is waiting or being scored
+    assert queue.counts(1)["pending"] == 5 and queue.window_row(held).status == "leased"
+
+
+def test_a_finished_run_leaves_the_waiting_windows_of_a_live_one_counted(client, queue):
+    live = queue.ensure_run("live")
+    queue.enqueue(live, random_four_rooms_windows(2, seed=5), [0.1, 0.2])
+    queue.finish_run(1)
+    s = client.get("/api/stats").json()
+    assert (s["pending"], s["finished"]) == (2, False)
 
 
 def test_run_scope(db, queue):
@@ -289,3 +300,44 @@ def test_oversized_bodies_are_refused(client, queue):
     assert res.status_code == 413 and "bytes" in res.json()["detail"]
     assert queue.counts()["labels"] == 0
     assert client.post(f"/api/windows/{wid}/label", json={"score": 7, "labeller": "eve"}).status_code == 201
+
+
+def test_a_run_says_what_good_means_with_example_windows_drawn_like_its_own(db):
+    from experiments import four_rooms_rubric as rubric
+
+    q = FeedbackQueue(db)
+    examples = [e.to_json() for e in rubric.examples(10)]
+    assert [e["score"] for e in examples] == [10.0, 6.0, 1.0] and all("truth" not in e for e in examples)
+    config = {"task": rubric.TASK, "rubric": rubric.RUBRIC, "examples": examples}
+    run = q.create_run("rooms", env_id="FourRooms-v0", label_budget=5, config=config)
+    q.enqueue(run, random_four_rooms_windows(1), [0.5])
+    client = _client(db)
+    win = _next(client)
+    assert (win["task"], win["rubric"], win["examples"]) == (rubric.TASK, rubric.RUBRIC, 3)
+    info = client.get(f"/api/runs/{run}").json()
+    assert (info["name"], info["task"], info["rubric"], info["finished"]) == (
+        "rooms",
+        rubric.TASK,
+        rubric.RUBRIC,
+        False,
+    )
+    assert [(e["index"], e["score"]) for e in info["examples"]] == [(0, 10.0), (1, 6.0), (2, 1.0)]
+    assert "5 or 6" in info["rubric"] and "door" in info["examples"][0]["why"]
+    gif = client.get(info["examples"][0]["gif_url"])
+    assert gif.status_code == 200 and gif.headers["content-type"] == "image/gif"
+    assert Image.open(io.BytesIO(gif.content)).n_frames == 11  # the start, then each of its 10 steps
+    assert client.get(f"/api/runs/{run}/examples/3/gif").status_code == 404
+    assert client.get("/api/runs/99").status_code == 404
+    assert _client(db, run="other").get(f"/api/runs/{run}").status_code == 404  # not served there
+
+
+def test_a_run_without_a_rubric_has_no_examples(client, queue):
+    info = client.get("/api/runs/1").json()
+    assert (info["task"], info["rubric"], info["examples"]) == (None, None, [])
+    assert _next(client)["examples"] == 0
+
+
+def test_the_favicon_is_served_and_linked(client):
+    res = client.get("/favicon.ico")
+    assert res.status_code == 200 and res.headers["content-type"].startswith("image/svg+xml")
+    assert 'rel="icon"' in client.get("/").text

@@ -3,20 +3,24 @@
 from __future__ import annotations
 
 from dataclasses import asdict
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, HTTPException, Response
+from fastapi import APIRouter, Depends, HTTPException, Request, Response
+from fastapi import Path as FastPath
 from starlette.concurrency import run_in_threadpool
 
 from labeller.render import NoRendererError
-from rp_callback.queue import AlreadyLabelledError, InvalidScoreError, UnknownWindowError
+from rp_callback.queue import AlreadyLabelledError, InvalidScoreError, UnknownRunError, UnknownWindowError
 from webui.deps import GifsDep, QueueDep, RunDep, SettingsDep, WriteLockDep, require_token
+from webui.intro import Intros
 from webui.schemas import (
     ErrorOut,
+    ExampleOut,
     LabelIn,
     LabelOut,
     NextIn,
     NextOut,
+    RunOut,
     SkipIn,
     SkipOut,
     StatsOut,
@@ -38,6 +42,14 @@ GIF_CACHE = "private, max-age=86400"  # a window's GIF never changes once built
 MAX_PASSED_OVER = 20  # windows that cannot be shown, passed over in one request (the rest: at the next)
 
 
+async def get_intros(request: Request) -> Intros:
+    """The app's run introductions (task, rubric, example windows)."""
+    return request.app.state.intros
+
+
+IntrosDep = Annotated[Intros, Depends(get_intros)]
+
+
 def _unknown(window_id: int) -> HTTPException:
     return HTTPException(404, f"no window with id {window_id}; ask POST /api/next for a window to score")
 
@@ -52,7 +64,13 @@ def _labelled(window_id: int) -> HTTPException:
     "/next", dependencies=[Depends(require_token)], responses={**MALFORMED, **TOKEN}, summary="Next window"
 )
 def next_window(
-    body: NextIn, queue: QueueDep, gifs: GifsDep, settings: SettingsDep, run_id: RunDep, writes: WriteLockDep
+    body: NextIn,
+    queue: QueueDep,
+    gifs: GifsDep,
+    intros: IntrosDep,
+    settings: SettingsDep,
+    run_id: RunDep,
+    writes: WriteLockDep,
 ) -> NextOut:
     """Leases the most uncertain waiting window to the labeller (or returns the one they already hold).
 
@@ -74,7 +92,13 @@ def next_window(
                 queue.release(window_id, body.labeller)
             unshown.append(Unshown(id=window_id, detail=str(e)))
             continue
-        window = WindowOut(**asdict(view), gif_url=f"/api/windows/{window_id}/gif")
+        intro = intros.run(view.run_id)
+        window = WindowOut(
+            **asdict(view),
+            gif_url=f"/api/windows/{window_id}/gif",
+            rubric=intro.rubric or None,
+            examples=len(intro.examples),
+        )
         return NextOut(window=window, retry_after_s=settings.poll_seconds, unshown=unshown)
     return NextOut(window=None, retry_after_s=settings.poll_seconds, unshown=unshown)
 
@@ -167,3 +191,57 @@ def skip_window(window_id: WindowId, body: SkipIn, queue: QueueDep, writes: Writ
 def stats(queue: QueueDep, settings: SettingsDep, run_id: RunDep) -> StatsOut:
     """Labelled, pending and budget, labels per minute, and the trainer's latest RP figures (no ground truth)."""
     return page_stats(queue, run_id, settings.run)
+
+
+def _served_run(run_id: int, served: int | None, intros: Intros) -> Any:
+    """The run's introduction, or 404 when the app does not serve it (``--run`` names another)."""
+    try:
+        if served is not None and run_id != served:
+            raise UnknownRunError(run_id)
+        return intros.run(run_id)
+    except UnknownRunError as e:
+        raise HTTPException(
+            404, f"no run with id {run_id} is served here; a window's run_id names its run"
+        ) from e
+
+
+RunId = Annotated[int, FastPath(ge=0, le=2**63 - 1, description="a run id, as a window's run_id gives it")]
+
+
+@router.get(
+    "/runs/{run_id}", responses={**NOT_FOUND, **MALFORMED}, summary="A run's task, rubric and examples"
+)
+def run_intro(run_id: RunId, queue: QueueDep, intros: IntrosDep, served: RunDep) -> RunOut:
+    """What a labeller is told before scoring the run's windows: what good behaviour is, how to score a
+    window, and example windows with the score each deserves."""
+    intro = _served_run(run_id, served, intros)
+    row = next((r for r in queue.runs() if r.id == run_id), None)
+    return RunOut(
+        id=run_id,
+        name=intro.name,
+        task=intro.task or None,
+        rubric=intro.rubric or None,
+        finished=row is not None and row.finished_at is not None,
+        examples=[
+            ExampleOut(index=i, score=e.score, why=e.why, gif_url=f"/api/runs/{run_id}/examples/{i}/gif")
+            for i, e in enumerate(intro.examples)
+        ],
+    )
+
+
+@router.get(
+    "/runs/{run_id}/examples/{index}/gif",
+    response_class=Response,
+    responses={200: {"content": {"image/gif": {}}, "description": "a looping GIF"}, **NOT_FOUND, **MALFORMED},
+    summary="An example window's GIF",
+)
+async def example_gif(
+    run_id: RunId, index: Annotated[int, FastPath(ge=0, le=1000)], intros: IntrosDep, served: RunDep
+) -> Response:
+    """An example window of the run, drawn as the run's own windows are."""
+    await run_in_threadpool(_served_run, run_id, served, intros)
+    try:
+        data = await run_in_threadpool(intros.example_gif, run_id, index)
+    except (IndexError, NoRendererError) as e:
+        raise HTTPException(404, str(e)) from e
+    return Response(content=data, media_type="image/gif", headers={"Cache-Control": GIF_CACHE})

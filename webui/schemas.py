@@ -120,6 +120,12 @@ class WindowOut(BaseModel):
     lease_expires: float | None = Field(description="unix time when the window returns to the pool")
     legend: str = Field(description="what the GIF shows")
     task: str | None = Field(None, description="what good behaviour is in this run, as the trainer stated it")
+    rubric: str | None = Field(
+        None, description="how to score a window of this run, as the trainer stated it"
+    )
+    examples: int = Field(
+        0, description="example windows of this run with their scores (GET /api/runs/{run_id})"
+    )
     episode_step: int | None = Field(
         None, description="the window's first step within its episode (0: first)"
     )
@@ -127,6 +133,26 @@ class WindowOut(BaseModel):
     context_frames: int = Field(
         0, description="leading GIF frames (faded) that show the steps before the window"
     )
+
+
+class ExampleOut(BaseModel):
+    """An example window shown before the first real one, with the score it deserves."""
+
+    index: int
+    score: float = Field(description="the score the window deserves under the run's rubric, 1..10")
+    why: str
+    gif_url: str
+
+
+class RunOut(BaseModel):
+    """What the page tells a labeller about a run before they score its windows."""
+
+    id: int
+    name: str
+    task: str | None = Field(description="what good behaviour is in this run")
+    rubric: str | None = Field(description="how to score a window: what deserves a high, low or middle score")
+    finished: bool = Field(description="the run has finished training: its windows are offered no more")
+    examples: list[ExampleOut]
 
 
 class Unshown(BaseModel):

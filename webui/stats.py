@@ -15,10 +15,10 @@ from rp_callback.tables import LabelRow
 from webui.schemas import Metric, StatsOut
 
 PAGE_METRICS: dict[str, str] = {
-    "rp_val_loss": "RP validation loss",
-    "rp_train_loss": "RP training loss",
-    "fits": "RP fits",
-    "windows_queued": "windows queued",
+    "rp_val_loss": "error on held-out labels",
+    "rp_train_loss": "error on its training labels",
+    "fits": "times refit",
+    "windows_queued": "windows asked so far",
     "success": "agent success rate",
     "eval_success": "agent success rate",
     "ep_rew_mean": "agent return",
@@ -40,9 +40,18 @@ def labels_per_minute(queue: FeedbackQueue, run_id: int | None, now: float | Non
 
 
 def page_stats(queue: FeedbackQueue, run_id: int | None, run_name: str | None) -> StatsOut:
-    """Counts, budget, rate and the allowed trainer figures for the run (``run_id`` None: every run)."""
+    """Counts, budget, rate and the allowed trainer figures for the run (``run_id`` None: every run).
+
+    Windows of a finished run that were never scored are not offered, so they count as neither waiting nor
+    being scored.
+    """
     counts = queue.counts(run_id)
     runs = [r for r in queue.runs() if run_id is None or r.id == run_id]
+    for r in runs:
+        if r.finished_at is not None and r.id is not None:
+            ended = queue.counts(r.id)
+            counts["pending"] -= ended["pending"]
+            counts["leased"] -= ended["leased"]
     budgets = [r.label_budget for r in runs if r.label_budget is not None]
     latest = queue.latest_figures(run_id)
     last = queue.last_figure_at(run_id)

@@ -9,7 +9,7 @@
   const $ = (id) => document.getElementById(id);
   const img = $("replay");
   const state = { name: localStorage.getItem("labeller") || "", token: localStorage.getItem("labellerToken") || "",
-                  window: null, shownAt: 0, busy: false, replays: 0, pollTimer: 0 };
+                  window: null, shownAt: 0, busy: false, replays: 0, pollTimer: 0, runs: {}, intro: null };
 
   function say(text) { $("message").textContent = text; }
 
@@ -44,7 +44,55 @@
     return list.map((u) => String(u.detail)).join(" ") + " ";
   }
 
-  function show(win, unshown) {
+  function formatScore(v) { return Number.isInteger(v) ? String(v) : v.toFixed(1); }
+  function seenKey(run) { return "examplesSeen:" + run; }
+
+  async function runInfo(runId) {
+    if (!state.runs[runId]) {
+      const res = await api("GET", "/api/runs/" + runId);
+      if (res.ok) state.runs[runId] = res.data;
+    }
+    return state.runs[runId];
+  }
+
+  // The run's example windows, each with the score it deserves, in place of the window to score.
+  async function showIntro(win) {
+    const info = await runInfo(win.run_id);
+    if (!info || !info.examples.length) return;
+    state.intro = info;
+    $("intro-task").textContent = info.task ? "Task: " + info.task : "";
+    $("intro-rubric").textContent = info.rubric ? "How to score: " + info.rubric : "";
+    $("intro-legend").textContent = "How to read the pictures: " + win.legend;
+    const box = $("examples");
+    box.replaceChildren();
+    for (const ex of info.examples) {
+      const fig = document.createElement("figure");
+      fig.className = "example";
+      const pic = document.createElement("img");
+      pic.src = ex.gif_url;
+      pic.alt = "an example window that deserves " + formatScore(ex.score);
+      const cap = document.createElement("figcaption");
+      const score = document.createElement("strong");
+      score.textContent = "Score " + formatScore(ex.score);
+      cap.append(score, String(ex.why));
+      fig.append(pic, cap);
+      box.append(fig);
+    }
+    $("clip").hidden = true;
+    $("intro").hidden = false;
+    $("intro-done").focus();
+  }
+
+  function closeIntro() {
+    if (!state.intro) return;
+    localStorage.setItem(seenKey(state.intro.name), "1");
+    state.intro = null;
+    $("intro").hidden = true;
+    $("clip").hidden = false;
+    state.shownAt = performance.now();  // the window's clock starts when it is seen
+  }
+
+  async function show(win, unshown) {
     state.window = win;
     state.replays = 0;
     img.dataset.windowId = String(win.id);
@@ -56,8 +104,12 @@
     $("position").textContent = position(win);
     $("task").hidden = !win.task;
     $("task").textContent = win.task ? "Task: " + win.task : "";
+    $("rubric").hidden = !win.rubric;
+    $("rubric").textContent = win.rubric ? "How to score: " + win.rubric : "";
+    $("show-examples").hidden = !win.examples;
     say(unshownNote(unshown) + "Window " + win.id + " (run " + win.run + "): " + win.length + " steps.");
     setButtons(true);
+    if (win.examples && !localStorage.getItem(seenKey(win.run))) await showIntro(win);
   }
 
   async function next() {
@@ -65,14 +117,16 @@
     const res = await api("POST", "/api/next", { labeller: state.name });
     if (res.status === 401) return;
     if (!res.ok) { say(res.data && res.data.detail ? String(res.data.detail) : "The server did not answer; retrying."); }
-    if (res.ok && res.data.window) { show(res.data.window, res.data.unshown); return; }
+    if (res.ok && res.data.window) { await show(res.data.window, res.data.unshown); return; }
     state.window = null;
     img.removeAttribute("src");
     img.hidden = true;  // no broken-image icon while nothing is waiting
     delete img.dataset.windowId;
     $("position").textContent = "";
     $("task").hidden = true;
+    $("rubric").hidden = true;
     setButtons(false);
+    await refreshStats();  // so a run that has just finished says so now
     const s = state.stats;
     const idle = s && s.finished
       ? "This run has finished: " + (s.labels_used === null ? 0 : s.labels_used) + " of the labels were used by its reward model. Thank you."
@@ -83,7 +137,7 @@
 
   async function send(kind, score) {
     const win = state.window;
-    if (!win || state.busy) return;
+    if (!win || state.busy || state.intro) return;
     state.busy = true;
     setButtons(false);
     const seconds = state.shownAt ? (performance.now() - state.shownAt) / 1000 : null;
@@ -108,7 +162,7 @@
   }
 
   function replay() {
-    if (!state.window) return;
+    if (!state.window || state.intro) return;
     state.replays += 1;
     img.src = state.window.gif_url + "?replay=" + state.replays;  // a new URL restarts the GIF at frame 0
   }
@@ -186,9 +240,15 @@
   });
   $("skip").addEventListener("click", () => send("skip"));
   $("replay-button").addEventListener("click", replay);
+  $("intro-done").addEventListener("click", closeIntro);
+  $("show-examples").addEventListener("click", () => { if (state.window) showIntro(state.window); });
 
   document.addEventListener("keydown", (ev) => {
     if (ev.target instanceof HTMLInputElement || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+    if (state.intro) {  // no score reaches the window behind the examples
+      if (ev.key === "Enter" || ev.key === "Escape") { closeIntro(); ev.preventDefault(); }
+      return;
+    }
     if (ev.key >= "1" && ev.key <= "9") send("label", Number(ev.key));
     else if (ev.key === "0") send("label", 10);
     else if (ev.key === "s" || ev.key === "S") send("skip");
@@ -197,6 +257,6 @@
     ev.preventDefault();
   });
 
-  setInterval(refreshStats, 5000);
+  setInterval(refreshStats, Math.max(1000, 2.5 * pollMs));
   if (state.name && (!tokenRequired || state.token)) start(); else askName("");
 })();

@@ -5,18 +5,22 @@
 
 Human mode starts two processes over one queue file, ``runs/<name>/feedback.sqlite``: the web server
 (``python -m webui``) and the trainer (``python -m experiments.four_rooms --scorer human``). Ctrl-C (or SIGTERM)
-stops both and keeps the run directory; run again to continue the same run, or pass ``--fresh`` to start over.
+stops both, says what the run directory keeps and exits 0; run again to continue the same run, or pass
+``--fresh`` to start over.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import signal
 import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
@@ -78,6 +82,54 @@ def _raise_interrupt(_signum: int, _frame: FrameType | None) -> None:
     raise KeyboardInterrupt
 
 
+@contextmanager
+def _own_ctrl_c() -> Iterator[None]:
+    """While the demo runs, the terminal's Ctrl-C reaches this process alone: a ``make`` above it would
+    otherwise get it too and report the demo as failed ("make: *** [demo] Interrupt"). The demo takes a
+    process group of its own as the terminal's foreground, as a shell does for a job, and gives it back."""
+    try:
+        tty = sys.stdin.fileno()
+        before = os.tcgetpgrp(tty)
+    except (OSError, ValueError):  # no terminal: nothing to share
+        yield
+        return
+    if before != os.getpgrp() or os.getpid() == os.getsid(0):  # in the background, or leads its session
+        yield
+        return
+    ttou = signal.signal(signal.SIGTTOU, signal.SIG_IGN)  # a background group may then take the terminal
+    try:
+        os.setpgid(0, 0)
+        os.tcsetpgrp(tty, os.getpgrp())
+        yield
+    finally:
+        with suppress(OSError):  # the group it came from has gone
+            os.tcsetpgrp(tty, before)
+        signal.signal(signal.SIGTTOU, ttou)
+
+
+def _kept(run_dir: Path) -> str:
+    """What the run directory keeps, in a line."""
+    db = run_dir / "feedback.sqlite"
+    if not db.exists():
+        return f"nothing was saved yet in {run_dir}/"
+    from rp_callback.queue import FeedbackQueue
+
+    queue = FeedbackQueue(db, create=False)
+    labels = queue.counts()["labels"]
+    queue.engine.dispose()
+    queue.fast_engine.dispose()
+    parts = [f"{labels} labels in {db}"]
+    if (run_dir / "rp.pt").exists():
+        parts.append(f"the reward model {run_dir / 'rp.pt'}")
+    if any(run_dir.glob("agent-*")):
+        parts.append("the agent's latest checkpoint")
+    return (
+        "kept: "
+        + ", ".join(parts)
+        + "; run the demo again to continue this run, or with --fresh to start over"
+    )
+
+
 def _start(cmd: list[str]) -> subprocess.Popen[bytes]:
     # A session of its own: Ctrl-C reaches only this process, which then stops the children in order.
     return subprocess.Popen(cmd, start_new_session=True)
@@ -114,7 +166,13 @@ def main(a: DemoArgs) -> int:
     db = run_dir / "feedback.sqlite"
     for sig in (signal.SIGINT, signal.SIGTERM):  # SIGINT too: a shell may start us with it ignored
         signal.signal(sig, _raise_interrupt)
+    with _own_ctrl_c():
+        return _run(a, run_dir, db)
+
+
+def _run(a: DemoArgs, run_dir: Path, db: Path) -> int:
     web = trainer = None
+    interrupted = False
     try:
         if a.scorer == "human":
             web = _start(web_command(a, db))
@@ -137,12 +195,15 @@ def main(a: DemoArgs) -> int:
             web.wait()
         return rc
     except KeyboardInterrupt:
-        print(f"\nstopping; the run directory {run_dir}/ is kept", flush=True)
-        return 130
+        interrupted = True
+        print("\nstopping the trainer and the page ...", flush=True)
+        return 0  # stopping the demo is how it is used, not a failure
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not leave a child running
         _stop(trainer)
         _stop(web)
+        if interrupted:
+            print(f"stopped; {_kept(run_dir)}", flush=True)
 
 
 if __name__ == "__main__":

@@ -37,7 +37,7 @@ CHROMIUM_ARGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
-SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "labelling_page.png"
+DOCS = Path(__file__).resolve().parents[1] / "docs"  # the README's screenshot: test_browser_session.py
 MARKUP = "Ada <b>&amp;</b>"  # markup in a name must show as text
 NAME = "ada"
 
@@ -130,10 +130,6 @@ def test_score_with_the_keyboard_and_get_the_next_window(served):
             page.wait_for_function("() => document.getElementById('stat-labelled').textContent === '1'")
             text = page.inner_text("body")
             assert "0.183" in text and "truth" not in text.lower() and "0.777" not in text
-            page.wait_for_timeout(2200)  # a few frames in, so the screenshot shows the trail
-            SCREENSHOT.parent.mkdir(exist_ok=True)
-            page.screenshot(path=str(SCREENSHOT), full_page=True)
-
             page.click("#change-name")
             page.fill("#name", MARKUP)
             page.click("#name-form button[type=submit]")
@@ -256,7 +252,7 @@ def test_windows_of_a_users_env_and_of_zero_code_envs_are_labelled_in_the_browse
                 }[run] in legend
                 if run == "pendulum":
                     page.wait_for_timeout(300)
-                    page.screenshot(path=str(SCREENSHOT.parent / "labelling_page_mujoco.png"))
+                    page.screenshot(path=str(DOCS / "labelling_page_mujoco.png"))
                 page.keyboard.press("6")
             page.wait_for_function("() => document.getElementById('stat-labelled').textContent !== '-'")
         finally:

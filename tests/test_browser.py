@@ -262,3 +262,29 @@ def test_windows_of_a_users_env_and_of_zero_code_envs_are_labelled_in_the_browse
         labels = conn.exec_driver_sql("SELECT window_id, score, labeller FROM labels").all()
     assert sorted(w for w, _, _ in labels) == sorted(i for ids in seen.values() for i in ids)
     assert {(s, who) for _, s, who in labels} == {(6.0, NAME)}
+
+
+def test_the_page_says_when_its_server_has_gone(tmp_path):
+    _require_browser()
+    from playwright.sync_api import sync_playwright
+
+    app = create_app(Settings(db=tmp_path / "feedback.sqlite", poll_seconds=0.3))
+    server = serve(app)
+    url = next(server)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
+        try:
+            page = browser.new_page()
+            page.goto(url)
+            page.fill("#name", NAME)
+            page.click("#name-form button[type=submit]")
+            page.wait_for_function(
+                "() => document.getElementById('message').textContent.includes('No windows')"
+            )
+            next(server, None)  # the server stops
+            page.wait_for_function(
+                "() => document.getElementById('message').textContent.includes('does not answer')",
+                timeout=10_000,
+            )
+        finally:
+            browser.close()

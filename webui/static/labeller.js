@@ -9,9 +9,11 @@
   const $ = (id) => document.getElementById(id);
   const img = $("replay");
   const state = { name: localStorage.getItem("labeller") || "", token: localStorage.getItem("labellerToken") || "",
-                  window: null, shownAt: 0, busy: false, replays: 0, pollTimer: 0, runs: {}, intro: null };
+                  window: null, shownAt: 0, busy: false, replays: 0, pollTimer: 0, runs: {}, intro: null, serverGone: false };
 
   function say(text) { $("message").textContent = text; }
+  const GONE = "The labelling server does not answer: it may have stopped. Trying again every few seconds.";
+  function serverGone() { state.serverGone = true; say(GONE); }
 
   async function api(method, path, payload) {
     const headers = { "Content-Type": "application/json" };
@@ -114,7 +116,14 @@
 
   async function next() {
     clearTimeout(state.pollTimer);
-    const res = await api("POST", "/api/next", { labeller: state.name });
+    let res;
+    try {
+      res = await api("POST", "/api/next", { labeller: state.name });
+    } catch (e) {  // no connection: keep asking, slowly, and say so
+      serverGone();
+      state.pollTimer = setTimeout(next, Math.max(pollMs, 3000));
+      return;
+    }
     if (res.status === 401) return;
     if (!res.ok) { say(res.data && res.data.detail ? String(res.data.detail) : "The server did not answer; retrying."); }
     if (res.ok && res.data.window) { await show(res.data.window, res.data.unshown); return; }
@@ -178,33 +187,38 @@
   function formatValue(v) { return Math.abs(v) >= 100 || Number.isInteger(v) ? String(Math.round(v)) : v.toFixed(3); }
 
   async function refreshStats() {
+    let res;
     try {
-      const res = await api("GET", "/api/stats");
-      if (!res.ok) return;
-      const s = res.data;
-      $("stat-labelled").textContent = String(s.labelled);
-      $("stat-budget").textContent = s.label_budget === null ? "none" : String(s.label_budget);
-      $("stat-pending").textContent = String(s.pending);
-      $("stat-leased").textContent = String(s.leased);
-      $("stat-skipped").textContent = String(s.skipped);
-      $("stat-rate").textContent = s.labels_per_minute.toFixed(1);
-      state.stats = s;
-      $("stat-used").textContent = s.labels_used === null ? "none yet" : String(s.labels_used);
-      $("stat-trainer").textContent = s.finished ? "finished"
-        : s.trainer_seen_s === null ? "not started"
-        : s.trainer_seen_s > 120 ? "not heard from for " + Math.round(s.trainer_seen_s / 60) + " min"
-        : s.waiting_for_labels ? "waiting for your labels" : "training";
-      const dl = $("metrics");
-      dl.replaceChildren();
-      for (const m of s.metrics) {
-        const dt = document.createElement("dt");
-        dt.textContent = m.label;
-        const dd = document.createElement("dd");
-        dd.textContent = formatValue(m.value);
-        dl.append(dt, dd);
-      }
-      if (!s.metrics.length) { const dd = document.createElement("dd"); dd.textContent = "none yet"; dl.append(dd); }
-    } catch (e) { /* the next refresh will try again */ }
+      res = await api("GET", "/api/stats");
+    } catch (e) {  // the next refresh tries again
+      serverGone();
+      return;
+    }
+    if (!res.ok) return;
+    if (state.serverGone) { state.serverGone = false; if ($("message").textContent === GONE) say(""); }
+    const s = res.data;
+    $("stat-labelled").textContent = String(s.labelled);
+    $("stat-budget").textContent = s.label_budget === null ? "none" : String(s.label_budget);
+    $("stat-pending").textContent = String(s.pending);
+    $("stat-leased").textContent = String(s.leased);
+    $("stat-skipped").textContent = String(s.skipped);
+    $("stat-rate").textContent = s.labels_per_minute.toFixed(1);
+    state.stats = s;
+    $("stat-used").textContent = s.labels_used === null ? "none yet" : String(s.labels_used);
+    $("stat-trainer").textContent = s.finished ? "finished"
+      : s.trainer_seen_s === null ? "not started"
+      : s.trainer_seen_s > 120 ? "not heard from for " + Math.round(s.trainer_seen_s / 60) + " min"
+      : s.waiting_for_labels ? "waiting for your labels" : "training";
+    const dl = $("metrics");
+    dl.replaceChildren();
+    for (const m of s.metrics) {
+      const dt = document.createElement("dt");
+      dt.textContent = m.label;
+      const dd = document.createElement("dd");
+      dd.textContent = formatValue(m.value);
+      dl.append(dt, dd);
+    }
+    if (!s.metrics.length) { const dd = document.createElement("dd"); dd.textContent = "none yet"; dl.append(dd); }
   }
 
   function askName(reason) {

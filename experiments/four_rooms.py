@@ -69,6 +69,8 @@ class Args:
     calibration: Literal["none", "affine"] = "none"  # per-labeller calibration of the reward-model fit
     loss: Literal["mse", "student_t"] = "mse"  # the fit's per-window loss
     rank_weight: float = 0.0  # share of the fit's pairwise ranking loss within each labeller
+    optimism_floor: float = 0.0  # optimism pays only the spread above this quantile of it on labelled states
+    still_cost: bool = False  # potential form: learn a cost for steps that change nothing (wall bumps)
     patience: int = 10  # the reward-model fit's early stop: epochs without improvement (library default)
     min_rel_improvement: float = 0.0  # ... and the share an epoch must improve by (library default)
     dense_scale: float = 0.1  # dense baseline: r_env + dense_scale * truth
@@ -162,7 +164,7 @@ def run_name(a: Args) -> str:
 FEEDBACK_FIELDS = (
     "window_len", "ensemble_size", "form", "gate", "threshold", "uniform_fraction", "budget_horizon",
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
-    "calibration", "loss", "rank_weight",
+    "calibration", "loss", "rank_weight", "still_cost", "optimism_floor",
 )  # fmt: skip
 
 

@@ -53,6 +53,12 @@ class RewardNetConfig:
     rank_temperature: float = 0.1  # ranking loss: the return difference (label units) of a confident pair
     calibration: Calibration = "none"  # "affine": fit each labeller's own use of the scale with the model
     calibration_prior: float = 10.0  # "affine": pseudo-labels pulling each labeller's map to the pooled one
+    optimism_floor: float = 0.0  # potential form: the optimism bonus pays only the ensemble spread above this
+    # quantile of its spread on labelled states (0: all of it), so members fitting noisy labels differently
+    # where labels already exist make no bumps the agent is drawn to
+    still_cost: bool = False  # potential form: learn a cost c >= 0 per step that changes nothing (a bump into
+    # a wall, standing still; next_obs == obs), paid to the agent as -c: people score a window where the agent
+    # stays put as bad, which the potential alone cannot say (it makes such a step exactly neutral)
 
     def __post_init__(self) -> None:
         if self.loss not in ("mse", "student_t"):
@@ -67,6 +73,13 @@ class RewardNetConfig:
             raise ValueError(f"calibration_prior must be >= 0, got {self.calibration_prior}")
         if self.form not in ("potential", "free", "sas"):
             raise ValueError(f"form must be 'potential', 'free' or 'sas', got {self.form!r}")
+        if not 0.0 <= self.optimism_floor <= 1.0:
+            raise ValueError(f"optimism_floor is a quantile in [0, 1], got {self.optimism_floor}")
+        if self.still_cost and self.form != "potential":
+            raise ValueError(
+                f"still_cost is for form='potential'; the {self.form!r} form's per-step net can already learn "
+                "what a step that changes nothing is worth"
+            )
         if self.ensemble_size < 1:
             raise ValueError(f"ensemble_size must be >= 1, got {self.ensemble_size}")
         if not 0.0 <= self.val_fraction < 1.0:

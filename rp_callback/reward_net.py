@@ -33,6 +33,9 @@ Tensor = torch.Tensor
 EVAL_CHUNK = 256
 # Distinct rows needed before Phi is evaluated once per distinct state instead of once per row (see _distinct).
 MIN_DISTINCT = 32
+# still_cost starts near nothing (softplus(-5) = 0.0067 label units a step: 10 still steps, 0.3 score points),
+# so a labeller who never scores standing still as bad leaves the potential as it would be without it.
+STILL_RAW_INIT = -5.0
 
 
 def check_spaces(observation_space: spaces.Space[Any], action_space: spaces.Space[Any]) -> None:
@@ -254,6 +257,7 @@ class RewardModel(nn.Module):
     r_mean: Tensor
     r_std: Tensor
     phi_center: Tensor
+    phi_std_floor: Tensor
     n_labels: Tensor
 
     def __init__(
@@ -285,11 +289,19 @@ class RewardModel(nn.Module):
             self.config.ensemble_size, in_dim, self.config.prior_features, self.config.prior_gain, gen
         )
         self.offset = nn.Parameter(torch.zeros(self.config.ensemble_size))
+        # still_cost: per member, softplus(still_raw) is what a step that changes nothing costs (label units)
+        self.still_raw = (
+            nn.Parameter(torch.full((self.config.ensemble_size,), STILL_RAW_INIT))
+            if self.config.still_cost
+            else None
+        )
         # Statistics of the ensemble-mean per-step reward on labelled steps, for the agent's normalised reward.
         self.register_buffer("r_mean", torch.zeros(()))
         self.register_buffer("r_std", torch.ones(()))
         # Per-member centre of Phi on labelled states (potential form), so ensemble spread of Phi is meaningful.
         self.register_buffer("phi_center", torch.zeros(self.config.ensemble_size))
+        # The spread of Phi across members on labelled states below which optimism pays nothing (optimism_floor)
+        self.register_buffer("phi_std_floor", torch.zeros(()))
         self.register_buffer("n_labels", torch.zeros((), dtype=torch.long))
         # calibration="affine": each labeller's map from the pooled window-return scale to their targets
         self.calibration: dict[str, tuple[float, float]] = {}
@@ -354,10 +366,16 @@ class RewardModel(nn.Module):
         return int(self.n_labels) > 0
 
     # --- per-step and per-window forwards on raw tensors -------------------------------------------------
+    def still_cost(self) -> Tensor | None:
+        """Per member, the cost of a step that changes nothing, (K,) in label units; None without ``still_cost``."""
+        return None if self.still_raw is None else nn.functional.softplus(self.still_raw)
+
     def step_rewards(self, obs: Tensor, actions: Tensor, next_obs: Tensor) -> Tensor:
         """Per-member per-step reward: obs (K?, N, obs_dim) raw -> (K, N)."""
         if self.config.form == "potential":
-            return self.f_of(next_obs) - self.f_of(obs)
+            r = self.f_of(next_obs) - self.f_of(obs)
+            cost = self.still_cost()
+            return r if cost is None else r - cost[:, None] * still_steps(obs, next_obs).to(r.dtype)
         return self.f(self.step_inputs(obs, actions, next_obs))
 
     def step_inputs(self, obs: Tensor, actions: Tensor, next_obs: Tensor) -> Tensor:
@@ -384,15 +402,23 @@ class RewardModel(nn.Module):
         lead = obs.shape[:-2]
         w = obs.shape[-2]
         if self.config.form == "potential":
-            return self.endpoint_returns(*window_endpoints(obs, next_obs, mask))
+            still = (still_steps(obs, next_obs) & mask.bool()).sum(-1) if self.still_raw is not None else None
+            return self.endpoint_returns(*window_endpoints(obs, next_obs, mask), still)
         flat = (*lead[:-1], lead[-1] * w)
         r = self.step_rewards(obs.reshape(*flat, -1), actions.reshape(*flat, -1), next_obs.reshape(*flat, -1))
         r = r.reshape(self.config.ensemble_size, lead[-1], w)
         return (r * mask.float()).sum(-1) + self.offset[:, None]
 
-    def endpoint_returns(self, start: Tensor, end: Tensor) -> Tensor:
-        """Potential form: per-member window return from its first and last states, (..., obs_dim) -> (K, ...)."""
-        return self.f(self.feat.obs(end)) - self.f(self.feat.obs(start)) + self.offset[:, None]
+    def endpoint_returns(self, start: Tensor, end: Tensor, still: Tensor | None = None) -> Tensor:
+        """Potential form: per-member window return from its first and last states, (..., obs_dim) -> (K, ...),
+        less the cost of its ``still`` steps (counts, (...,)) where the model learns ``still_cost``."""
+        ret = self.f(self.feat.obs(end)) - self.f(self.feat.obs(start)) + self.offset[:, None]
+        cost = self.still_cost()
+        if cost is None:
+            return ret
+        if still is None:
+            raise ValueError("this model learns still_cost: pass each window's count of still steps")
+        return ret - cost[:, None] * still.to(ret.dtype)
 
     # --- numpy conveniences --------------------------------------------------------------------------------
     @torch.no_grad()
@@ -440,7 +466,11 @@ class RewardModel(nn.Module):
             if (~chained).any():
                 phi_n[~chained] = self._phi(self.feat.obs(n[~chained]), optimism)
             scale = self.r_std if normalize else torch.ones(())
-            return ((phi_n - phi_o) / scale).numpy().astype(np.float32)
+            r = phi_n - phi_o
+            cost = self.still_cost()
+            if cost is not None:  # the ensemble mean of -c on every step that changes nothing
+                r = r - cost.mean() * still_steps(o, n).to(r.dtype)
+            return (r / scale).numpy().astype(np.float32)
         r = self.step_rewards(o, a, n).mean(0)
         if normalize:
             r = (r - self.r_mean) / self.r_std
@@ -486,6 +516,8 @@ class RewardModel(nn.Module):
         out = (phi if inverse is None else phi[:, inverse]).mean(0)
         if optimism:
             std = phi.std(0, unbiased=False)
+            if self.config.optimism_floor:
+                std = (std - self.phi_std_floor).clamp_min_(0.0)
             out = out + optimism * (std if inverse is None else std[inverse])
         return out
 
@@ -530,7 +562,9 @@ class RewardModel(nn.Module):
             _space_from_dict(payload["action_space"]),
             RewardNetConfig(**cfg),
         )
-        model.load_state_dict(payload["state_dict"])
+        state = payload["state_dict"]
+        state.setdefault("phi_std_floor", torch.zeros(()))  # written before the model kept it
+        model.load_state_dict(state)
         model.calibration = {
             name: (float(a), float(b)) for name, (a, b) in payload.get("calibration", {}).items()
         }
@@ -563,6 +597,11 @@ def _distinct(x: Tensor) -> tuple[Tensor, Tensor] | None:
     if not torch.equal(x[first][inverse], x):
         return None
     return first, inverse
+
+
+def still_steps(obs: Tensor, next_obs: Tensor) -> Tensor:
+    """Which steps change nothing (``next_obs == obs`` in every entry): (..., d) -> (...,) bool."""
+    return (next_obs == obs).all(-1)
 
 
 def window_endpoints(obs: Tensor, next_obs: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:

@@ -12,7 +12,7 @@ from torch import nn
 from rp_callback.config import score_to_target
 from rp_callback.faults import crash_point
 from rp_callback.objective import Objective, calibrated_targets, fit_calibration, labeller_groups
-from rp_callback.reward_net import RewardModel, _to_tensors, window_endpoints
+from rp_callback.reward_net import RewardModel, _to_tensors, still_steps, window_endpoints
 from rp_callback.window import Window, stack_windows
 
 SMALLEST_NORMAL = torch.finfo(torch.float32).tiny  # below it (and above 0), a float32 is subnormal
@@ -73,6 +73,8 @@ def fit_reward_model(
     t = _to_tensors(batch)
     if cfg.form == "potential":  # a window's return needs only its two end states: gather those once
         t["start"], t["end"] = window_endpoints(t["obs"], t["next_obs"], t["mask"])
+        if model.still_raw is not None:  # ... and how many of its steps change nothing
+            t["still"] = (still_steps(t["obs"], t["next_obs"]) & t["mask"].bool()).sum(-1).float()
     groups, names = labeller_groups(labellers, n)
     objective, y = _objective(model, targets, groups, names)
     k = cfg.ensemble_size
@@ -203,10 +205,13 @@ class _FlatParameters:
     def __init__(self, model: RewardModel) -> None:
         net = model.net
         self.params = [*net.weights, *net.biases, model.offset]
+        if model.still_raw is not None:
+            self.params.append(model.still_raw)
         trainable = [p for p in model.parameters() if p.requires_grad]
         if {id(p) for p in trainable} != {id(p) for p in self.params}:
             raise TypeError(
-                "fit_reward_model trains the ensemble's weights, biases and offsets, all of them and nothing "
+                "fit_reward_model trains the ensemble's weights, biases and offsets (and still costs): all of "
+                "them and nothing "
                 "else; this model has a trainable parameter added or one of those frozen: fit it with a loop "
                 "of your own, or leave requires_grad as RewardModel sets it"
             )
@@ -218,7 +223,8 @@ class _FlatParameters:
         self.views = [v.view_as(p) for v, p in zip(values, self.params, strict=True)]
         g = [v.view_as(p) for v, p in zip(grads, self.params, strict=True)]
         n = len(net.weights)
-        self.w_grads, self.b_grads, self.offset_grad = g[:n], g[n : 2 * n], g[-1]
+        self.w_grads, self.b_grads, self.offset_grad = g[:n], g[n : 2 * n], g[2 * n]
+        self.still_grad = g[2 * n + 1] if model.still_raw is not None else None
         self._own = [p.data for p in self.params]
 
     def __enter__(self) -> _FlatParameters:
@@ -235,7 +241,10 @@ def _net_inputs(model: RewardModel, t: dict[str, torch.Tensor]) -> dict[str, tor
     """The net's inputs for every labelled window, computed once per fit (elementwise, so a minibatch gathered
     from them holds the values computing them per minibatch would give)."""
     if model.config.form == "potential":
-        return {"end": model.feat.obs(t["end"]), "start": model.feat.obs(t["start"])}
+        inputs = {"end": model.feat.obs(t["end"]), "start": model.feat.obs(t["start"])}
+        if "still" in t:
+            inputs["still"] = t["still"]
+        return inputs
     return {
         "steps": model.step_inputs(t["obs"], t["actions"], t["next_obs"]),
         "mask": t["mask"].float(),
@@ -287,13 +296,20 @@ def _loss_and_gradients(
         r = model._f(x.reshape(k, b * w, -1), kept).reshape(k, b, w)
         mask = inputs["mask"][idx]
         pred = (r * mask).sum(-1)
+    ret = pred + offset[:, None]
+    if flat.still_grad is not None:  # less softplus(raw) per step that changes nothing
+        still, raw = inputs["still"][idx], model.still_raw.detach()
+        ret = ret - nn.functional.softplus(raw)[:, None] * still
     if objective is None:
-        err = pred + offset[:, None] - y[idx]
+        err = ret - y[idx]
         loss = (err**2).mean(1).sum()
         grad = torch.ones_like(err) / b * (2 * err)  # of the mean over the batch, then of the square
     else:
-        loss, grad = objective(pred + offset[:, None], y[idx], idx)
+        loss, grad = objective(ret, y[idx], idx)
     torch.sum(grad, 1, out=flat.offset_grad)
+    if flat.still_grad is not None:  # softplus' backward: d/d raw = g * z / (z + 1), z = exp(raw)
+        z = torch.exp(raw)
+        flat.still_grad.copy_(torch.sum(-grad * still, 1) * z / (z + 1))
     if "start" in inputs:
         net.backward(grad, kept_end, flat.w_grads, flat.b_grads)
         net.backward(-grad, kept_start, flat.w_grads, flat.b_grads, accumulate=True)
@@ -306,7 +322,7 @@ def _loss_and_gradients(
 def _returns(model: RewardModel, t: dict[str, torch.Tensor], idx: torch.Tensor) -> torch.Tensor:
     """Per-member predicted returns of the windows at ``idx`` ((b,) or (K, b)): (K, b)."""
     if "start" in t:
-        return model.endpoint_returns(t["start"][idx], t["end"][idx])
+        return model.endpoint_returns(t["start"][idx], t["end"][idx], t["still"][idx] if "still" in t else None)
     return model.window_returns(t["obs"][idx], t["actions"][idx], t["next_obs"][idx], t["mask"][idx])
 
 
@@ -346,7 +362,11 @@ def _update_statistics(model: RewardModel, t: dict[str, torch.Tensor], mask: np.
     model.r_mean.copy_(r.mean())
     model.r_std.copy_(r.std(unbiased=False).clamp_min(1e-4) if len(r) > 1 else torch.ones(()))
     if model.config.form == "potential":
-        model.phi_center.copy_(model.f_of(obs).mean(1))
+        f = model.f_of(obs)
+        model.phi_center.copy_(f.mean(1))
+        if model.config.optimism_floor and len(obs):
+            spread = (f - model.phi_center[:, None]).std(0, unbiased=False)
+            model.phi_std_floor.copy_(torch.quantile(spread, model.config.optimism_floor))
     model.n_labels.fill_(n)
 
 

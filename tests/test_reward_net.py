@@ -54,6 +54,54 @@ def test_potential_form_pays_nothing_for_a_wall_bump_and_telescopes():
     assert steps.sum() == pytest.approx(whole[0], abs=1e-4)
 
 
+def test_a_still_cost_is_learned_from_a_labeller_who_scores_standing_still_as_bad():
+    """still_cost: a window's return less c per step that changes nothing, and the agent is paid -c there."""
+    from labeller.people import StuckIsBad
+
+    scorer, labels = StuckIsBad(), LabelSet()
+    for w in random_four_rooms_windows(120, seed=3):
+        labels.add(w, scorer.score(w))
+    plain, still = _model(), _model(still_cost=True)
+    for m in (plain, still):
+        fit_reward_model(m, *labels.batch(), np.random.default_rng(0))
+    cost = still.still_cost().detach()
+    assert plain.still_cost() is None and bool((cost > 0.01).all())  # bumps cost something
+    s = np.array([[28, 1, 11, 27]], dtype=np.float32) / 30
+    assert plain.agent_reward(s, np.array([1]), s)[0] == 0.0
+    paid = still.agent_reward(s, np.array([1]), s)[0]
+    assert paid == pytest.approx(-float(cost.mean() / still.r_std), rel=1e-5)  # never paid to dawdle
+    batch = stack_windows(labels.windows[:8])
+    t = {k: torch.as_tensor(batch[k]) for k in ("obs", "actions", "next_obs", "mask")}
+    n_still = ((t["next_obs"] == t["obs"]).all(-1) & t["mask"]).sum(-1)
+    with torch.no_grad():
+        ret = still.window_returns(t["obs"], t["actions"], t["next_obs"], t["mask"])
+        flat = [t[k].reshape(8 * 10, *t[k].shape[2:]) for k in ("obs", "actions", "next_obs")]
+        steps = still.step_rewards(*flat).reshape(-1, 8, 10)
+    assert bool((n_still > 0).any())
+    torch.testing.assert_close(ret, (steps * t["mask"]).sum(-1) + still.offset[:, None], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="still_cost is for form='potential'"):
+        RewardNetConfig(form="free", still_cost=True)
+
+
+def test_optimism_floor_pays_no_bonus_for_the_spread_labels_already_have():
+    labels = _labelled(60, seed=2)
+    m = _model(optimism_floor=1.0)  # the largest spread on a labelled state: none of them gets a bonus
+    fit_reward_model(m, *labels.batch(), np.random.default_rng(0))
+    batch = labels.batch()[0]
+    obs = batch["obs"][batch["mask"]]
+    with torch.no_grad():
+        spread = (m.f_of(torch.as_tensor(obs)) - m.phi_center[:, None]).std(0, unbiased=False)
+    assert float(m.phi_std_floor) == pytest.approx(float(spread.max()), rel=1e-6)
+    nxt = batch["next_obs"][batch["mask"]]
+    act = batch["actions"][batch["mask"]]
+    torch.testing.assert_close(
+        torch.as_tensor(m.agent_reward(obs, act, nxt, optimism=0.5)),
+        torch.as_tensor(m.agent_reward(obs, act, nxt, optimism=0.0)),
+        atol=1e-6,
+        rtol=0,
+    )
+
+
 def test_discrete_actions_are_one_hot():
     model = _model("free")
     feats = model.feat.act(torch.tensor([0, 3, 1]), (3,))

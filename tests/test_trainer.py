@@ -11,7 +11,7 @@ from gymnasium import spaces
 from experiments.envs import FourRoomsEnv
 from labeller.scorer import SimulatedScorer
 from rp_callback.config import RewardNetConfig
-from rp_callback.reward_net import RewardModel, _to_tensors, window_endpoints
+from rp_callback.reward_net import RewardModel, _to_tensors, still_steps, window_endpoints
 from rp_callback.trainer import (
     SMALLEST_NORMAL,
     LabelSet,
@@ -39,7 +39,15 @@ CASES = [
     pytest.param("box", "sas", {"ensemble_size": 3, "hidden": (16, 16, 16)}, id="sas-box-deep"),
     pytest.param("box", "potential", {"prior_scale": 0.0, "hidden": (32,)}, id="potential-box-noprior"),
     pytest.param("four_rooms", "free", {"ensemble_size": 1, "bootstrap": False}, id="free-one-member"),
+    pytest.param("four_rooms", "potential", {"still_cost": True}, id="potential-still-cost"),
 ]
+
+
+def _endpoints(model, t):
+    """What the fit gathers once for the potential form: the end states (and still steps) of every window."""
+    t["start"], t["end"] = window_endpoints(t["obs"], t["next_obs"], t["mask"])
+    if model.still_raw is not None:
+        t["still"] = (still_steps(t["obs"], t["next_obs"]) & t["mask"]).sum(-1).float()
 
 
 def _setup(env, form, extra, n):
@@ -74,7 +82,7 @@ def _autograd_fit(model, batch, targets, rng):
     model.restandardize(batch["obs"][train_idx][batch["mask"][train_idx]])  # as the fit does
     t = _to_tensors(batch)
     if cfg.form == "potential":
-        t["start"], t["end"] = window_endpoints(t["obs"], t["next_obs"], t["mask"])
+        _endpoints(model, t)
     y = torch.as_tensor(targets)
     k, n_tr = cfg.ensemble_size, len(train_idx)
     members = np.stack(
@@ -116,10 +124,14 @@ def test_the_written_out_gradient_is_autograds(env, form, extra):
     model.feat.fit(batch["obs"][batch["mask"]])
     t = _to_tensors(batch)
     if form == "potential":
-        t["start"], t["end"] = window_endpoints(t["obs"], t["next_obs"], t["mask"])
+        _endpoints(model, t)
     targets = torch.as_tensor(y)
     gen = np.random.default_rng(0)
     params = [*model.net.weights, *model.net.biases, model.offset]
+    if model.still_raw is not None:
+        with torch.no_grad():
+            model.still_raw.fill_(-1.0)  # a cost the gradient is not tiny at
+        params.append(model.still_raw)
     for bs in (1, 7, 48):
         idx = torch.as_tensor(gen.integers(60, size=(model.config.ensemble_size, bs)))
         model.zero_grad(set_to_none=True)
@@ -127,7 +139,8 @@ def test_the_written_out_gradient_is_autograds(env, form, extra):
         loss.backward()
         with _FlatParameters(model) as flat:
             written = _loss_and_gradients(model, _net_inputs(model, t), targets, idx, flat)
-            grads = [g.clone() for g in (*flat.w_grads, *flat.b_grads, flat.offset_grad)]
+            extra = [flat.still_grad] if flat.still_grad is not None else []
+            grads = [g.clone() for g in (*flat.w_grads, *flat.b_grads, flat.offset_grad, *extra)]
         assert torch.equal(written, loss.detach())
         for p, g in zip(params, grads, strict=True):
             assert torch.equal(g, p.grad), (bs, p.shape)
@@ -180,7 +193,7 @@ def test_a_fit_gives_the_parameters_their_own_storage_back():
 def test_a_model_with_other_trainable_parameters_is_refused():
     model, batch, y = _setup("four_rooms", "potential", {}, 20)
     model.extra = torch.nn.Parameter(torch.zeros(3))
-    with pytest.raises(TypeError, match="weights, biases and offsets, all of them"):
+    with pytest.raises(TypeError, match="weights, biases and offsets .and still costs.: all of them"):
         fit_reward_model(model, batch, y, np.random.default_rng(0))
 
 

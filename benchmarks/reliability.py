@@ -18,7 +18,9 @@
    pause between) while a trainer enqueues windows and writes figures into the same file: no lost or
    duplicated labels, no 5xx, no "database is locked" reaching a labeller, latency p50/p99 per request.
 
-Writes ``benchmarks/results/reliability.json``. ``tests/test_reliability.py`` runs the same functions.
+Each runs on a SQLite file, or with ``--db URL`` on a PostgreSQL database (an empty one, or one these checks
+wrote before: each check writes runs of its own names). Writes ``benchmarks/results/reliability.json``.
+``tests/test_reliability.py`` runs the same functions on both databases.
 """
 
 from __future__ import annotations
@@ -36,41 +38,85 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from contextlib import closing
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import Engine
 
 from benchmarks.web_bench import save, start_server, summary
 from experiments.envs import random_walk_windows
 from labeller.scorer import SimulatedScorer
 from rp_callback.checkpoint import latest_checkpoint
+from rp_callback.db import is_url
 from rp_callback.faults import ENV_VAR
 from rp_callback.queue import AlreadyLabelledError, FeedbackQueue
 
 RESULTS = Path(__file__).parent / "results" / "reliability.json"
 CRASH_POINTS = ("enqueue", "fit", "rp_save", "agent_save")
+Db = str | Path  # a SQLite file or a database URL
+
+
+@lru_cache(maxsize=8)
+def _server(url: str) -> Engine:
+    return create_engine(url, pool_pre_ping=True)
+
+
+def _rows(db: Db, sql: str, run: str | None = None) -> list[tuple[Any, ...]]:
+    """The rows of a read-only query, from outside the processes under test (``:run``: a run's name)."""
+    params = {"run": run}
+    if is_url(db):
+        with _server(str(db)).connect() as conn:
+            return [tuple(r) for r in conn.execute(text(sql), params)]
+    with closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=15)) as con:
+        return con.execute(sql.replace(":run", "?"), (run,) * sql.count(":run")).fetchall()
+
+
+def _intact(db: Db) -> None:
+    """A SQLite file passes its integrity check (a server keeps its own)."""
+    if not is_url(db):
+        assert _rows(db, "PRAGMA integrity_check")[0][0] == "ok", f"{db}: database integrity check failed"
+
+
+def _db_exists(db: Db) -> bool:
+    return is_url(db) or Path(db).exists()
+
+
+def _labels(db: Db, run: str) -> dict[int, float]:
+    """window id -> score of every stored label of run ``run``."""
+    return dict(
+        _rows(
+            db,
+            "SELECT l.window_id, l.score FROM labels l JOIN runs r ON r.id = l.run_id WHERE r.name = :run",
+            run,
+        )
+    )
 
 
 # --- 1. the trainer ----------------------------------------------------------------------------------------
-def trainer_command(run_dir: Path, steps: int) -> list[str]:
-    """A small four-rooms run in human mode that resumes ``run_dir`` (checkpoints every 1,024 transitions)."""
+def trainer_command(run_dir: Path, steps: int, db: Db | None = None) -> list[str]:
+    """A small four-rooms run in human mode that resumes ``run_dir`` (checkpoints every 1,024 transitions);
+    its queue is ``db`` (default ``run_dir/feedback.sqlite``), its run named after ``run_dir``."""
     return [
         sys.executable, "-m", "experiments.four_rooms",
         "--scorer", "human", "--resume", "--no-progress-bar",
         "--runs", str(run_dir.parent), "--name", run_dir.name,
         "--steps", str(steps), "--budget", "100000", "--n-steps", "64", "--n-epochs", "1",
         "--eval-every", "0", "--eval-episodes", "2", "--checkpoint-every", "1024",
+        "--db", str(db or run_dir / "feedback.sqlite"),
     ]  # fmt: skip
 
 
 class Labeller(threading.Thread):
     """Scores every pending window of the queue with the discrete simulated scorer, as a person would."""
 
-    def __init__(self, db: Path) -> None:
+    def __init__(self, db: Db, run: str) -> None:
         super().__init__(daemon=True)
-        self.db = db
+        self.db, self.run_name = db, run
         self.submitted: dict[int, float] = {}  # window id -> score, for every label the queue acknowledged
         self.conflicts = 0  # attempts on a window already labelled (must stay 0: labelled is never pending)
         self.errors: list[str] = []
@@ -83,11 +129,15 @@ class Labeller(threading.Thread):
         while not self.halt.is_set():
             try:
                 if queue is None:
-                    if not self.db.exists():
+                    if not _db_exists(self.db):
                         time.sleep(0.1)
                         continue
                     queue = FeedbackQueue(self.db, create=False)
-                for wid, window in queue.pending(limit=20):
+                run = queue.run(self.run_name)
+                if run is None:
+                    time.sleep(0.1)
+                    continue
+                for wid, window in queue.pending(run_id=run.id, limit=20):
                     score = scorer.score(window)
                     with self.lock:
                         try:
@@ -100,17 +150,18 @@ class Labeller(threading.Thread):
             time.sleep(0.05)
 
 
-def check_run_dir(run_dir: Path, submitted: dict[int, float]) -> dict[str, Any]:
-    """The invariants after a kill; raises AssertionError with what broke."""
-    db = run_dir / "feedback.sqlite"
-    with sqlite3.connect(db) as con:
-        assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok", "database integrity check failed"
-        stored = dict(con.execute("SELECT window_id, score FROM labels").fetchall())
-        per_window = con.execute("SELECT max(c) FROM (SELECT count(*) c FROM labels GROUP BY window_id)")
-        statuses = {s for (s,) in con.execute("SELECT DISTINCT status FROM windows")}
-        windows = {i for (i,) in con.execute("SELECT id FROM windows")}
+def check_run_dir(run_dir: Path, submitted: dict[int, float], db: Db | None = None) -> dict[str, Any]:
+    """The invariants after a kill (on SQLite, the file's integrity check first); raises AssertionError with
+    what broke."""
+    db, run = db or run_dir / "feedback.sqlite", run_dir.name
+    _intact(db)
+    stored = _labels(db, run)
+    per_window = _rows(db, "SELECT max(c) FROM (SELECT count(*) AS c FROM labels GROUP BY window_id) AS n")
+    mine = "FROM windows w JOIN runs r ON r.id = w.run_id WHERE r.name = :run"
+    statuses = {s for (s,) in _rows(db, f"SELECT DISTINCT w.status {mine}", run)}
+    windows = {i for (i,) in _rows(db, f"SELECT w.id {mine}", run)}
     assert stored == submitted, f"{len(stored)} labels stored, {len(submitted)} submitted"
-    assert (per_window.fetchone()[0] or 0) <= 1, "a window has two labels"
+    assert (per_window[0][0] or 0) <= 1, "a window has two labels"
     assert statuses <= {"pending", "leased", "labelled", "skipped", "expired"}, statuses
     loaded = {"rp": False, "agent": False}
     if (run_dir / "rp.pt").exists():
@@ -128,24 +179,28 @@ def check_run_dir(run_dir: Path, submitted: dict[int, float]) -> dict[str, Any]:
     return {"labels": len(stored), "windows": len(windows), "window_ids": windows, **loaded}
 
 
-def _progress(db: Path) -> int:
-    """Rows the trainer has written (windows + figures): grows while it runs."""
+def _progress(db: Db, run: str) -> int:
+    """Rows the trainer of run ``run`` has written (windows + figures): grows while it runs."""
     try:
-        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as con:
-            return int(
-                con.execute(
-                    "SELECT (SELECT count(*) FROM windows) + (SELECT count(*) FROM metrics)"
-                ).fetchone()[0]
-            )
-    except sqlite3.Error:
+        return int(
+            _rows(
+                db,
+                "SELECT (SELECT count(*) FROM windows w JOIN runs r ON r.id = w.run_id WHERE r.name = :run) + "
+                "(SELECT count(*) FROM metrics m JOIN runs r ON r.id = m.run_id WHERE r.name = :run)",
+                run,
+            )[0][0]
+        )
+    except Exception:  # noqa: BLE001 - no file or no tables yet
         return 0
 
 
-def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[str, Any]:
+def kill_trainer(
+    run_dir: Path, random_kills: int = 10, seed: int = 0, db: Db | None = None
+) -> dict[str, Any]:
     """SIGKILLs the trainer ``random_kills`` times at random moments and once at each crash point."""
     rng = random.Random(seed)
-    db = run_dir / "feedback.sqlite"
-    labeller = Labeller(db)
+    db = db or run_dir / "feedback.sqlite"
+    labeller = Labeller(db, run_dir.name)
     labeller.start()
     plan: list[str | None] = [None] * random_kills + [f"{p}:{rng.randint(1, 2)}" for p in CRASH_POINTS]
     rng.shuffle(plan)
@@ -156,16 +211,20 @@ def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[s
             env = {k: v for k, v in os.environ.items() if k != ENV_VAR}
             if crash_at:
                 env[ENV_VAR] = crash_at
-            before = _progress(db)
+            before = _progress(db, run_dir.name)
             t0 = time.monotonic()
             proc = subprocess.Popen(
-                trainer_command(run_dir, 10_000_000),
+                trainer_command(run_dir, 10_000_000, db),
                 env=env,
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.PIPE,
             )
             if crash_at is None:  # let it get going, then kill it at a random moment
-                while _progress(db) <= before and proc.poll() is None and time.monotonic() - t0 < 120:
+                while (
+                    _progress(db, run_dir.name) <= before
+                    and proc.poll() is None
+                    and time.monotonic() - t0 < 120
+                ):
                     time.sleep(0.05)
                 time.sleep(rng.uniform(0.0, 2.0))
                 proc.send_signal(signal.SIGKILL)
@@ -179,7 +238,7 @@ def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[s
                 f"trainer exited {proc.returncode}: {err.decode()[-2000:]}"
             )
             with labeller.lock:  # no label in flight while the invariants are read
-                state = check_run_dir(run_dir, dict(labeller.submitted))
+                state = check_run_dir(run_dir, dict(labeller.submitted), db)
             # Nothing queued before is ever lost: pending windows stay pending (or get labelled) across kills.
             assert state["window_ids"] >= known, f"{len(known - state['window_ids'])} queued windows vanished"
             known = state.pop("window_ids")
@@ -191,10 +250,12 @@ def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[s
         labeller.join(10)
         ckpt = latest_checkpoint(run_dir)
         done_steps = json.loads((run_dir / "agent.json").read_text())["num_timesteps"] if ckpt else 0
-        final = subprocess.run(trainer_command(run_dir, done_steps + 1024), capture_output=True, timeout=300)
+        final = subprocess.run(
+            trainer_command(run_dir, done_steps + 1024, db), capture_output=True, timeout=300
+        )
         assert final.returncode == 0, final.stderr.decode()[-2000:]
         summary_ = json.loads((run_dir / "summary.json").read_text())
-        state = check_run_dir(run_dir, dict(labeller.submitted))
+        state = check_run_dir(run_dir, dict(labeller.submitted), db)
         assert state.pop("window_ids") >= known
     finally:
         labeller.halt.set()
@@ -217,13 +278,13 @@ def kill_trainer(run_dir: Path, random_kills: int = 10, seed: int = 0) -> dict[s
 
 
 # --- 2. the web server -------------------------------------------------------------------------------------
-def _seed_queue(db: Path, n: int, seed: int = 0) -> list[int]:
+def _seed_queue(db: Db, n: int, seed: int = 0) -> list[int]:
     queue = FeedbackQueue(db)
-    run = queue.ensure_run("reliability", env_id="FourRooms-v0", label_budget=n)
+    run = queue.create_run("reliability", env_id="FourRooms-v0", label_budget=n)
     return queue.enqueue(run, random_walk_windows(n, seed=seed), list(np.linspace(1, 0, n)))
 
 
-def kill_server(db: Path, kills: int = 5, per_burst: int = 40, seed: int = 0) -> dict[str, Any]:
+def kill_server(db: Db, kills: int = 5, per_burst: int = 40, seed: int = 0) -> dict[str, Any]:
     """SIGKILLs ``python -m webui`` mid-burst ``kills`` times; every unanswered label is retried."""
     rng = random.Random(seed)
     ids = _seed_queue(db, kills * per_burst)
@@ -256,9 +317,8 @@ def kill_server(db: Path, kills: int = 5, per_burst: int = 40, seed: int = 0) ->
             t.join(15)
         statuses |= {s for s in results.values() if s is not None}
         acked.update({w: 1 + w % 10 for w, s in results.items() if s in (200, 201)})
-        with sqlite3.connect(db) as con:
-            assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-            stored = dict(con.execute("SELECT window_id, score FROM labels").fetchall())
+        _intact(db)
+        stored = _labels(db, "reliability")
         assert all(stored.get(w) == s for w, s in acked.items()), "an acknowledged label is missing"
         retry = [w for w, s in results.items() if s is None]
         unanswered_total += len(retry)
@@ -276,9 +336,8 @@ def kill_server(db: Path, kills: int = 5, per_burst: int = 40, seed: int = 0) ->
         finally:
             server.terminate()
             server.wait(15)
-    with sqlite3.connect(db) as con:
-        stored = dict(con.execute("SELECT window_id, score FROM labels").fetchall())
-        dup = con.execute("SELECT count(*) FROM labels GROUP BY window_id HAVING count(*) > 1").fetchall()
+    stored = _labels(db, "reliability")
+    dup = _rows(db, "SELECT count(*) FROM labels GROUP BY window_id HAVING count(*) > 1")
     assert stored == acked, f"stored {len(stored)} labels, acknowledged {len(acked)}"
     assert not dup and not any(s >= 500 for s in statuses), statuses
     return {
@@ -324,15 +383,18 @@ async def _client(
     return mine
 
 
-def load(db: Path, seconds: float = 60.0, clients: int = 16, seed: int = 0) -> dict[str, Any]:
-    """``clients`` labellers for ``seconds`` against a real server while a real trainer writes the same file."""
-    run_dir = db.parent / "load-trainer"
+def load(
+    work: Path, seconds: float = 60.0, clients: int = 16, seed: int = 0, db: Db | None = None
+) -> dict[str, Any]:
+    """``clients`` labellers for ``seconds`` against a real server while a real trainer writes the same queue
+    (``db``, default a file in ``work``)."""
+    run_dir = work / "load-trainer"
+    trainer_db = db or run_dir / "feedback.sqlite"
     trainer = subprocess.Popen(
-        trainer_command(run_dir, 10_000_000), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        trainer_command(run_dir, 10_000_000, trainer_db), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
-    trainer_db = run_dir / "feedback.sqlite"
     deadline = time.monotonic() + 120
-    while _progress(trainer_db) < 20 and time.monotonic() < deadline:  # windows to label, figures to show
+    while _progress(trainer_db, run_dir.name) < 20 and time.monotonic() < deadline:  # windows, figures
         time.sleep(0.2)
     server, url = start_server(trainer_db)
     lat: dict[str, list[float]] = {}
@@ -374,9 +436,8 @@ def load(db: Path, seconds: float = 60.0, clients: int = 16, seed: int = 0) -> d
             except subprocess.TimeoutExpired:
                 p.kill()
     acked = [w for ids in per_client for w in ids]
-    with sqlite3.connect(trainer_db) as con:
-        stored = [w for (w,) in con.execute("SELECT window_id FROM labels WHERE labeller LIKE 'load-%'")]
-        windows = con.execute("SELECT count(*) FROM windows").fetchone()[0]
+    stored = [w for (w,) in _rows(trainer_db, "SELECT window_id FROM labels WHERE labeller LIKE 'load-%'")]
+    windows = _rows(trainer_db, "SELECT count(*) FROM windows")[0][0]
     assert sorted(acked) == sorted(stored), f"acknowledged {len(acked)} labels, stored {len(stored)}"
     assert len(set(stored)) == len(stored), "a window was labelled twice"
     assert not any(c.startswith("5") for c in codes), codes
@@ -402,13 +463,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--server-kills", type=int, default=5)
     p.add_argument("--load-seconds", type=float, default=60.0)
     p.add_argument("--clients", type=int, default=16)
+    p.add_argument(
+        "--db", help="a PostgreSQL database URL to run on instead of SQLite files (empty at first)"
+    )
     p.add_argument("--out", type=Path, default=RESULTS)
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         result = {
-            "trainer_kills": kill_trainer(Path(tmp) / "killed" / "run", a.kills),
-            "server_kills": kill_server(Path(tmp) / "server.sqlite", a.server_kills),
-            "load": load(Path(tmp) / "load" / "x.sqlite", a.load_seconds, a.clients),
+            "database": "sqlite" if a.db is None else "postgresql",
+            "trainer_kills": kill_trainer(Path(tmp) / "killed" / "run", a.kills, db=a.db),
+            "server_kills": kill_server(a.db or Path(tmp) / "server.sqlite", a.server_kills),
+            "load": load(Path(tmp) / "load", a.load_seconds, a.clients, db=a.db),
             "machine": {"cpus": os.cpu_count()},
             "when": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }

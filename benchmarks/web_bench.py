@@ -107,13 +107,15 @@ def _free_port() -> int:
 
 
 def start_server(
-    db: Path, port: int | None = None, timeout: float = 60.0
+    db: str | Path, port: int | None = None, timeout: float = 60.0, workers: int = 1
 ) -> tuple[subprocess.Popen[bytes], str]:
-    """Starts ``python -m webui`` on loopback over ``db`` and waits until it answers; returns it and its URL."""
+    """Starts ``python -m webui`` on loopback over ``db`` (a file or a database URL) with ``workers``
+    processes, and waits until it answers; returns it and its URL."""
     port = port or _free_port()
     url = f"http://127.0.0.1:{port}"
+    command = [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port), "--renderer", RENDERERS]
     server = subprocess.Popen(
-        [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port), "--renderer", RENDERERS],
+        [*command, "--workers", str(workers)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )

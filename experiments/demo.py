@@ -97,14 +97,19 @@ def _own_ctrl_c() -> Iterator[None]:
         yield
         return
     ttou = signal.signal(signal.SIGTTOU, signal.SIG_IGN)  # a background group may then take the terminal
-    try:
+    # Ctrl-Z would stop the demo alone (make would wait on it, the shell on make) and neither child, which
+    # run in sessions of their own: it is ignored.
+    tstp = signal.signal(signal.SIGTSTP, signal.SIG_IGN)
+    with suppress(OSError):  # where the system refuses, Ctrl-C reaches make too, as before
         os.setpgid(0, 0)
         os.tcsetpgrp(tty, os.getpgrp())
+    try:
         yield
     finally:
         with suppress(OSError):  # the group it came from has gone
             os.tcsetpgrp(tty, before)
         signal.signal(signal.SIGTTOU, ttou)
+        signal.signal(signal.SIGTSTP, tstp)
 
 
 def _kept(run_dir: Path) -> str:

@@ -15,7 +15,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ParamSpec, TypeVar
 
@@ -654,6 +654,17 @@ class FeedbackQueue:
                 )
                 for lab, win in s.exec(q)
             ]
+
+    @_reconnecting
+    def labelled(self, run_id: int) -> list[tuple[LabelRow, Window]]:
+        """Every label of the run with its window (arrays exact, no truth), oldest first: a dataset's rows."""
+        with Session(self.engine) as s:
+            q = (
+                select(LabelRow, WindowRow)
+                .where(LabelRow.window_id == WindowRow.id, LabelRow.run_id == run_id)
+                .order_by(col(LabelRow.id))
+            )
+            return [(lab, replace(_row_to_window(win), truth=None)) for lab, win in s.exec(q)]
 
     @_reconnecting
     def counts(self, run_id: int | None = None) -> dict[str, int]:

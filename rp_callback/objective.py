@@ -75,7 +75,7 @@ class Objective:
         if self.weights is not None:
             w = self.weights[idx]
             per, d_err = per * w, d_err * w
-        loss, grad = per.mean(1).sum(), d_err / b
+        loss, grad = per.mean(1).sum(), torch.ones_like(err) / b * d_err  # the plain fit's rounding
         beta = cfg.rank_weight
         if beta == 0:
             return loss, grad

@@ -334,13 +334,12 @@ def _monitor(
     idx: np.ndarray,
     objective: Objective | None,
 ) -> float:
-    """The early-stopping figure on ``idx``: MSE of the ensemble mean, or the fit's own objective."""
+    """The early-stopping figure on ``idx``: the fit's objective of the ensemble mean (the agent is paid the
+    mean), so a fit whose objective is plain MSE (one labeller, calibrated) stops where the plain fit does."""
     if objective is None:
         return _mse(model, t, y, idx)
     i = torch.as_tensor(idx)
-    k = model.config.ensemble_size
-    rows = i.expand(k, -1)
-    return float(objective(_returns(model, t, i), y[rows], rows)[0]) / k
+    return float(objective(_returns(model, t, i).mean(0, keepdim=True), y[i][None], i[None])[0])
 
 
 @torch.no_grad()

@@ -118,3 +118,19 @@ def test_every_option_fits_a_panel_that_disagrees_completely(options):
     figures = fit_reward_model(model, batch, targets, np.random.default_rng(0), labellers=names)
     assert np.isfinite(figures["train_loss"]) and model.trained
     assert all(bool(torch.isfinite(v).all()) for v in model.state_dict().values() if v.is_floating_point())
+
+
+def test_calibrating_one_labeller_fits_exactly_as_the_plain_fit():
+    """With one labeller the pooled map is the identity: the calibrated fit must be the plain fit, bit for bit."""
+    batch, s_star = _windows(120, seed=4)
+    targets = np.array([score_to_target(float(np.rint(s))) for s in s_star], dtype=np.float32)
+    held_out = np.random.default_rng(1).random(len(targets)) < 0.2
+    plain, calibrated = _model(), _model(calibration="affine")
+    for _ in range(2):  # the second fit starts from the first's calibration
+        a = fit_reward_model(plain, batch, targets, np.random.default_rng(0), held_out, ["eye"] * len(targets))
+        b = fit_reward_model(calibrated, batch, targets, np.random.default_rng(0), held_out, ["eye"] * 120)
+        assert a["epochs"] == b["epochs"]
+    assert calibrated.calibration == {"eye": (1.0, 0.0)}
+    theirs = plain.state_dict()
+    for name, value in calibrated.state_dict().items():
+        assert torch.equal(value, theirs[name]), name

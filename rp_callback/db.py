@@ -15,7 +15,7 @@ from sqlalchemy.engine import URL, Engine, make_url
 from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, OperationalError
 from sqlmodel import SQLModel, create_engine
 
-from rp_callback.tables import SCHEMA_VERSION
+from rp_callback.tables import OPEN_WINDOW_INDEXES, SCHEMA_VERSION
 
 BUSY_TIMEOUT_MS = 15_000
 CONNECT_TIMEOUT_S = 10  # a server that does not answer within this is reported, not waited on
@@ -205,6 +205,7 @@ def _server_schema(conn: Any, shown: str, create: bool) -> None:
     if not has_queue and not create:
         raise FileNotFoundError(f"no queue in {shown}; start a training run with db={shown!r} first")
     if version == SCHEMA_VERSION:
+        _add_indexes(conn)
         return
     SQLModel.metadata.create_all(conn)
     conn.execute(text(f"CREATE TABLE IF NOT EXISTS {SCHEMA_TABLE} (version INTEGER NOT NULL)"))
@@ -264,6 +265,13 @@ def _migrate(conn: Any) -> None:
         for name, decl in new:
             if name not in have:
                 conn.exec_driver_sql(f"ALTER TABLE {table} ADD COLUMN {name} {decl}")
+    _add_indexes(conn)
+
+
+def _add_indexes(conn: Any) -> None:
+    """Indexes a queue of an earlier release lacks; they change no table, so no schema version either."""
+    for index in OPEN_WINDOW_INDEXES:
+        index.create(conn, checkfirst=True)
 
 
 def _on_connect(dbapi_conn: Any, _record: Any, synchronous: str = "FULL") -> None:

@@ -133,10 +133,25 @@ def _reconnecting(method: Callable[P, T]) -> Callable[P, T]:
 
 
 def to_npy(x: np.ndarray) -> bytes:
-    """An array as ``.npy`` bytes."""
+    """An array as ``.npy`` bytes, the same bytes as ``np.save`` writes.
+
+    A trainer stores six arrays per window, and ``np.save`` spends most of its time building the same header
+    again for every array of one dtype and shape: the header is built once per (dtype, shape) instead.
+    """
+    x = np.ascontiguousarray(x)
+    if x.dtype.hasobject or x.dtype.fields is not None:  # np.save refuses (object) or handles (records) them
+        buf = io.BytesIO()
+        np.save(buf, x, allow_pickle=False)
+        return buf.getvalue()
+    return _npy_header(x.dtype.str, x.shape) + x.tobytes()
+
+
+@functools.lru_cache(maxsize=256)
+def _npy_header(dtype: str, shape: tuple[int, ...]) -> bytes:
     buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(x), allow_pickle=False)
-    return buf.getvalue()
+    empty = np.zeros(shape, dtype=dtype)
+    np.save(buf, empty, allow_pickle=False)
+    return buf.getvalue()[: len(buf.getvalue()) - empty.nbytes]
 
 
 def from_npy(b: bytes) -> np.ndarray:
@@ -444,6 +459,7 @@ class FeedbackQueue:
         if exclude:
             run_clause += " AND id NOT IN :exclude"
             params["exclude"] = [int(i) for i in exclude]
+        # The first term matches the partial indexes (tables.OPEN_WINDOW_INDEXES), so the top of one is read.
         # SQLite runs one writer at a time, so the inner SELECT sees no lease being taken. A server runs them
         # side by side: each inner SELECT locks the row it picks and passes over rows another is taking.
         lock = "" if self.path is not None else " FOR UPDATE SKIP LOCKED"
@@ -455,7 +471,7 @@ class FeedbackQueue:
         with self.fast_engine.begin() as conn:
             held = conn.execute(
                 statement(
-                    f"UPDATE windows SET lease_expires = :exp WHERE id = (SELECT id FROM windows WHERE status = 'leased' "
+                    f"UPDATE windows SET lease_expires = :exp WHERE id IN (SELECT id FROM windows WHERE status = 'leased' "
                     f"AND lease_owner = :who AND lease_expires >= :now {run_clause} ORDER BY priority DESC LIMIT 1{lock}) RETURNING id"
                 ),
                 params,
@@ -464,8 +480,9 @@ class FeedbackQueue:
                 return int(held)
             got = conn.execute(
                 statement(
-                    f"UPDATE windows SET status = 'leased', lease_owner = :who, lease_expires = :exp WHERE id = ("
-                    f"SELECT id FROM windows WHERE (status = 'pending' OR (status = 'leased' AND lease_expires < :now)) "
+                    f"UPDATE windows SET status = 'leased', lease_owner = :who, lease_expires = :exp WHERE id IN ("
+                    f"SELECT id FROM windows WHERE status IN ('pending', 'leased') AND (status = 'pending' OR "
+                    f"(status = 'leased' AND lease_expires < :now)) "
                     f"{run_clause} ORDER BY priority DESC, id ASC LIMIT 1{lock}) RETURNING id"
                 ),
                 params,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from sqlalchemy import Index, text
 from sqlmodel import Field, SQLModel
 
 SCHEMA_VERSION = 3  # 2: runs.asked (the run's spent budget), windows.digest (to ask about a window once);
@@ -52,6 +53,28 @@ class WindowRow(SQLModel, table=True):
     context_states: bytes | None = None  # render states of the steps just before the window
     episode_step: int | None = None  # the window's first step within its episode
     episode_end: bool | None = None  # the window's last step ended its episode
+
+
+# The windows a lease can go to, most uncertain first: next_window reads the top of one of these (and scans
+# none of the labelled ones) however many windows the queue holds. Indexes only: no schema version change.
+_OPEN = text("status IN ('pending', 'leased')")
+OPEN_WINDOW_INDEXES = (
+    Index(
+        "ix_windows_open",
+        WindowRow.__table__.c.priority.desc(),  # type: ignore[attr-defined]
+        WindowRow.__table__.c.id,  # type: ignore[attr-defined]
+        sqlite_where=_OPEN,
+        postgresql_where=_OPEN,
+    ),
+    Index(
+        "ix_windows_open_run",
+        WindowRow.__table__.c.run_id,  # type: ignore[attr-defined]
+        WindowRow.__table__.c.priority.desc(),  # type: ignore[attr-defined]
+        WindowRow.__table__.c.id,  # type: ignore[attr-defined]
+        sqlite_where=_OPEN,
+        postgresql_where=_OPEN,
+    ),
+)
 
 
 class LabelRow(SQLModel, table=True):

@@ -51,6 +51,25 @@ def test_array_round_trip_is_exact(queue):
     assert (back.env_index, back.start_step) == (3, 1234)
 
 
+def test_npy_bytes_are_what_np_save_writes():
+    import io
+
+    rng = np.random.default_rng(1)
+    arrays = [
+        rng.normal(size=(10, 4)).astype(np.float32),
+        np.arange(10),
+        np.arange(10) < 3,
+        rng.normal(size=(2, 3, 4)).astype(">f8"),  # big-endian keeps its byte order
+        np.zeros((0, 5)),
+        np.asfortranarray(rng.normal(size=(3, 4))),
+        np.zeros(2, dtype=[("a", "<i4"), ("b", "<f8")]),
+    ]
+    for a in arrays:
+        buf = io.BytesIO()
+        np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
+        assert to_npy(a) == buf.getvalue() and np.array_equal(from_npy(to_npy(a)), a), a.dtype
+
+
 def test_npy_never_unpickles():
     with pytest.raises(ValueError):
         from_npy(to_npy(np.array([{"a": 1}], dtype=object)))

@@ -167,3 +167,25 @@ def test_a_retry_after_a_lost_answer_stores_nothing_twice(postgres, monkeypatch)
     _lose_the_answer_once(monkeypatch, queue, "_enqueue")
     more = queue.enqueue(run, random_four_rooms_windows(3, seed=1), [1.0] * 3)
     assert len(more) == 3 and queue.asked(run) == 7 and queue.counts(run)["pending"] == 6
+
+
+def test_the_page_answers_503_while_the_server_stays_away_and_then_stores_the_label(postgres):
+    from fastapi.testclient import TestClient
+
+    from webui.app import create_app
+    from webui.settings import Settings
+
+    url = postgres.database()
+    _, run, ids = _fill(url)
+    app = create_app(Settings(db=url))
+    app.state.queue.reconnect_seconds = 0.3
+    with TestClient(app) as client:
+        postgres.stop()
+        try:
+            res = client.post(f"/api/windows/{ids[0]}/label", json={"score": 3, "labeller": "ada"})
+            assert res.status_code == 503 and res.headers["retry-after"] == "5"
+            assert "making it again is safe" in res.json()["detail"] and "***" not in res.json()["detail"]
+        finally:
+            postgres.resume()
+        res = client.post(f"/api/windows/{ids[0]}/label", json={"score": 3, "labeller": "ada"})
+        assert res.status_code in (200, 201) and app.state.queue.counts(run)["labels"] == 1

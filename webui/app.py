@@ -17,7 +17,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from labeller.renderers import RendererPlugin, RendererRegistry, load_entry_points, load_plugin
 from rp_callback import __version__
-from rp_callback.queue import FeedbackQueue
+from rp_callback.queue import FeedbackQueue, QueueUnavailableError
 from webui.api import router
 from webui.deps import SettingsDep
 from webui.gifs import GifStore
@@ -94,6 +94,12 @@ async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(status_code=422, content={"detail": detail, "errors": fields})
 
 
+async def _queue_unavailable(_request: Request, exc: Exception) -> JSONResponse:
+    """The queue's database server stayed away past the queue's retries: 503, and the request may be sent
+    again (nothing it did was stored twice)."""
+    return JSONResponse(status_code=503, content={"detail": str(exc)}, headers={"Retry-After": "5"})
+
+
 def renderer_registry(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> RendererRegistry:
     """The built-in renderers, then every installed plug-in (entry points), ``settings.renderers``
     (``--renderer``) and ``renderers``, in that order, so a later one replaces an earlier one for the same env.
@@ -148,6 +154,7 @@ def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> 
     )
     app.state.intros = Intros(app.state.gifs)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(QueueUnavailableError, _queue_unavailable)
     app.add_middleware(BodyLimit)
     app.include_router(router)
     app.mount("/static", StaticFiles(directory=HERE / "static"), name="static")

@@ -20,6 +20,7 @@ from rp_callback.checkpoint import load_env_rewards, load_terminal_next
 from rp_callback.config import FeedbackConfig
 from rp_callback.examples import LabelExample
 from rp_callback.fit_worker import FitWorker
+from rp_callback.labellers import fit_figures, logger_figures, record_fit_figures
 from rp_callback.queue import AlreadyLabelledError, FeedbackQueue, RunExistsError
 from rp_callback.replay import shape_replay_buffer
 from rp_callback.reward_net import RewardModel, check_spaces, space_to_dict
@@ -171,6 +172,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._refuse_a_used_run()
         self.rng = np.random.default_rng(self.config.seed)
         self.labels = LabelSet(self.config.net.val_fraction, self.config.seed)
+        self._label_window_ids: list[int] = []  # the queue's id of each window in ``labels``, in its order
         # The latest value of every figure a sync logged (feedback/*), the run's counters among them.
         self.figures: dict[str, float] = dict.fromkeys(COUNTERS, 0.0)
         self._candidates: list[Window] = []
@@ -655,7 +657,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self.queue.latest_label_id(self.run_id) > self._last_label_id:  # often none, with people
             for scored in self.queue.labels_since(self._last_label_id, self.run_id):
                 self._last_label_id = scored.label_id
-                self.labels.add(scored.window, scored.score, scored.labeller)
+                if self.labels.add(scored.window, scored.score, scored.labeller):
+                    self._label_window_ids.append(scored.window_id)
 
     def _fit_if_due(self) -> dict[str, float]:
         """The figures of a background fit joined since the last sync, and of a fit started now if one is due
@@ -797,6 +800,26 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._labels_at_fit = len(self.labels)
         return self._after_fit(figures, batch)
 
+    def _publish_labeller_figures(self, predicted: np.ndarray) -> None:
+        """How far each labeller's scores sit from the model just fit (``rp_callback.labellers``): logged as
+        ``feedback/labeller/<name>/...`` (not in the stdout table, which one row per labeller and figure
+        would crowd) and stored with each fitted window's (given, predicted, labeller) for the page."""
+        assert self.reward_model is not None and self.queue is not None
+        n = len(predicted)  # the first n labels: a background fit's batch is the label set as it was then
+        model = self.reward_model
+        figures = fit_figures(
+            predicted,
+            np.asarray(self.labels.targets[:n]),
+            self.labels.labellers()[:n],
+            self._label_window_ids[:n],
+            model.calibration if model.config.calibration == "affine" else None,
+        )
+        for key, value in logger_figures(figures).items():
+            self.logger.record(f"feedback/{key}", value, exclude=("stdout", "log"))
+        record_fit_figures(
+            self.queue, self.run_id, self.num_timesteps, {"fit": int(self.figures["fits"]), **figures}
+        )
+
     def _start_fit(self) -> dict[str, float]:
         """``background_fit``: the worker process fits a copy of the model on every label so far.
 
@@ -828,9 +851,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
         assert self.reward_model is not None and self.queue is not None
         self.figures["fits"] += 1
         self._corr_due = True
-        _, var = self.reward_model.predict_windows(batch)
+        pred, var = self.reward_model.predict_windows(batch)
         out = {f"rp_{k}": v for k, v in figures.items()}
         out["labelled_var_mean"] = float(var.mean())
+        self._publish_labeller_figures(pred)
         if len(self._reservoir) >= 10:  # predicted against true window return, over the whole run so far
             pred, _ = self.reward_model.predict_windows(stack_windows(self._reservoir))
             truth = np.array([w.true_return for w in self._reservoir])

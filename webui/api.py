@@ -1,4 +1,5 @@
-"""The JSON API: next window for a labeller, a window's GIF, submit a score, skip, stats. Routes stay thin."""
+"""The JSON API: next window for a labeller, a window's GIF, submit a score, skip, stats, labeller QC. Routes
+stay thin."""
 
 from __future__ import annotations
 
@@ -13,10 +14,13 @@ from labeller.render import NoRendererError
 from rp_callback.queue import AlreadyLabelledError, InvalidScoreError, UnknownRunError, UnknownWindowError
 from webui.deps import GifsDep, QueueDep, RunDep, SettingsDep, WriteLockDep, require_token
 from webui.intro import Intros
+from webui.labellers import run_diagnostics, run_labellers
 from webui.schemas import (
+    DiagnosticsOut,
     ErrorOut,
     ExampleOut,
     LabelIn,
+    LabellersOut,
     LabelOut,
     NextIn,
     NextOut,
@@ -245,3 +249,32 @@ async def example_gif(
     except (IndexError, NoRendererError) as e:
         raise HTTPException(404, str(e)) from e
     return Response(content=data, media_type="image/gif", headers={"Cache-Control": GIF_CACHE})
+
+
+# Labellers' names and how far each sits from the model: behind the labeller token, where one is set.
+@router.get(
+    "/runs/{run_id}/labellers",
+    dependencies=[Depends(require_token)],
+    responses={**NOT_FOUND, **MALFORMED, **TOKEN},
+    summary="Each labeller's figures",
+)
+def labellers(run_id: RunId, queue: QueueDep, intros: IntrosDep, served: RunDep) -> LabellersOut:
+    """Per labeller: labels given and used by the last fit, median seconds per label, how far their scores
+    sit from the model's predicted scores (RMS and mean, score points) and, with calibration, their map's scale
+    and offset; ``flags`` says in plain words what looks wrong (one label, one score for everything, scores the
+    model cannot explain)."""
+    intro = _served_run(run_id, served, intros)
+    return run_labellers(queue, run_id, intro.name)
+
+
+@router.get(
+    "/runs/{run_id}/diagnostics",
+    dependencies=[Depends(require_token)],
+    responses={**NOT_FOUND, **MALFORMED, **TOKEN},
+    summary="What the diagnostic plots draw",
+)
+def diagnostics(run_id: RunId, queue: QueueDep, intros: IntrosDep, served: RunDep) -> DiagnosticsOut:
+    """Labels over time and the score histogram of each labeller, and the last fit's predicted score of each
+    fitted window against the score it was given."""
+    _served_run(run_id, served, intros)
+    return run_diagnostics(queue, run_id)

@@ -201,6 +201,9 @@ class StatsOut(BaseModel):
     """Progress of the labelling and the reward model's latest figures (no ground truth)."""
 
     run: str | None
+    run_id: int | None = Field(
+        None, description="the run whose labellers the page shows: the one served, else the newest"
+    )
     labelled: int
     pending: int
     leased: int
@@ -233,3 +236,49 @@ class ValidationErrorOut(BaseModel):
 
     detail: str
     errors: list[FieldError]
+
+
+class LabellerOut(BaseModel):
+    """One labeller's figures in a run: from the queue (labels, seconds) and from the trainer's last fit."""
+
+    name: str = Field(description="as the labeller typed it: user input, shown as text only")
+    labels: int = Field(description="labels given in this run")
+    labels_used: int | None = Field(description="of them, labels the last fit used (None: no fit yet)")
+    median_seconds: float | None = Field(description="median seconds per label (None: no times sent)")
+    distinct_scores: int = Field(description="how many different scores they gave")
+    mean_score: float | None
+    rms: float | None = Field(
+        description="RMS of their score minus the model's predicted score on their windows, score points"
+    )
+    bias: float | None = Field(
+        description="mean of their score minus the model's: > 0 they score higher than the model, score points"
+    )
+    rms_calibrated: float | None = Field(
+        None, description="calibration on: the RMS left after their own map of the model's prediction"
+    )
+    scale: float | None = Field(None, description="calibration on: their map's slope (1: the pooled scale)")
+    offset: float | None = Field(None, description="calibration on: their map's offset, score points")
+    flags: list[str] = Field(description="plain-words warnings about their scores; empty when none")
+
+
+class LabellersOut(BaseModel):
+    """Every labeller of a run, with how far the reward model sits from their scores."""
+
+    run_id: int
+    run: str
+    fit_step: int | None = Field(description="the trainer's step at the last fit (None: no fit yet)")
+    calibrated: bool = Field(description="the last fit calibrated each labeller's use of the scale")
+    labellers: list[LabellerOut]
+
+
+class DiagnosticsOut(BaseModel):
+    """What the page's diagnostic plots draw; per-labeller lists are in the order of ``labellers``."""
+
+    run_id: int
+    labellers: list[str]
+    label_times: list[list[float]] = Field(description="seconds since the run's first label, per label")
+    histograms: list[list[int]] = Field(description="labels per score 1..10 (rounded), per labeller")
+    fit_step: int | None = Field(description="the trainer's step at the last fit (None: no fit yet)")
+    given: list[float] = Field(description="last fit: each fitted window's score as given")
+    predicted: list[float] = Field(description="last fit: the model's predicted score of the same window")
+    labeller: list[int] = Field(description="last fit: who scored the window, an index into labellers")

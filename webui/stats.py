@@ -58,6 +58,7 @@ def page_stats(queue: FeedbackQueue, run_id: int | None, run_name: str | None) -
     finished = bool(runs) and all(r.finished_at is not None for r in runs)
     return StatsOut(
         run=run_name,
+        run_id=runs[-1].id if runs else None,
         labelled=counts["labelled"],
         pending=counts["pending"],
         leased=counts["leased"],

@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -230,6 +231,17 @@ def test_labeller_figures_need_the_token_where_one_is_set(tmp_path):
     for path in ("/api/runs/1/labellers", "/api/runs/1/diagnostics"):
         assert client.get(path).status_code == 401
         assert client.get(path, headers={"X-Labeller-Token": TOKEN}).status_code == 200
+
+
+def test_the_page_has_the_labellers_table_and_a_closed_diagnostics_section(tmp_path):
+    db = tmp_path / "q.sqlite"
+    _qc_queue(db)
+    client = _client(db)
+    page = client.get("/").text
+    assert 'id="labellers"' in page and '<details id="diagnostics"' in page and " open" not in page
+    js = client.get("/static/labeller.js").text
+    assert not re.search(r"\.(inner|outer)HTML|insertAdjacentHTML|document\.write", js)  # names: text only
+    assert HOSTILE not in page
 
 
 def test_a_run_logs_each_labellers_figures_and_stores_them_for_the_page(tmp_path):

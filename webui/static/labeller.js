@@ -219,7 +219,165 @@
       dl.append(dt, dd);
     }
     if (!s.metrics.length) { const dd = document.createElement("dd"); dd.textContent = "none yet"; dl.append(dd); }
+    if (s.run_id !== null && s.run_id !== undefined) {
+      refreshLabellers(s.run_id);
+      if ($("diagnostics").open) refreshDiagnostics(s.run_id);
+    }
   }
+
+  // --- labeller QC: a table of each labeller's figures, and plots drawn as inline SVG ---------------------
+  const COLOURS = ["#3b5bdb", "#e8590c", "#2f9e44", "#c2255c", "#7048e8", "#0c8599", "#a07a00", "#495057"];
+  function colour(i) { return COLOURS[i % COLOURS.length]; }
+  function cell(row, text, cls) {
+    const td = document.createElement("td");
+    td.textContent = text;
+    if (cls) td.className = cls;
+    row.append(td);
+    return td;
+  }
+  function points(v, digits) { return v === null || v === undefined ? "-" : v.toFixed(digits === undefined ? 1 : digits); }
+  function signed(v) { return v === null || v === undefined ? "-" : (v > 0 ? "+" : "") + v.toFixed(1); }
+
+  async function refreshLabellers(runId) {
+    let res;
+    try { res = await api("GET", "/api/runs/" + runId + "/labellers"); } catch (e) { return; }
+    if (!res.ok) return;
+    const out = res.data;
+    document.querySelectorAll("#labellers .calibrated").forEach((th) => { th.hidden = !out.calibrated; });
+    const tbody = $("labellers").tBodies[0];
+    tbody.replaceChildren();
+    const notes = $("labeller-flags");
+    notes.replaceChildren();
+    for (const l of out.labellers) {
+      const row = document.createElement("tr");
+      const name = cell(row, l.name, "name");
+      name.title = l.name;
+      cell(row, l.labels_used === null ? String(l.labels) : l.labels + " (" + l.labels_used + ")");
+      cell(row, points(l.median_seconds));
+      cell(row, points(l.rms_calibrated === null ? l.rms : l.rms_calibrated));
+      cell(row, signed(l.bias));
+      if (out.calibrated) cell(row, l.scale === null ? "-" : "\u00d7" + l.scale.toFixed(2) + " " + signed(l.offset));
+      if (l.flags.length) {
+        row.className = "flagged";
+        name.textContent = "\u26a0 " + l.name;
+        for (const f of l.flags) {
+          const li = document.createElement("li");
+          const who = document.createElement("strong");
+          who.textContent = l.name;
+          li.append(who, ": " + f);
+          notes.append(li);
+        }
+      }
+      tbody.append(row);
+    }
+    if (!out.labellers.length) { const row = document.createElement("tr"); cell(row, "none yet").colSpan = 6; tbody.append(row); }
+  }
+
+  const SVG = "http://www.w3.org/2000/svg";
+  function svgEl(tag, attrs, parent, text) {
+    const e = document.createElementNS(SVG, tag);
+    for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, String(v));
+    if (text !== undefined) e.textContent = text;
+    if (parent) parent.append(e);
+    return e;
+  }
+  // A plot area with its axes and labels; returns x and y maps from data to the SVG's coordinates.
+  function frame(svg, xmin, xmax, ymin, ymax, xlabel, ylabel, xticks) {
+    svg.replaceChildren();
+    const box = svg.viewBox.baseVal, L = 34, R = 8, T = 8, B = 28;
+    const w = box.width - L - R, h = box.height - T - B;
+    const x = (v) => L + (xmax > xmin ? (v - xmin) / (xmax - xmin) : 0.5) * w;
+    const y = (v) => T + h - (ymax > ymin ? (v - ymin) / (ymax - ymin) : 0.5) * h;
+    svgEl("rect", { x: L, y: T, width: w, height: h, class: "plot-area" }, svg);
+    for (const t of xticks) svgEl("text", { x: x(t), y: T + h + 12, "text-anchor": "middle", class: "tick" }, svg, String(t));
+    for (const t of [ymin, (ymin + ymax) / 2, ymax]) {
+      svgEl("text", { x: L - 4, y: y(t) + 3, "text-anchor": "end", class: "tick" }, svg, formatTick(t));
+    }
+    svgEl("text", { x: L + w / 2, y: box.height - 2, "text-anchor": "middle", class: "axis" }, svg, xlabel);
+    svgEl("text", { x: 10, y: T + h / 2, "text-anchor": "middle", class: "axis", transform: "rotate(-90 10 " + (T + h / 2) + ")" }, svg, ylabel);
+    return { x, y };
+  }
+  function formatTick(v) { return Number.isInteger(v) ? String(v) : v.toFixed(1); }
+  function niceTicks(max, n) {
+    const step = Math.max(1, Math.ceil(max / n));
+    const out = [];
+    for (let t = 0; t <= max; t += step) out.push(t);
+    return out;
+  }
+
+  function drawTimes(d) {
+    const last = Math.max(0, ...d.label_times.map((ts) => (ts.length ? ts[ts.length - 1] : 0)));
+    const [unit, per] = last < 120 ? ["seconds", 1] : last < 7200 ? ["minutes", 60] : ["hours", 3600];
+    const mins = d.label_times.map((ts) => ts.map((t) => t / per));
+    const tmax = Math.max(1, last / per);
+    const nmax = Math.max(1, ...mins.map((ts) => ts.length));
+    const svg = $("plot-time");
+    const { x, y } = frame(svg, 0, tmax, 0, nmax, unit + " since the first label", "labels", niceTicks(tmax, 6));
+    mins.forEach((ts, i) => {
+      if (!ts.length) return;
+      const pts = [[0, 0]].concat(ts.map((t, k) => [t, k + 1]));
+      const line = svgEl("polyline", { points: pts.map(([a, b]) => x(Math.max(a, 0)) + "," + y(b)).join(" "), fill: "none", stroke: colour(i), "stroke-width": 1.5 }, svg);
+      svgEl("title", {}, line, d.labellers[i] + ": " + ts.length + " labels");
+    });
+  }
+
+  function drawHistograms(d) {
+    const n = Math.max(1, d.histograms.length);
+    const top = Math.max(1, ...d.histograms.flat());
+    const svg = $("plot-hist");
+    const { x, y } = frame(svg, 0.5, 10.5, 0, top, "score", "labels", [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]);
+    const slot = (x(1.5) - x(0.5)) * 0.8 / n;
+    d.histograms.forEach((counts, i) => {
+      counts.forEach((c, k) => {
+        if (!c) return;
+        const left = x(k + 1) - slot * n / 2 + i * slot;
+        const bar = svgEl("rect", { x: left, y: y(c), width: Math.max(1, slot - 0.5), height: y(0) - y(c), fill: colour(i) }, svg);
+        svgEl("title", {}, bar, d.labellers[i] + ": " + c + " \u00d7 score " + (k + 1));
+      });
+    });
+  }
+
+  function drawScatter(d) {
+    const svg = $("plot-scatter");
+    const lo = 0, hi = 11;
+    const { x, y } = frame(svg, 0.5, 10.5, lo, hi, "score given", "model's score", [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]);
+    svgEl("line", { x1: x(0.5), y1: y(0.5), x2: x(10.5), y2: y(10.5), class: "diagonal" }, svg);
+    d.given.forEach((g, k) => {
+      const jitter = ((k * 0.618034) % 1 - 0.5) * 0.5;  // the given scores are whole: spread the points a little
+      const p = Math.min(hi, Math.max(lo, d.predicted[k]));
+      const i = d.labeller[k];
+      const dot = svgEl("circle", { cx: x(g + jitter), cy: y(p), r: 2.2, fill: colour(i), "fill-opacity": 0.7 }, svg);
+      svgEl("title", {}, dot, d.labellers[i] + ": given " + formatScore(g) + ", model " + d.predicted[k].toFixed(1));
+    });
+    $("scatter-caption").textContent = d.fit_step === null
+      ? "The model's predicted score against the score given: after the first fit"
+      : "The model's predicted score against the score given (fit at step " + d.fit_step + "; on the line: they agree)";
+  }
+
+  async function refreshDiagnostics(runId) {
+    let res;
+    try { res = await api("GET", "/api/runs/" + runId + "/diagnostics"); } catch (e) { return; }
+    if (!res.ok) return;
+    const d = res.data;
+    $("diagnostics-note").textContent = d.labellers.length ? "" : "No labels yet.";
+    drawTimes(d);
+    drawHistograms(d);
+    drawScatter(d);
+    const legend = $("plot-legend");
+    legend.replaceChildren();
+    d.labellers.forEach((name, i) => {
+      const item = document.createElement("span");
+      item.className = "item";
+      const swatch = document.createElement("span");
+      swatch.className = "swatch";
+      swatch.style.background = colour(i);
+      item.append(swatch, name);
+      legend.append(item);
+    });
+  }
+  $("diagnostics").addEventListener("toggle", () => {
+    if ($("diagnostics").open && state.stats && state.stats.run_id !== null) refreshDiagnostics(state.stats.run_id);
+  });
 
   function askName(reason) {
     $("labelling").hidden = true;

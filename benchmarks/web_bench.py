@@ -1,6 +1,7 @@
 """Web labeller benchmarks: GIF build time per four-rooms window, and request latency under 16 labellers.
 
     python -m benchmarks.web_bench [--windows 100] [--clients 16] [--rounds 40] [--max-seconds 30]
+    python -m benchmarks.web_bench --runs paced --workers 2 --db postgresql+psycopg://.../bench --out x.json
 
 1. GIF build: render + encode of a 10-step four-rooms window (goal <= 20 ms), and a first request through the
    GIF store (database read, build, cache write).
@@ -11,6 +12,9 @@
    keeps all clients in lockstep (16 requests arrive together every round); and "paced_jittered", each
    pause drawn uniformly from 0.5x-1.5x ``--think-ms`` (the same mean; people do not score in lockstep).
    All are several times faster than a person. Bounded by ``--rounds`` per client and ``--max-seconds``.
+
+``--workers N`` serves with N processes; ``--db URL`` puts each latency run's queue on that PostgreSQL database
+(emptied first: give it one of its own) instead of a SQLite file; ``--runs`` picks the latency runs.
 
 The load generator shares the machine with the server; ``machine.loadavg`` says how busy it was.
 
@@ -33,11 +37,14 @@ from typing import Any
 
 import httpx
 import numpy as np
+from sqlalchemy import create_engine, text
+from sqlmodel import SQLModel
 
 from experiments.envs import random_walk_windows
 from experiments.renderers import FourRooms, register
 from labeller.render import RenderRequest, real_states
 from labeller.renderers import RendererRegistry
+from rp_callback.db import SCHEMA_TABLE, is_url
 from rp_callback.queue import FeedbackQueue
 from rp_callback.window import Window
 from webui.gifs import GifStore
@@ -98,6 +105,14 @@ def _cpu_seconds(pid: int) -> float:
     except OSError:
         return 0.0
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _children(pid: int) -> list[int]:
+    """A process's children (its workers), from Linux /proc; [] elsewhere."""
+    try:
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
 
 
 def _free_port() -> int:
@@ -188,36 +203,51 @@ async def _load(
     return lat
 
 
+def empty_queue(db: str | Path) -> FeedbackQueue:
+    """A queue with nothing in it: a new SQLite file, or the server database with its queue tables dropped."""
+    if isinstance(db, str) and is_url(db):
+        engine = create_engine(db)
+        with engine.begin() as conn:
+            SQLModel.metadata.drop_all(conn)
+            conn.execute(text(f"DROP TABLE IF EXISTS {SCHEMA_TABLE}"))
+        engine.dispose()
+    return FeedbackQueue(db)
+
+
 def bench_latency(
     windows: list[Window],
-    db: Path,
+    db: str | Path,
     clients: int,
     rounds: int,
     max_seconds: float,
     think_s: float = 0.0,
     jitter: bool = False,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Starts ``python -m webui`` on loopback, warms every GIF, then runs the labellers."""
-    queue = FeedbackQueue(db)
+    queue = empty_queue(db)
     ids = queue.enqueue(
         queue.ensure_run("latency-bench", env_id="FourRooms-v0", label_budget=len(windows)),
         windows,
         list(np.linspace(1, 0, len(windows))),
     )
-    server, url = start_server(db)
+    server, url = start_server(db, workers=workers)
     try:
         with httpx.Client(base_url=url, timeout=10) as c:
-            for i in ids:  # cached from here on
+            for i in ids:  # cached from here on (in the queue; and in memory by the worker that built it)
                 c.get(f"/api/windows/{i}/gif").raise_for_status()
-        cpu0, t0 = _cpu_seconds(server.pid), time.perf_counter()
+        processes = [server.pid, *_children(server.pid)]
+        cpu0, t0 = sum(map(_cpu_seconds, processes)), time.perf_counter()
         lat = asyncio.run(_load(url, clients, rounds, max_seconds, think_s, jitter))
-        seconds, cpu = time.perf_counter() - t0, _cpu_seconds(server.pid) - cpu0
+        seconds, cpu = time.perf_counter() - t0, sum(map(_cpu_seconds, processes)) - cpu0
     finally:
         server.terminate()
         server.wait(15)
     out: dict[str, Any] = {k: summary(v) for k, v in lat.items() if v}
     requests = sum(len(v) for v in lat.values())
     out.update(
+        database=queue.dialect,
+        workers=workers,
         clients=clients,
         seconds=round(seconds, 2),
         requests=requests,
@@ -234,6 +264,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--rounds", type=int, default=40, help="next -> GIF -> score loops per client")
     p.add_argument("--think-ms", type=float, default=500.0, help="paced run: pause before each next window")
     p.add_argument("--max-seconds", type=float, default=30.0, help="limit on each latency run")
+    p.add_argument("--workers", type=int, default=1, help="server processes")
+    p.add_argument("--db", help="a PostgreSQL database URL for the latency runs' queue (emptied first)")
+    p.add_argument(
+        "--runs", nargs="+", choices=("burst", "paced", "paced_jittered"), help="latency runs (all)"
+    )
     p.add_argument("--out", type=Path, default=RESULTS)
     a = p.parse_args(argv)
     n = a.clients * a.rounds + a.clients
@@ -245,17 +280,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         latency = {
             name: bench_latency(
                 four_rooms_windows(n, seed=1 + k),
-                Path(tmp) / f"{name}.sqlite",
+                a.db or Path(tmp) / f"{name}.sqlite",
                 a.clients,
                 rounds,
                 a.max_seconds,
                 think_s=think / 1000,
                 jitter=jitter,
+                workers=a.workers,
             )
             for k, (name, (rounds, think, jitter)) in enumerate(runs.items())
+            if a.runs is None or name in a.runs
         }
-    latency["paced"]["think_ms"] = a.think_ms
-    latency["paced_jittered"]["think_ms"] = f"{a.think_ms / 2:g}-{1.5 * a.think_ms:g}, uniform per pause"
+    if "paced" in latency:
+        latency["paced"]["think_ms"] = a.think_ms
+    if "paced_jittered" in latency:
+        latency["paced_jittered"]["think_ms"] = f"{a.think_ms / 2:g}-{1.5 * a.think_ms:g}, uniform per pause"
     result = {
         "gif_build": gif,
         "latency_ms": latency,

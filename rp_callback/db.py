@@ -18,6 +18,7 @@ from sqlmodel import SQLModel, create_engine
 from rp_callback.tables import OPEN_WINDOW_INDEXES, SCHEMA_VERSION
 
 BUSY_TIMEOUT_MS = 15_000
+CACHE_KIB = 32_768  # SQLite's page cache per connection (its default is 2 MiB)
 CONNECT_TIMEOUT_S = 10  # a server that does not answer within this is reported, not waited on
 SERVER_DRIVERS = {
     "postgresql": ("psycopg",)
@@ -253,7 +254,6 @@ def _migrate(conn: Any) -> None:
     """
     if "digest" not in {row[1] for row in conn.exec_driver_sql("PRAGMA table_info(windows)")}:
         conn.exec_driver_sql("ALTER TABLE windows ADD COLUMN digest VARCHAR")
-        conn.exec_driver_sql("CREATE INDEX IF NOT EXISTS ix_windows_digest ON windows (digest)")
     columns = {row[1] for row in conn.exec_driver_sql("PRAGMA table_info(runs)")}
     if "asked" not in columns:
         conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN asked INTEGER NOT NULL DEFAULT 0")
@@ -279,6 +279,7 @@ def _on_connect(dbapi_conn: Any, _record: Any, synchronous: str = "FULL") -> Non
     cur.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
     _set_wal(cur)
     cur.execute(f"PRAGMA synchronous={synchronous}")
+    cur.execute(f"PRAGMA cache_size=-{CACHE_KIB}")  # a large queue's indexes stay in memory as it grows
     cur.execute("PRAGMA foreign_keys=ON")
     cur.close()
 

@@ -35,12 +35,13 @@ class WindowRow(SQLModel, table=True):
     env_index: int = 0
     start_step: int = 0
     length: int = 0
-    priority: float = Field(default=0.0, index=True)
+    priority: float = 0.0  # leases read it through OPEN_WINDOW_INDEXES (a queue of an earlier release also has
+    # ix_windows_priority, and windows.digest an index: neither is read, and new queues have neither)
     status: str = Field(default="pending", index=True)
     lease_owner: str | None = None
     lease_expires: float | None = None
     created_at: float = 0.0
-    digest: str | None = Field(default=None, index=True)  # Window.digest(): identical windows share it
+    digest: str | None = None  # Window.digest(): identical windows share it
     obs: bytes
     actions: bytes
     next_obs: bytes

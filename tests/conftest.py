@@ -137,9 +137,14 @@ def _postgres_bin(name: str) -> str | None:
 
 class PostgresServer:
     """A cluster of its own (temp data directory, free loopback port), run as the ``postgres`` user when the
-    tests run as root (``initdb`` refuses root); ``database()`` makes a fresh empty database per test."""
+    tests run as root (``initdb`` refuses root); ``database()`` makes a fresh empty database per test.
 
-    def __init__(self) -> None:
+    ``durable=False`` (the tests) turns off the server's fsync: the cluster is thrown away, and a power cut is
+    not what the tests simulate. Benchmarks run it durable, as a real server is.
+    """
+
+    def __init__(self, durable: bool = False) -> None:
+        self.durable = durable
         import os
         import socket
         import tempfile
@@ -177,11 +182,9 @@ class PostgresServer:
 
     def resume(self) -> None:
         """Starts the server (again); ``-l`` keeps it off the caller's pipes."""
-        # fsync off: the cluster is thrown away, and a power cut is not what these tests simulate
-        options = (
-            f"-p {self.port} -c listen_addresses=127.0.0.1 -c unix_socket_directories='' "
-            "-c max_connections=300 -c fsync=off -c full_page_writes=off"
-        )
+        options = f"-p {self.port} -c listen_addresses=127.0.0.1 -c unix_socket_directories='' -c max_connections=300"
+        if not self.durable:
+            options += " -c fsync=off -c full_page_writes=off"
         self._run(self.pg_ctl, "-D", self.data, "-l", self.log, "-o", options, "-w", "-t", "60", "start")
 
     def stop(self, mode: str = "fast") -> None:

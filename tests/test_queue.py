@@ -319,7 +319,7 @@ def test_a_schema_1_file_gets_each_runs_spent_budget(tmp_path):
     queue.fast_engine.dispose()
     con = sqlite3.connect(path)
     con.execute("ALTER TABLE runs DROP COLUMN asked")  # as schema 1 wrote it
-    con.execute("DROP INDEX ix_windows_digest")
+    con.execute("DROP INDEX IF EXISTS ix_windows_digest")  # schema 1 had the column and its index
     con.execute("ALTER TABLE windows DROP COLUMN digest")
     con.execute("PRAGMA user_version = 1")
     con.commit()

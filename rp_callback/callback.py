@@ -21,6 +21,7 @@ from rp_callback.config import FeedbackConfig
 from rp_callback.examples import LabelExample
 from rp_callback.fit_worker import FitWorker
 from rp_callback.labellers import fit_figures, logger_figures, record_fit_figures
+from rp_callback.potential_map import potential_grid
 from rp_callback.queue import AlreadyLabelledError, FeedbackQueue, RunExistsError
 from rp_callback.replay import shape_replay_buffer
 from rp_callback.reward_net import RewardModel, check_spaces, space_to_dict
@@ -803,7 +804,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
     def _publish_labeller_figures(self, predicted: np.ndarray) -> None:
         """How far each labeller's scores sit from the model just fit (``rp_callback.labellers``): logged as
         ``feedback/labeller/<name>/...`` (not in the stdout table, which one row per labeller and figure
-        would crowd) and stored with each fitted window's (given, predicted, labeller) for the page."""
+        would crowd) and stored with each fitted window's (given, predicted, labeller) for the page, and for a
+        grid env the learned potential over the map (``rp_callback.potential_map``)."""
         assert self.reward_model is not None and self.queue is not None
         n = len(predicted)  # the first n labels: a background fit's batch is the label set as it was then
         model = self.reward_model
@@ -816,6 +818,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         )
         for key, value in logger_figures(figures).items():
             self.logger.record(f"feedback/{key}", value, exclude=("stdout", "log"))
+        figures["potential"] = potential_grid(model, self.labels.windows[:n])  # grid envs: Phi over the map
         record_fit_figures(
             self.queue, self.run_id, self.num_timesteps, {"fit": int(self.figures["fits"]), **figures}
         )

@@ -43,6 +43,9 @@ def test_the_page_flags_bad_labellers_and_draws_the_diagnostics(tmp_path):
                 assert page.locator("#plot-time polyline").count() == 6
                 assert page.locator("#plot-hist rect[fill]").count() >= 6
                 assert page.locator("#plot-legend .swatch").count() == 6
+                assert (
+                    page.is_visible("#plot-potential") and page.locator("#plot-potential rect").count() > 50
+                )
                 if os.environ.get("QC_SCREENSHOT"):  # to look at the panel by eye
                     page.locator("#progress").screenshot(path=os.environ["QC_SCREENSHOT"])
             finally:

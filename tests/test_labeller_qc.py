@@ -3,10 +3,12 @@
 import json
 import math
 import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import random_four_rooms_windows
+import torch
+from conftest import fitted_four_rooms_model, random_four_rooms_windows
 from fastapi.testclient import TestClient
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
@@ -27,6 +29,7 @@ from rp_callback.labellers import (
     record_fit_figures,
     to_score,
 )
+from rp_callback.potential_map import potential_grid
 from rp_callback.queue import FeedbackQueue
 from rp_callback.trainer import LabelSet, fit_reward_model
 from webui.app import create_app
@@ -54,13 +57,13 @@ def _bad_panel(n: int = 60) -> tuple[list, list[float], list[str]]:
     return windows, scores, who
 
 
-def _fit(calibration: str = "affine") -> tuple[RewardModel, dict]:
+def _fit(calibration: str = "affine", **net) -> tuple[RewardModel, dict]:
     windows, scores, who = _bad_panel()
     env = FourRoomsEnv()
     model = RewardModel(
         env.observation_space,
         env.action_space,
-        RewardNetConfig(ensemble_size=2, max_epochs=20, calibration=calibration),  # type: ignore[arg-type]
+        RewardNetConfig(ensemble_size=2, max_epochs=20, calibration=calibration, **net),  # type: ignore[arg-type]
     )
     labels = LabelSet()
     for w, s, p in zip(windows, scores, who, strict=True):
@@ -153,12 +156,32 @@ def _qc_queue(db) -> FeedbackQueue:
     ids = q.enqueue(run, windows, priorities=[0.0] * len(windows))
     for i, (wid, s, p) in enumerate(zip(ids, scores, who, strict=True)):
         q.label(wid, s, p, seconds=2.0 + i % 5)
-    _, figs = _fit("none")
+    model, figs = _fit("none")
     figs["windows"]["id"] = ids
+    figs["potential"] = potential_grid(model, windows)
     record_fit_figures(q, run, 4096, {"fit": 1, **figs})
     extra = q.enqueue(run, random_four_rooms_windows(1, seed=9), [0.0])
     q.label(extra[0], 4, "late")  # given after the fit
     return q
+
+
+def test_the_potential_over_a_grid_map_is_the_models_phi_of_each_visited_cell():
+    model, windows = fitted_four_rooms_model(), random_four_rooms_windows(60)  # its own training windows
+    grid = potential_grid(model, windows)
+    assert grid is not None and (grid["rows"], grid["cols"]) <= (30, 30)
+    phi = np.array(grid["phi"], dtype=float)  # None: a cell no window visited
+    seen = np.isfinite(phi)
+    assert seen.sum() > 100 and not seen[0, 0]  # a wall
+    truth = -FourRoomsEnv().dist[: grid["rows"], : grid["cols"]].astype(float)
+    assert np.corrcoef(phi[seen], truth[seen])[0, 1] > 0.5  # uphill to the goal, as the scores said
+    r, c = windows[0].render_states[0]
+    with torch.no_grad():
+        f = model.f_of(torch.as_tensor(windows[0].next_obs[:1]))
+        assert phi[r, c] == pytest.approx(float((f - model.phi_center[:, None]).mean()), abs=1e-4)
+    assert potential_grid(_fit("none", form="sas")[0], windows) is None  # no potential, no map
+    floats = [replace(w, render_states=w.render_states.astype(np.float32)) for w in windows]
+    assert potential_grid(model, floats) is None  # not grid cells
+    assert potential_grid(model, [replace(w, render_states=None) for w in windows]) is None
 
 
 def _client(db, **kw):
@@ -222,6 +245,8 @@ def test_diagnostics_serve_labels_over_time_histograms_and_predicted_against_giv
     assert len(d["given"]) == len(d["predicted"]) == len(d["labeller"]) == 60
     assert {d["labellers"][i] for i in d["labeller"]} == {HOSTILE, "constant", "fair", "contrary", "random"}
     assert all(1 <= g <= 10 for g in d["given"])
+    pot = d["potential"]
+    assert pot is not None and len(pot["phi"]) == pot["rows"] and len(pot["phi"][0]) == pot["cols"]
 
 
 def test_labeller_figures_need_the_token_where_one_is_set(tmp_path):
@@ -273,3 +298,4 @@ def test_a_run_logs_each_labellers_figures_and_stores_them_for_the_page(tmp_path
     assert sum(f["used"] for f in stored.figures["labellers"].values()) == len(fb.labels)
     ids = {s.window_id for s in fb.queue.labels_since(0, fb.run_id)}
     assert set(stored.figures["windows"]["id"]) <= ids
+    assert stored.figures["potential"]["rows"] <= 30  # four rooms' render state is the agent's cell

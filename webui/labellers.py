@@ -11,7 +11,7 @@ import numpy as np
 
 from rp_callback.labellers import FitRecord, finite, label_log, latest_fit_figures
 from rp_callback.queue import FeedbackQueue
-from webui.schemas import DiagnosticsOut, LabellerOut, LabellersOut
+from webui.schemas import DiagnosticsOut, LabellerOut, LabellersOut, PotentialOut
 
 MIN_JUDGED = 3  # labels a fit used before a labeller's distance from the model is judged
 FAR_RMS = 2.5  # score points: a labeller scoring 1..10 at random sits about 2.9 from any model
@@ -101,7 +101,8 @@ def run_labellers(queue: FeedbackQueue, run_id: int, run: str) -> LabellersOut:
 
 
 def run_diagnostics(queue: FeedbackQueue, run_id: int) -> DiagnosticsOut:
-    """Labels over time and score histograms per labeller, and the last fit's predicted against given score."""
+    """Labels over time and score histograms per labeller, the last fit's predicted against given score and,
+    for a grid env, its potential over the map."""
     log = label_log(queue, run_id)
     fit = latest_fit_figures(queue, run_id)
     names = sorted(set(log.labeller.tolist()) | set(fit.figures.get("names", []) if fit else ()))
@@ -122,6 +123,7 @@ def run_diagnostics(queue: FeedbackQueue, run_id: int) -> DiagnosticsOut:
         given=given,
         predicted=predicted,
         labeller=who,
+        potential=PotentialOut(**fit.figures["potential"]) if fit and fit.figures.get("potential") else None,
     )
 
 

@@ -271,6 +271,16 @@ class LabellersOut(BaseModel):
     labellers: list[LabellerOut]
 
 
+class PotentialOut(BaseModel):
+    """The last fit's learned potential over a grid env's map: one value per cell, None where none was seen."""
+
+    rows: int
+    cols: int
+    phi: list[list[float | None]] = Field(
+        description="(rows, cols) mean Phi of each visited cell, label units"
+    )
+
+
 class DiagnosticsOut(BaseModel):
     """What the page's diagnostic plots draw; per-labeller lists are in the order of ``labellers``."""
 
@@ -282,3 +292,7 @@ class DiagnosticsOut(BaseModel):
     given: list[float] = Field(description="last fit: each fitted window's score as given")
     predicted: list[float] = Field(description="last fit: the model's predicted score of the same window")
     labeller: list[int] = Field(description="last fit: who scored the window, an index into labellers")
+    potential: PotentialOut | None = Field(
+        None,
+        description="last fit, grid envs with a potential-form model: the learned potential over the map",
+    )

@@ -354,6 +354,33 @@
       : "The model's predicted score against the score given (fit at step " + d.fit_step + "; on the line: they agree)";
   }
 
+  // Low to high: dark blue, teal, yellow.
+  function heat(t) {
+    const stops = [[48, 18, 120], [33, 145, 140], [253, 231, 37]];
+    const u = Math.min(1, Math.max(0, t)) * (stops.length - 1), i = Math.min(stops.length - 2, Math.floor(u)), f = u - i;
+    const c = stops[i].map((a, k) => Math.round(a + f * (stops[i + 1][k] - a)));
+    return "rgb(" + c.join(",") + ")";
+  }
+
+  function drawPotential(pot) {
+    $("potential").hidden = !pot;
+    if (!pot) return;
+    const svg = $("plot-potential");
+    const cell = Math.max(1, Math.floor(400 / Math.max(pot.rows, pot.cols)));
+    svg.setAttribute("viewBox", "0 0 " + pot.cols * cell + " " + pot.rows * cell);
+    svg.replaceChildren();
+    const seen = pot.phi.flat().filter((v) => v !== null);
+    const lo = Math.min(...seen), hi = Math.max(...seen);
+    svgEl("rect", { x: 0, y: 0, width: pot.cols * cell, height: pot.rows * cell, class: "plot-area" }, svg);
+    pot.phi.forEach((row, r) => row.forEach((v, c) => {
+      if (v === null) return;
+      const sq = svgEl("rect", { x: c * cell, y: r * cell, width: cell, height: cell, fill: heat(hi > lo ? (v - lo) / (hi - lo) : 0.5) }, svg);
+      svgEl("title", {}, sq, "cell (" + r + ", " + c + "): " + v.toFixed(3));
+    }));
+    $("potential-caption").textContent = "The learned potential over the cells the fitted windows visited: dark low ("
+      + lo.toFixed(2) + "), yellow high (" + hi.toFixed(2) + "); the agent is paid for moving toward yellow";
+  }
+
   async function refreshDiagnostics(runId) {
     let res;
     try { res = await api("GET", "/api/runs/" + runId + "/diagnostics"); } catch (e) { return; }
@@ -363,6 +390,7 @@
     drawTimes(d);
     drawHistograms(d);
     drawScatter(d);
+    drawPotential(d.potential);
     const legend = $("plot-legend");
     legend.replaceChildren();
     d.labellers.forEach((name, i) => {

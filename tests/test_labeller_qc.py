@@ -148,7 +148,7 @@ def test_fit_figures_are_stored_per_fit_and_the_newest_is_read(db_url):
     assert latest_fit_figures(q, run).step == 200  # type: ignore[union-attr]
 
 
-def _qc_queue(db) -> FeedbackQueue:
+def _qc_queue(db, calibration: str = "none") -> FeedbackQueue:
     """A run whose windows were scored by the bad panel through the queue, and the figures of a real fit."""
     q = FeedbackQueue(db)
     run = q.ensure_run("rooms", env_id="FourRooms-v0", label_budget=80)
@@ -156,7 +156,7 @@ def _qc_queue(db) -> FeedbackQueue:
     ids = q.enqueue(run, windows, priorities=[0.0] * len(windows))
     for i, (wid, s, p) in enumerate(zip(ids, scores, who, strict=True)):
         q.label(wid, s, p, seconds=2.0 + i % 5)
-    model, figs = _fit("none")
+    model, figs = _fit(calibration)
     figs["windows"]["id"] = ids
     figs["potential"] = potential_grid(model, windows)
     record_fit_figures(q, run, 4096, {"fit": 1, **figs})
@@ -212,6 +212,22 @@ def test_the_api_serves_each_labellers_figures_and_flags_the_bad_ones(tmp_path):
     assert any("one label" in f for f in by[HOSTILE]["flags"])
     assert by["late"]["labels_used"] == 0 and by["late"]["rms"] is None
     assert client.get("/api/stats").json()["run_id"] == 1
+
+
+def test_a_calibrated_fit_serves_each_labellers_scale_and_offset(db_url):
+    _qc_queue(db_url, "affine")
+    res = _client(db_url).get("/api/runs/1/labellers")
+    assert res.status_code == 200 and "NaN" not in res.text and res.json()["calibrated"]
+    by = {row["name"]: row for row in res.json()["labellers"]}
+    for name in (HOSTILE, "constant", "fair", "contrary", "random"):
+        row = by[name]
+        assert row["scale"] > 0 and row["offset"] is not None and row["rms_calibrated"] is not None, name
+    assert by["late"]["scale"] is None  # not in the fit
+    assert any("same score" in f for f in by["constant"]["flags"])
+    assert any("one label" in f for f in by[HOSTILE]["flags"])
+    assert not any("on average" in f and "above" in f for f in by["constant"]["flags"])  # calibration's job
+    contrary = by["contrary"]
+    assert contrary["scale"] > 0.1 or any("barely follow" in f for f in contrary["flags"])
 
 
 def test_the_figures_before_any_fit_and_for_an_unknown_run(tmp_path):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from rp_callback.labellers import FitRecord, finite, label_log, latest_fit_figures
+from rp_callback.objective import MIN_SLOPE
 from rp_callback.queue import FeedbackQueue
 from webui.schemas import DiagnosticsOut, LabellerOut, LabellersOut, PotentialOut
 
@@ -49,8 +50,10 @@ def flags(fig: LabellerOut, others: list[float], calibrated: bool) -> list[str]:
     )
     if dist is not None and (dist > FAR_RMS or far_from_others):
         than = f"; the others' typical distance is {typical:.1f}" if typical is not None else ""
-        out.append(f"the model cannot explain their scores: {dist:.1f} points from it on average{than}")
-    if not calibrated and _judged(fig) is not None and fig.bias is not None and abs(fig.bias) >= FAR_BIAS:
+        out.append(f"the model cannot explain their scores: typically {dist:.1f} points from its score{than}")
+    if dist is not None and fig.scale is not None and fig.scale <= 2 * MIN_SLOPE and fig.distinct_scores > 1:
+        out.append(f"their scores barely follow the model's: their estimated scale is x{fig.scale:.2f}")
+    if not calibrated and dist is not None and fig.bias is not None and abs(fig.bias) >= FAR_BIAS:
         side = "above" if fig.bias > 0 else "below"
         out.append(f"scores {abs(fig.bias):.1f} points {side} the model on average")
     return out

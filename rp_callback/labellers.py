@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from sqlalchemy import Column, Float, Integer, MetaData, Table, Text, insert, inspect, select
+from sqlalchemy import BigInteger, Column, Float, Integer, MetaData, Table, Text, insert, inspect, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 
@@ -42,7 +42,7 @@ if TYPE_CHECKING:
 
 SCORE_MID, SCORE_HALF = (SCORE_LOW + SCORE_HIGH) / 2, (SCORE_HIGH - SCORE_LOW) / 2  # score_to_target's map
 KEY_CHARS = re.compile(r"[^A-Za-z0-9_.-]")
-KEY_LENGTH = 24  # of a name in a logger key: SB3's stdout table truncates keys at 36 characters
+KEY_LENGTH = 24  # of a name in a logger key, so keys stay readable as TensorBoard tags and CSV columns
 
 _METADATA = MetaData()
 FIT_FIGURES = Table(
@@ -50,7 +50,7 @@ FIT_FIGURES = Table(
     _METADATA,
     Column("id", Integer, primary_key=True, autoincrement=True),
     Column("run_id", Integer, nullable=False, index=True),
-    Column("step", Integer, nullable=False, default=0),
+    Column("step", BigInteger, nullable=False, default=0),
     Column("created_at", Float, nullable=False, default=0.0),
     Column("figures", Text, nullable=False),  # JSON, see fit_figures
 )

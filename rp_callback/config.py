@@ -52,7 +52,9 @@ class RewardNetConfig:
     rank_weight: float = 0.0  # share of a pairwise ranking loss over each labeller's own windows (scale-free)
     rank_temperature: float = 0.1  # ranking loss: the return difference (label units) of a confident pair
     calibration: Calibration = "none"  # "affine": fit each labeller's own use of the scale with the model
-    calibration_prior: float = 10.0  # "affine": pseudo-labels pulling each labeller's map to the pooled one
+    calibration_prior: float = 10.0  # pseudo-labels pulling each labeller's map (and noise) to the pooled one
+    weigh_labellers: bool = False  # weigh each labeller's windows by how well the last fit explains their
+    # scores (1 / their residual variance, pulled toward the pooled one): a careless labeller counts for less
     optimism_floor: float = 0.0  # potential form: the optimism bonus pays only the ensemble spread above this
     # quantile of its spread on labelled states (0: all of it), so members fitting noisy labels differently
     # where labels already exist make no bumps the agent is drawn to

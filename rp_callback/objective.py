@@ -27,6 +27,7 @@ from torch import Tensor
 from rp_callback.config import RewardNetConfig
 
 MIN_SLOPE = 0.05  # a labeller's map stays increasing: a higher return never means a lower score
+NOISE_RATIO = (0.1, 10.0)  # weigh_labellers: a labeller's variance, as a share of the pooled one, stays in this
 
 
 def labeller_groups(labellers: Sequence[str] | None, n: int) -> tuple[np.ndarray, list[str]]:
@@ -95,16 +96,24 @@ class Objective:
 
 
 def calibrated_targets(
-    targets: np.ndarray, groups: np.ndarray, names: list[str], calibration: dict[str, tuple[float, float]]
+    targets: np.ndarray,
+    groups: np.ndarray,
+    names: list[str],
+    calibration: dict[str, tuple[float, float]],
+    noise: dict[str, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Each window's target on the pooled scale, ``(y - b_p) / a_p``, and its weight ``a_p^2`` (mean 1).
+    """Each window's target on the pooled scale, ``(y - b_p) / a_p``, and its weight ``a_p^2 / v_p`` (mean 1).
 
     The weight makes fitting the pooled target the same as fitting ``a_p * return + b_p`` to the score:
-    ``(a r + b - y)^2 = a^2 (r - (y - b) / a)^2``, so a labeller who squeezes the scale counts for less.
+    ``(a r + b - y)^2 = a^2 (r - (y - b) / a)^2``, so a labeller who squeezes the scale counts for less; and
+    with ``noise`` (``weigh_labellers``: v_p, each labeller's variance about the model as a share of the pooled
+    one, ``fit_noise``) so does one whose scores the model explains less well.
     """
     a = np.array([calibration.get(name, (1.0, 0.0))[0] for name in names])[groups]
     b = np.array([calibration.get(name, (1.0, 0.0))[1] for name in names])[groups]
     w = a**2
+    if noise:
+        w = w / np.array([noise.get(name, 1.0) for name in names])[groups]
     return ((targets - b) / a).astype(np.float32), (w / w.mean()).astype(np.float32)
 
 
@@ -130,6 +139,32 @@ def fit_calibration(
             a, b = np.linalg.solve(lhs, rhs)
         out[name] = (max(float(a), MIN_SLOPE), float(b))
     return _pooled(out, {name: int((groups == i).sum()) for i, name in enumerate(names)})
+
+
+def fit_noise(
+    returns: np.ndarray,
+    targets: np.ndarray,
+    groups: np.ndarray,
+    names: list[str],
+    calibration: dict[str, tuple[float, float]],
+    prior: float,
+) -> dict[str, float]:
+    """Per labeller, the variance of their targets about the model's returns mapped onto their scale
+    (``calibration``; the identity where it has none), pulled toward the pooled variance by ``prior``
+    pseudo-labels, as a share of it (1: an average labeller) kept within ``NOISE_RATIO``, so that one
+    labeller can neither vanish nor dominate."""
+    a = np.array([calibration.get(name, (1.0, 0.0))[0] for name in names])[groups]
+    b = np.array([calibration.get(name, (1.0, 0.0))[1] for name in names])[groups]
+    e2 = (a * returns.astype(np.float64) + b - targets) ** 2
+    pooled = float(e2.mean()) if len(e2) else 0.0
+    if not pooled > 0:
+        return {name: 1.0 for name in names}
+    out = {}
+    for i, name in enumerate(names):
+        mine = e2[groups == i]
+        ratio = (mine.sum() + prior * pooled) / (len(mine) + prior) / pooled
+        out[name] = float(np.clip(ratio, *NOISE_RATIO))
+    return out
 
 
 def _pooled(maps: dict[str, tuple[float, float]], counts: dict[str, int]) -> dict[str, tuple[float, float]]:

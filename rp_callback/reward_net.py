@@ -305,6 +305,8 @@ class RewardModel(nn.Module):
         self.register_buffer("n_labels", torch.zeros((), dtype=torch.long))
         # calibration="affine": each labeller's map from the pooled window-return scale to their targets
         self.calibration: dict[str, tuple[float, float]] = {}
+        # weigh_labellers: each labeller's variance about the model, as a share of the pooled one
+        self.labeller_noise: dict[str, float] = {}
 
     def f(self, x: Tensor) -> Tensor:
         """The members' scalar function (Phi, or r): trained net plus scaled fixed prior; (K?, N, in) -> (K, N).
@@ -533,6 +535,7 @@ class RewardModel(nn.Module):
             "state_dict": self.state_dict(),
             "label_scale": "target = (score - 5.5) / 4.5",
             "calibration": {name: list(ab) for name, ab in self.calibration.items()},
+            "labeller_noise": dict(self.labeller_noise),
         }
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
         try:
@@ -568,6 +571,7 @@ class RewardModel(nn.Module):
         model.calibration = {
             name: (float(a), float(b)) for name, (a, b) in payload.get("calibration", {}).items()
         }
+        model.labeller_noise = {name: float(v) for name, v in payload.get("labeller_noise", {}).items()}
         return model
 
 

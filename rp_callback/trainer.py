@@ -11,7 +11,7 @@ from torch import nn
 
 from rp_callback.config import score_to_target
 from rp_callback.faults import crash_point
-from rp_callback.objective import Objective, calibrated_targets, fit_calibration, labeller_groups
+from rp_callback.objective import Objective, calibrated_targets, fit_calibration, fit_noise, labeller_groups
 from rp_callback.reward_net import RewardModel, _to_tensors, still_steps, window_endpoints
 from rp_callback.window import Window, stack_windows
 
@@ -118,14 +118,15 @@ def fit_reward_model(
         if best is not None:
             flat.param.data.copy_(best)
     _update_statistics(model, t, mask_np, n)
-    if cfg.calibration == "affine":
+    if cfg.calibration == "affine" or cfg.weigh_labellers:
         with torch.no_grad():
             returns = _returns(model, t, torch.arange(n)).mean(0).numpy()
-        model.calibration.update(
-            fit_calibration(
-                returns[train_idx], targets[train_idx], groups[train_idx], names, cfg.calibration_prior
-            )
-        )
+        r, y_tr, g = returns[train_idx], targets[train_idx], groups[train_idx]
+        if cfg.calibration == "affine":
+            model.calibration.update(fit_calibration(r, y_tr, g, names, cfg.calibration_prior))
+        if cfg.weigh_labellers:  # each labeller's scores about the model as it now maps onto their scale
+            calibration = model.calibration if cfg.calibration == "affine" else {}
+            model.labeller_noise.update(fit_noise(r, y_tr, g, names, calibration, cfg.calibration_prior))
     return {
         "train_loss": _mse(model, t, y, train_idx),
         "val_loss": _mse(model, t, y, val_idx) if n_val else float("nan"),
@@ -256,12 +257,14 @@ def _objective(
 ) -> tuple[Objective | None, torch.Tensor]:
     """The fit's objective (None: plain MSE, the fast path) and the targets it regresses onto."""
     cfg = model.config
-    if cfg.loss == "mse" and cfg.rank_weight == 0 and cfg.calibration == "none":
+    if cfg.loss == "mse" and cfg.rank_weight == 0 and cfg.calibration == "none" and not cfg.weigh_labellers:
         return None, torch.as_tensor(targets, dtype=torch.float32)
     weights = None
     y = targets.astype(np.float32)
-    if cfg.calibration == "affine":
-        y, w = calibrated_targets(targets, groups, names, model.calibration)
+    if cfg.calibration == "affine" or cfg.weigh_labellers:
+        calibration = model.calibration if cfg.calibration == "affine" else {}
+        noise = model.labeller_noise if cfg.weigh_labellers else None
+        y, w = calibrated_targets(targets, groups, names, calibration, noise)
         weights = torch.as_tensor(w)
     scores = torch.as_tensor(targets, dtype=torch.float32)
     objective = Objective(cfg, torch.as_tensor(groups), scores, weights)
@@ -322,7 +325,9 @@ def _loss_and_gradients(
 def _returns(model: RewardModel, t: dict[str, torch.Tensor], idx: torch.Tensor) -> torch.Tensor:
     """Per-member predicted returns of the windows at ``idx`` ((b,) or (K, b)): (K, b)."""
     if "start" in t:
-        return model.endpoint_returns(t["start"][idx], t["end"][idx], t["still"][idx] if "still" in t else None)
+        return model.endpoint_returns(
+            t["start"][idx], t["end"][idx], t["still"][idx] if "still" in t else None
+        )
     return model.window_returns(t["obs"][idx], t["actions"][idx], t["next_obs"][idx], t["mask"][idx])
 
 

@@ -11,7 +11,7 @@ from experiments.envs import FourRoomsEnv
 from labeller.people import THREE_PEOPLE, Person
 from rp_callback import RewardModel, RewardNetConfig
 from rp_callback.config import score_to_target
-from rp_callback.objective import fit_calibration
+from rp_callback.objective import NOISE_RATIO, fit_calibration, fit_noise
 from rp_callback.trainer import fit_reward_model
 from rp_callback.window import stack_windows
 
@@ -109,7 +109,15 @@ def test_calibration_stays_finite_for_labellers_that_say_little():
     assert 0.5 < cal["once"][0] < 2.0 and abs(cal["once"][1]) < 0.5  # one label: near the pooled map
 
 
-@pytest.mark.parametrize("options", [{"calibration": "affine"}, {"rank_weight": 0.5}, {"loss": "student_t"}])
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"calibration": "affine"},
+        {"rank_weight": 0.5},
+        {"loss": "student_t"},
+        {"calibration": "affine", "weigh_labellers": True},
+    ],
+)
 def test_every_option_fits_a_panel_that_disagrees_completely(options):
     batch, s_star = _windows(60)
     targets, names = _panel_scores(THREE_PEOPLE, s_star)
@@ -134,3 +142,20 @@ def test_calibrating_one_labeller_fits_exactly_as_the_plain_fit():
     theirs = plain.state_dict()
     for name, value in calibrated.state_dict().items():
         assert torch.equal(value, theirs[name]), name
+
+
+def test_a_careless_labeller_is_weighed_less_and_the_weights_stay_bounded():
+    batch, s_star = _windows(240, seed=5)
+    careful, careless = Person("careful", noise_std=0.3), Person("careless", noise_std=1.5, lapse=0.2)
+    targets, names = _panel_scores((careful, careless), s_star, seed=5)
+    model = _model(calibration="affine", weigh_labellers=True)
+    for _ in range(3):  # as a run refits: each fit weighs by the noise the last one measured
+        fit_reward_model(model, batch, targets, np.random.default_rng(0), labellers=names)
+    noise = model.labeller_noise
+    assert noise["careless"] > 1.5 > 0.7 > noise["careful"]
+    # One score for everything, one label, nothing at all: finite, within the bounds, an average labeller.
+    r = np.linspace(-1, 1, 9)
+    groups = np.array([0] * 7 + [1] + [2])
+    ratios = fit_noise(r, np.full(9, 0.3), groups, ["same", "once", "other"], {}, prior=10.0)
+    assert all(NOISE_RATIO[0] <= v <= NOISE_RATIO[1] for v in ratios.values())
+    assert fit_noise(r[:0], r[:0], groups[:0], ["nobody"], {}, prior=10.0) == {"nobody": 1.0}

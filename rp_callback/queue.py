@@ -463,6 +463,11 @@ class FeedbackQueue:
         # SQLite runs one writer at a time, so the inner SELECT sees no lease being taken. A server runs them
         # side by side: each inner SELECT locks the row it picks and passes over rows another is taking.
         lock = "" if self.path is not None else " FOR UPDATE SKIP LOCKED"
+        # SQLite's planner, without statistics (a queue file is never analysed), may sort every pending window
+        # instead of reading the top of the index: it is named.
+        open_windows = "windows"
+        if self.path is not None:
+            open_windows += " INDEXED BY " + ("ix_windows_open" if run_id is None else "ix_windows_open_run")
 
         def statement(sql: str) -> Any:
             stmt = text(sql)
@@ -481,7 +486,7 @@ class FeedbackQueue:
             got = conn.execute(
                 statement(
                     f"UPDATE windows SET status = 'leased', lease_owner = :who, lease_expires = :exp WHERE id IN ("
-                    f"SELECT id FROM windows WHERE status IN ('pending', 'leased') AND (status = 'pending' OR "
+                    f"SELECT id FROM {open_windows} WHERE status IN ('pending', 'leased') AND (status = 'pending' OR "
                     f"(status = 'leased' AND lease_expires < :now)) "
                     f"{run_clause} ORDER BY priority DESC, id ASC LIMIT 1{lock}) RETURNING id"
                 ),

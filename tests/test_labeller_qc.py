@@ -33,6 +33,8 @@ from rp_callback.potential_map import potential_grid
 from rp_callback.queue import FeedbackQueue
 from rp_callback.trainer import LabelSet, fit_reward_model
 from webui.app import create_app
+from webui.labellers import flags
+from webui.schemas import LabellerOut
 from webui.settings import Settings
 
 TOKEN = "a-long-random-labeller-token"
@@ -182,6 +184,36 @@ def test_the_potential_over_a_grid_map_is_the_models_phi_of_each_visited_cell():
     floats = [replace(w, render_states=w.render_states.astype(np.float32)) for w in windows]
     assert potential_grid(model, floats) is None  # not grid cells
     assert potential_grid(model, [replace(w, render_states=None) for w in windows]) is None
+
+
+def _row(name, rms_calibrated, bias=0.0, labels=50, scale=1.0):
+    return LabellerOut(
+        name=name,
+        labels=labels,
+        labels_used=labels,
+        median_seconds=3.0,
+        distinct_scores=6,
+        mean_score=5.5,
+        rms=rms_calibrated + 1,
+        bias=bias,
+        rms_calibrated=rms_calibrated,
+        scale=scale,
+        offset=bias,
+        flags=[],
+    )
+
+
+def test_flags_pick_out_the_careless_labeller_of_a_calibrated_panel():
+    # What a four-rooms PPO run with the three-person panel (harsh, generous, careless) and calibration gave.
+    harsh, generous, careless = _row("harsh", 0.79, -2.3), _row("generous", 0.78, 2.1), _row("careless", 1.41)
+    assert flags(harsh, [0.78, 1.41], calibrated=True) == []  # the offset is calibration's to absorb
+    assert flags(generous, [0.79, 1.41], calibrated=True) == []
+    (far,) = flags(careless, [0.79, 0.78], calibrated=True)
+    assert "cannot explain" in far and "1.4" in far and "0.8" in far
+    assert flags(_row("alike", 1.0), [0.9, 1.1], calibrated=True) == []  # similar people: no flag
+    (above,) = flags(_row("generous", 0.8, bias=2.1, scale=None), [0.8], calibrated=False)
+    assert above == "scores 2.1 points above the model on average"
+    assert "barely follow" in flags(_row("reversed", 0.9, scale=0.05), [0.8], calibrated=True)[0]
 
 
 def _client(db, **kw):

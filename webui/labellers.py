@@ -16,7 +16,10 @@ from webui.schemas import DiagnosticsOut, LabellerOut, LabellersOut, PotentialOu
 
 MIN_JUDGED = 3  # labels a fit used before a labeller's distance from the model is judged
 FAR_RMS = 2.5  # score points: a labeller scoring 1..10 at random sits about 2.9 from any model
-FAR_FACTOR = 2.0  # ... or this many times the others' typical distance (and a point more than it)
+FAR_FACTOR, FAR_MARGIN = (
+    1.5,
+    0.5,
+)  # ... or this many times the others' typical distance, and this many points more
 FAR_BIAS = 2.0  # score points, without calibration: a labeller this far above or below the model on average
 MAX_POINTS = 2000  # scatter points served (the newest fitted windows)
 
@@ -46,7 +49,7 @@ def flags(fig: LabellerOut, others: list[float], calibrated: bool) -> list[str]:
     dist = _judged(fig)
     typical = float(np.median(others)) if others else None
     far_from_others = (
-        typical is not None and dist is not None and dist > max(FAR_FACTOR * typical, typical + 1)
+        typical is not None and dist is not None and dist > max(FAR_FACTOR * typical, typical + FAR_MARGIN)
     )
     if dist is not None and (dist > FAR_RMS or far_from_others):
         than = f"; the others' typical distance is {typical:.1f}" if typical is not None else ""

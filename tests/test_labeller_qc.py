@@ -186,7 +186,9 @@ def test_the_potential_over_a_grid_map_is_the_models_phi_of_each_visited_cell():
     assert potential_grid(model, [replace(w, render_states=None) for w in windows]) is None
 
 
-def _row(name, rms_calibrated, bias=0.0, labels=50, scale=1.0):
+def _row(name, scatter, bias=0.0, scale=1.0, labels=50):
+    """A labeller's figures: ``scatter`` after their map (``scale`` given: calibrated) or their offset."""
+    rms = float(np.hypot(scatter, bias))
     return LabellerOut(
         name=name,
         labels=labels,
@@ -194,25 +196,29 @@ def _row(name, rms_calibrated, bias=0.0, labels=50, scale=1.0):
         median_seconds=3.0,
         distinct_scores=6,
         mean_score=5.5,
-        rms=rms_calibrated + 1,
+        rms=rms,
         bias=bias,
-        rms_calibrated=rms_calibrated,
+        rms_calibrated=None if scale is None else scatter,
         scale=scale,
         offset=bias,
         flags=[],
     )
 
 
-def test_flags_pick_out_the_careless_labeller_of_a_calibrated_panel():
-    # What a four-rooms PPO run with the three-person panel (harsh, generous, careless) and calibration gave.
+def test_flags_pick_out_the_careless_labeller_of_a_panel():
+    # What a four-rooms PPO run with the three-person panel (harsh, generous, careless) gave, with calibration ...
     harsh, generous, careless = _row("harsh", 0.79, -2.3), _row("generous", 0.78, 2.1), _row("careless", 1.41)
     assert flags(harsh, [0.78, 1.41], calibrated=True) == []  # the offset is calibration's to absorb
     assert flags(generous, [0.79, 1.41], calibrated=True) == []
     (far,) = flags(careless, [0.79, 0.78], calibrated=True)
     assert "cannot explain" in far and "1.4" in far and "0.8" in far
+    # ... and without: RMS 2.38, 1.97 and 1.71 from the model, offsets -2.22, +1.76 and +0.44.
+    harsh, generous = _row("harsh", 0.86, -2.22, None), _row("generous", 0.88, 1.76, None)
+    careless = _row("careless", 1.65, 0.44, None)
+    assert flags(harsh, [0.88, 1.65], calibrated=False) == ["scores 2.2 points below the model on average"]
+    assert flags(generous, [0.86, 1.65], calibrated=False) == ["scores 1.8 points above the model on average"]
+    assert "cannot explain" in flags(careless, [0.86, 0.88], calibrated=False)[0]
     assert flags(_row("alike", 1.0), [0.9, 1.1], calibrated=True) == []  # similar people: no flag
-    (above,) = flags(_row("generous", 0.8, bias=2.1, scale=None), [0.8], calibrated=False)
-    assert above == "scores 2.1 points above the model on average"
     assert "barely follow" in flags(_row("reversed", 0.9, scale=0.05), [0.8], calibrated=True)[0]
 
 

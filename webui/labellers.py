@@ -7,6 +7,8 @@ window's truth. Names are served as they were typed: the page puts them in text 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from rp_callback.labellers import FitRecord, finite, label_log, latest_fit_figures
@@ -20,15 +22,20 @@ FAR_FACTOR, FAR_MARGIN = (
     1.5,
     0.5,
 )  # ... or this many times the others' typical distance, and this many points more
-FAR_BIAS = 2.0  # score points, without calibration: a labeller this far above or below the model on average
+FAR_BIAS = 1.5  # score points, without calibration: a labeller this far above or below the model on average
 MAX_POINTS = 2000  # scatter points served (the newest fitted windows)
 
 
 def _judged(fig: LabellerOut) -> float | None:
-    """The distance the flags judge: after the labeller's own map where the fit calibrates."""
+    """How far the labeller's scores scatter around the model's, what the flags judge: after their own map
+    where the fit calibrates, else after their mean offset (which has a flag of its own)."""
     if fig.labels_used is None or fig.labels_used < MIN_JUDGED:
         return None
-    return fig.rms_calibrated if fig.rms_calibrated is not None else fig.rms
+    if fig.rms_calibrated is not None:
+        return fig.rms_calibrated
+    if fig.rms is None:
+        return None
+    return math.sqrt(max(fig.rms**2 - (fig.bias or 0.0) ** 2, 0.0))
 
 
 def flags(fig: LabellerOut, others: list[float], calibrated: bool) -> list[str]:
@@ -36,7 +43,7 @@ def flags(fig: LabellerOut, others: list[float], calibrated: bool) -> list[str]:
 
     Args:
         fig: the labeller's figures.
-        others: the judged distances (``_judged``) of the run's other labellers.
+        others: the scatter (``_judged``) of the run's other labellers.
         calibrated: the last fit calibrated each labeller's scale (then an offset is expected, not flagged).
     """
     out = []
@@ -52,8 +59,10 @@ def flags(fig: LabellerOut, others: list[float], calibrated: bool) -> list[str]:
         typical is not None and dist is not None and dist > max(FAR_FACTOR * typical, typical + FAR_MARGIN)
     )
     if dist is not None and (dist > FAR_RMS or far_from_others):
-        than = f"; the others' typical distance is {typical:.1f}" if typical is not None else ""
-        out.append(f"the model cannot explain their scores: typically {dist:.1f} points from its score{than}")
+        than = f"; the others' typical scatter is {typical:.1f}" if typical is not None else ""
+        out.append(
+            f"the model cannot explain their scores: they scatter {dist:.1f} points around its score{than}"
+        )
     if dist is not None and fig.scale is not None and fig.scale <= 2 * MIN_SLOPE and fig.distinct_scores > 1:
         out.append(f"their scores barely follow the model's: their estimated scale is x{fig.scale:.2f}")
     if not calibrated and dist is not None and fig.bias is not None and abs(fig.bias) >= FAR_BIAS:
@@ -93,7 +102,7 @@ def run_labellers(queue: FeedbackQueue, run_id: int, run: str) -> LabellersOut:
                 flags=[],
             )
         )
-    judged = [_judged(f) for f in figs]
+    judged = [_judged(f) if f.distinct_scores > 1 else None for f in figs]  # one score follows no model
     for i, f in enumerate(figs):
         others = [d for j, d in enumerate(judged) if j != i and d is not None]
         f.flags = flags(f, others, calibrated)

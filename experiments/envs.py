@@ -1,13 +1,19 @@
-"""Environments for the studies: the report's four-rooms gridworld.
+"""Environments for the studies: the report's four-rooms gridworld and seeded variations of it.
 
 Every env here puts its per-step ground truth in ``info["dense_reward"]`` (what a simulated scorer sums over a
 window) and a small ``info["render_state"]`` from which the web process redraws a window without the trainer
 ever rendering.
+
+Four rooms comes in layouts: ``FourRoomsEnv(layout=n)`` (or ``gym.make("FourRooms-v0", layout=n)``). Layout 0
+is the report's map; layout n > 0 is drawn by ``four_rooms_layout(n)``, the same map for the same n on every
+machine. The studies tune on layouts 0-9 and hold out 100-104, never tuned on
+(``python -m experiments.layouts`` draws them).
 """
 
 from __future__ import annotations
 
-from collections import deque
+import functools
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import gymnasium as gym
@@ -15,6 +21,7 @@ import numpy as np
 from gymnasium import spaces
 
 Truth = Literal["progress", "dijkstra"]
+Cell = tuple[int, int]
 
 SIZE = 30
 GOAL = (11, 27)
@@ -22,6 +29,53 @@ START = (28, 1)
 MAX_STEPS = 180
 # Moves: 0 row-1, 1 row+1, 2 col-1, 3 col+1.
 MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)], dtype=np.int64)
+ROOM_NAMES = ("top-left", "top-right", "bottom-left", "bottom-right")
+MIN_ROOM = 7  # a generated room is at least this many cells high and wide
+MIN_DISTANCE = 36  # a generated start is at least this many moves from the goal (the report's is 43)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """One four-rooms map: border walls, a full wall row and column, one door in each of the four wall segments.
+
+    Attributes:
+        wall_row: the horizontal wall's row.
+        wall_col: the vertical wall's column.
+        doors: the four door cells: in the vertical wall above and below ``wall_row``, then in the horizontal
+            wall left and right of ``wall_col``.
+        goal: the goal cell.
+        start: the cell every episode starts from, in the room diagonally opposite the goal's.
+    """
+
+    wall_row: int
+    wall_col: int
+    doors: tuple[Cell, Cell, Cell, Cell]
+    goal: Cell
+    start: Cell
+
+    def walls(self) -> np.ndarray:
+        """(30, 30) bool, True where a wall is."""
+        walls = np.zeros((SIZE, SIZE), dtype=bool)
+        walls[0, :] = walls[-1, :] = walls[:, 0] = walls[:, -1] = True
+        walls[self.wall_row, :] = True
+        walls[:, self.wall_col] = True
+        for door in self.doors:
+            walls[door] = False
+        return walls
+
+    def room(self, cell: Cell) -> int:
+        """The room a cell is in: 0 top-left, 1 top-right, 2 bottom-left, 3 bottom-right (``ROOM_NAMES``)."""
+        return 2 * int(cell[0] > self.wall_row) + int(cell[1] > self.wall_col)
+
+    def room_cells(self, room: int) -> np.ndarray:
+        """(n, 2) the cells of one room, row by row."""
+        rows = range(1, self.wall_row) if room < 2 else range(self.wall_row + 1, SIZE - 1)
+        cols = range(1, self.wall_col) if room % 2 == 0 else range(self.wall_col + 1, SIZE - 1)
+        return np.array([(r, c) for r in rows for c in cols], dtype=np.int64)
+
+
+# The report's map: walls at row 14 and column 9, doors at rows 2 and 17 and columns 4 and 13.
+REPORT_LAYOUT = Layout(14, 9, ((2, 9), (17, 9), (14, 4), (14, 13)), GOAL, START)
 
 
 def four_rooms_walls() -> np.ndarray:
@@ -30,34 +84,109 @@ def four_rooms_walls() -> np.ndarray:
     Border walls, a full horizontal wall at row 14 and a full vertical wall at column 9, one-cell doors in the
     vertical wall at rows 2 and 17 and in the horizontal wall at columns 4 and 13.
     """
-    walls = np.zeros((SIZE, SIZE), dtype=bool)
-    walls[0, :] = walls[-1, :] = walls[:, 0] = walls[:, -1] = True
-    walls[14, :] = True
-    walls[:, 9] = True
-    for row in (2, 17):
-        walls[row, 9] = False
-    for col in (4, 13):
-        walls[14, col] = False
-    return walls
+    return REPORT_LAYOUT.walls()
+
+
+def four_rooms_layout(layout: int) -> Layout:
+    """Layout ``layout``: 0 is the report's map; n > 0 is drawn from a generator seeded with n.
+
+    Like the report's generator: the wall row and column, one door in each wall segment, the goal's room and
+    the goal and start cells are drawn at random. Each room is at least ``MIN_ROOM`` cells high and wide; the
+    start is in the room diagonally opposite the goal's (the report started its agent in the farthest room),
+    at least ``MIN_DISTANCE`` moves from the goal (a draw with no such cell is drawn again). Every layout passes
+    ``check_layout``.
+    """
+    if isinstance(layout, bool) or not isinstance(layout, int | np.integer) or layout < 0:
+        raise ValueError(f"layout must be an int >= 0 (0: the report's map), got {layout!r}")
+    return REPORT_LAYOUT if layout == 0 else _generated(int(layout))
+
+
+@functools.cache  # a layout is immutable; envs, evaluations and the renderer ask for the same ones often
+def _generated(seed: int) -> Layout:
+    rng = np.random.default_rng(seed)
+    while True:
+        wall_row, wall_col = (int(rng.integers(MIN_ROOM + 1, SIZE - 1 - MIN_ROOM)) for _ in range(2))
+        doors = (
+            (int(rng.integers(1, wall_row)), wall_col),
+            (int(rng.integers(wall_row + 1, SIZE - 1)), wall_col),
+            (wall_row, int(rng.integers(1, wall_col))),
+            (wall_row, int(rng.integers(wall_col + 1, SIZE - 1))),
+        )
+        rooms = Layout(wall_row, wall_col, doors, (0, 0), (0, 0))
+        goal_room = int(rng.integers(4))
+        cells = rooms.room_cells(goal_room)
+        goal = _cell(cells[rng.integers(len(cells))])
+        dist = bfs_distances(rooms.walls(), goal)
+        far = [c for c in rooms.room_cells(3 - goal_room) if dist[tuple(c)] >= MIN_DISTANCE]
+        if far:
+            break
+    out = Layout(wall_row, wall_col, doors, goal, _cell(far[rng.integers(len(far))]))
+    check_layout(out)
+    return out
+
+
+def check_layout(layout: Layout) -> None:
+    """Raises ``ValueError`` unless the layout is a valid four-rooms task.
+
+    Valid: four rooms (the free cells, doors closed, fall into exactly four connected parts), each door
+    joining two of them, start and goal distinct free cells, and every free cell a finite number of moves from
+    the goal (so the goal is reachable from the start and the BFS truth is finite everywhere).
+    """
+    walls = layout.walls()
+    closed = walls.copy()
+    for door in layout.doors:
+        closed[door] = True
+    parts = _components(closed)
+    if parts.max() != 4:
+        raise ValueError(f"{layout}: {parts.max()} rooms with the doors closed, not 4")
+    for r, c in layout.doors:
+        sides = [parts[r + dr, c + dc] for dr, dc in MOVES if parts[r + dr, c + dc] > 0]
+        if walls[r, c] or len(set(sides)) != 2:
+            raise ValueError(f"{layout}: the door at {(r, c)} does not join two rooms")
+    if layout.start == layout.goal or walls[layout.start] or walls[layout.goal]:
+        raise ValueError(f"{layout}: start and goal must be two distinct free cells")
+    dist = bfs_distances(walls, layout.goal)
+    if (dist[~walls] < 0).any():
+        raise ValueError(f"{layout}: some free cells cannot reach the goal")
+
+
+def _cell(rc: np.ndarray) -> Cell:
+    return int(rc[0]), int(rc[1])
+
+
+def _components(walls: np.ndarray) -> np.ndarray:
+    """Connected parts of the free cells: (rows, cols) int, 0 on walls, 1.. by first cell in row order."""
+    parts = np.zeros(walls.shape, dtype=np.int64)
+    n = 0
+    for seed in np.argwhere(~walls):
+        if parts[tuple(seed)]:
+            continue
+        n += 1
+        reached = bfs_distances(walls, _cell(seed)) >= 0
+        parts[reached] = n
+    return parts
 
 
 def bfs_distances(walls: np.ndarray, goal: tuple[int, int]) -> np.ndarray:
-    """Shortest-path length in moves from every free cell to ``goal``; -1 on walls."""
+    """Shortest-path length in moves from every free cell to ``goal``; -1 on walls and cells it cannot reach."""
     dist = np.full(walls.shape, -1, dtype=np.int64)
-    dist[goal] = 0
-    todo = deque([goal])
-    while todo:
-        r, c = todo.popleft()
-        for dr, dc in MOVES:
-            nr, nc = r + dr, c + dc
-            if not walls[nr, nc] and dist[nr, nc] < 0:
-                dist[nr, nc] = dist[r, c] + 1
-                todo.append((nr, nc))
+    frontier = np.zeros(walls.shape, dtype=bool)
+    frontier[goal] = True
+    d = 0
+    while frontier.any():  # one breadth-first ring per pass, all its cells at once
+        dist[frontier] = d
+        grown = np.zeros_like(frontier)
+        grown[1:] |= frontier[:-1]
+        grown[:-1] |= frontier[1:]
+        grown[:, 1:] |= frontier[:, :-1]
+        grown[:, :-1] |= frontier[:, 1:]
+        frontier = grown & ~walls & (dist < 0)
+        d += 1
     return dist
 
 
 class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
-    """The report's 30x30 four-rooms map with a sparse reward.
+    """A 30x30 four-rooms map with a sparse reward: the report's (``layout=0``) or a generated one.
 
     Observation: ``(agent_row, agent_col, goal_row, goal_col) / 30``, float32 of shape (4,).
     Actions: Discrete(4), moves 0 row-1, 1 row+1, 2 col-1, 3 col+1; a move into a wall stays put.
@@ -74,6 +203,14 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
 
     Both are always in ``info["progress"]`` and ``info["dijkstra"]`` too, and ``info["distance"]`` holds d.
     ``info["render_state"]`` is the agent cell ``(row, col)`` as int64.
+
+    Args:
+        truth: the per-step truth in ``info["dense_reward"]``.
+        max_steps: the time limit.
+        render_mode: ``"rgb_array"`` or None.
+        cell_pixels: side of one cell in a rendered frame.
+        layout: the map, ``four_rooms_layout(layout)``: 0 the report's, n > 0 generated from seed n. Its
+            walls, goal and start are ``walls``, ``goal`` and ``start``; ``rooms`` is the ``Layout``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
@@ -84,6 +221,7 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
         max_steps: int = MAX_STEPS,
         render_mode: str | None = None,
         cell_pixels: int = 8,
+        layout: int = 0,
     ) -> None:
         if truth not in ("progress", "dijkstra"):
             raise ValueError(f"truth must be 'progress' or 'dijkstra', got {truth!r}")
@@ -91,15 +229,23 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
         self.max_steps = max_steps
         self.render_mode = render_mode
         self.cell_pixels = cell_pixels
-        self.walls = four_rooms_walls()
-        self.goal = GOAL
-        self.start = START
+        self.layout = layout
+        self.rooms = four_rooms_layout(layout)
+        self.walls = self.rooms.walls()
+        self.goal = self.rooms.goal
+        self.start = self.rooms.start
         self.dist = bfs_distances(self.walls, self.goal)
         self.d_max = int(self.dist.max())
         self.observation_space = spaces.Box(0.0, 1.0, shape=(4,), dtype=np.float32)
         self.action_space = spaces.Discrete(4)
-        self._pos = START
+        self._pos = self.start
         self._steps = 0
+
+    def free_cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every free cell, (n, 2) int64 in row order, and the observation an agent there sees, (n, 4) float32."""
+        cells = np.argwhere(~self.walls)
+        obs = np.concatenate([cells, np.tile(self.goal, (len(cells), 1))], axis=1).astype(np.float32) / SIZE
+        return cells, obs
 
     def _obs(self) -> np.ndarray:
         return np.array([*self._pos, *self.goal], dtype=np.float32) / SIZE
@@ -168,20 +314,23 @@ class DenseShaping(gym.Wrapper[np.ndarray, Any, np.ndarray, Any]):
 
 
 def register_envs() -> None:
-    """Registers ``FourRooms-v0`` (also reachable from any process as ``experiments:FourRooms-v0``)."""
+    """Registers ``FourRooms-v0`` (also reachable from any process as ``experiments:FourRooms-v0``); its
+    keyword arguments are ``FourRoomsEnv``'s, ``gym.make("FourRooms-v0", layout=7)`` say."""
     if "FourRooms-v0" not in gym.registry:
         gym.register(id="FourRooms-v0", entry_point="experiments.envs:FourRoomsEnv")
 
 
-def random_walk_windows(n: int, window_len: int = 10, seed: int = 0, truth: Truth = "progress") -> list[Any]:
-    """``n`` windows of uniformly random moves, each from a random free cell of four rooms.
+def random_walk_windows(
+    n: int, window_len: int = 10, seed: int = 0, truth: Truth = "progress", layout: int = 0
+) -> list[Any]:
+    """``n`` windows of uniformly random moves, each from a random free cell of four rooms' ``layout``.
 
     Cut by the same ``WindowBuffer`` a training run uses, with truth and render states: data for tests,
     benchmarks and offline fits that covers the whole map.
     """
     from rp_callback.window import WindowBuffer
 
-    env = FourRoomsEnv(truth=truth)
+    env = FourRoomsEnv(truth=truth, layout=layout)
     gen = np.random.default_rng(seed)
     free = np.argwhere(~env.walls)
     buf = WindowBuffer(1, window_len)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import experiments  # noqa: F401  (registers the study envs)
-from experiments.envs import GOAL, four_rooms_walls
+from experiments.envs import GOAL, SIZE, four_rooms_layout, four_rooms_walls
 from labeller.render import Clip, NoRendererError, Rendered, RenderRequest
 from labeller.renderers import RendererRegistry
 
@@ -58,11 +58,19 @@ class FourRoomsRenderer:
 
     Args:
         cell_pixels: side of one grid cell in pixels.
+        walls: (rows, cols) bool, True where a wall is (default: the report's map).
+        goal: the goal cell.
     """
 
     cell_pixels: int = 16
     walls: np.ndarray = field(default_factory=four_rooms_walls)
     goal: tuple[int, int] = GOAL
+
+    @classmethod
+    def for_layout(cls, layout: int, cell_pixels: int = 16) -> FourRoomsRenderer:
+        """The renderer of one layout's map (``experiments.envs.four_rooms_layout``)."""
+        rooms = four_rooms_layout(layout)
+        return cls(cell_pixels, rooms.walls(), rooms.goal)
 
     def __call__(self, states: np.ndarray, n_context: int = 0) -> Clip:
         """Frames for (n, 2) agent cells: frame i shows the agent in the cell recorded at step i.
@@ -111,7 +119,11 @@ class FourRoomsRenderer:
 
 @dataclass(frozen=True)
 class FourRooms:
-    """Four-rooms windows: the agent cell ``(row, col)`` after each step, ``info["render_state"]``."""
+    """Four-rooms windows: the agent cell ``(row, col)`` after each step, ``info["render_state"]``.
+
+    The map is the run's layout, the ``layout`` keyword of its recorded env spec (0, the report's map, where
+    the spec has none): a window from ``gym.make("FourRooms-v0", layout=7)`` is drawn on layout 7.
+    """
 
     cell_pixels: int = 16
 
@@ -123,12 +135,30 @@ class FourRooms:
         """The window's frames, led by a frame of where it starts (its first observation's cell, or the last
         context step's)."""
         assert request.states is not None
+        renderer = FourRoomsRenderer.for_layout(_layout(request), self.cell_pixels)
+        obs = np.asarray(request.obs)
+        cells = np.rint(obs * SIZE).astype(np.int64) if obs.ndim == 2 and obs.shape[1] == 4 else None
+        if cells is not None and len(cells) and tuple(cells[0, 2:]) != tuple(renderer.goal):
+            raise NoRendererError(  # the window's own goal is in its observation: (row, col, goal_row, goal_col) / 30
+                f"the window's goal {tuple(cells[0, 2:].tolist())} is not layout {_layout(request)}'s "
+                f"{renderer.goal}: record the run's layout in its env spec (gym.make('FourRooms-v0', layout=n))"
+            )
         context = np.zeros((0, 2), dtype=np.int64) if request.context is None else np.asarray(request.context)
         lead = context  # the context, or else the start cell: drawn first, with no trail and an empty bar
-        if not len(context) and request.obs is not None and len(request.obs):
-            lead = np.rint(np.asarray(request.obs)[:1, :2] * 30).astype(np.int64)  # obs: (row, col, ..) / 30
-        clip = FourRoomsRenderer(self.cell_pixels)(np.concatenate([lead, request.states]), len(lead))
+        if not len(context) and cells is not None and len(cells):
+            lead = cells[:1, :2]
+        clip = renderer(np.concatenate([lead, request.states]), len(lead))
         return Rendered(FOUR_ROOMS_LEGEND, frames=clip, context_frames=len(context), progress_bar=False)
+
+
+def _layout(request: RenderRequest) -> int:
+    """The four-rooms layout a window's run was made with."""
+    layout = ((request.env_spec or {}).get("kwargs") or {}).get("layout", 0)
+    try:
+        four_rooms_layout(layout)
+    except ValueError as e:
+        raise NoRendererError(f"the run's env spec names no four-rooms layout: {e}") from e
+    return int(layout)
 
 
 @dataclass(frozen=True)

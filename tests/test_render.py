@@ -7,7 +7,19 @@ import pytest
 from conftest import random_four_rooms_windows
 from PIL import Image
 
-from experiments.renderers import AGENT, BUMP, FLOOR, START, TRAIL, TRAIL_SHADES, FourRooms, FourRoomsRenderer
+from experiments.envs import four_rooms_layout, four_rooms_walls, random_walk_windows
+from experiments.renderers import (
+    AGENT,
+    BUMP,
+    FLOOR,
+    GOAL_CELL,
+    START,
+    TRAIL,
+    TRAIL_SHADES,
+    WALL,
+    FourRooms,
+    FourRoomsRenderer,
+)
 from labeller.render import (
     Clip,
     NoRendererError,
@@ -124,3 +136,19 @@ def test_slow_motion_plays_a_window_for_at_least_a_second():
     assert slow_motion_ms(0.008, 25) == 40  # Hopper: 25 steps, 5x slower
     assert slow_motion_ms(0.02, 10) == 100  # CartPole
     assert slow_motion_ms(0.2, 10) == 200  # Acrobot: real time is slow enough
+
+
+def test_a_window_is_drawn_on_its_runs_layout_and_a_goal_of_another_map_is_refused():
+    px = 2
+    rooms = four_rooms_layout(7)
+    w = random_walk_windows(1, seed=0, layout=7)[0]
+    states, obs = real_states(w.render_states, w.mask), w.obs[w.mask]
+    spec = {"id": "FourRooms-v0", "kwargs": {"truth": "progress", "layout": 7}}
+    clip = FourRooms(cell_pixels=px)(RenderRequest(states, w.mask, "FourRooms-v0", spec, obs=obs)).frames
+    cells = clip.frames[0][: 30 * px : px, ::px]  # one pixel per cell
+    assert np.array_equal(cells == WALL, rooms.walls()) and cells[rooms.goal] == GOAL_CELL
+    assert not np.array_equal(rooms.walls(), four_rooms_walls())
+    with pytest.raises(NoRendererError, match="layout 0"):  # a spec without the layout: the report's map
+        FourRooms(cell_pixels=px)(RenderRequest(states, w.mask, "FourRooms-v0", obs=obs))
+    with pytest.raises(NoRendererError, match="layout"):
+        FourRooms()(RenderRequest(states, w.mask, "FourRooms-v0", {"kwargs": {"layout": -3}}, obs=obs))

@@ -1,5 +1,8 @@
 """What people scoring four-rooms windows are told: the task, the rubric, and three example windows.
 
+The task and examples are built on the run's layout (``task(layout)``, ``examples(window_len, layout)``), so
+the page shows windows of the map being scored; ``TASK`` is layout 0's, the report's map.
+
 The rubric is the discrete simulated scorer's mapping in words: a window's net progress R (cells gained along
 the shortest path, -W..W for W steps) is scored ``round(1 + 9 (R + W) / 2W)``, so each step closer is worth
 about half a point, and a window that gets no closer and no farther is 5.5 (the scorer rounds it to 6), which
@@ -12,12 +15,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from experiments.envs import MOVES, FourRoomsEnv
+from experiments.envs import MOVES, ROOM_NAMES, FourRoomsEnv, four_rooms_layout
 from labeller.scorer import SimulatedScorer
 from rp_callback.examples import LabelExample
 from rp_callback.window import Window, WindowBuffer
 
-TASK = "Reach the green goal in the top-right room."
 RUBRIC = (
     "Score how much closer the agent gets to the goal along the shortest way through the doors (not as the "
     "crow flies). Each step closer is worth about half a point up, each step away half a point down: 10 = "
@@ -25,6 +27,18 @@ RUBRIC = (
     "still, bumping into a wall, going back and forth) is neutral: 5 or 6."
 )
 Policy = Callable[[FourRoomsEnv], int]  # the env (its agent cell) -> the action
+# The first example starts this many cells straight back from a door into the goal's room (each room is deeper).
+STEPS_BEFORE_DOOR = 7
+DIRECTIONS = ("up", "down", "left", "right")  # MOVES in words
+
+
+def task(layout: int = 0) -> str:
+    """The task in one line: which room the goal is in."""
+    rooms = four_rooms_layout(layout)
+    return f"Reach the green goal in the {ROOM_NAMES[rooms.room(rooms.goal)]} room."
+
+
+TASK = task(0)
 
 
 def _greedy(sign: int) -> Policy:
@@ -40,9 +54,9 @@ def _greedy(sign: int) -> Policy:
     return act
 
 
-def scripted_window(start: tuple[int, int], policy: Policy, steps: int) -> Window:
-    """The window of ``steps`` steps of ``policy`` from ``start``, cut as a training run cuts it."""
-    env = FourRoomsEnv()
+def scripted_window(start: tuple[int, int], policy: Policy, steps: int, layout: int = 0) -> Window:
+    """The window of ``steps`` steps of ``policy`` from ``start`` on ``layout``, cut as a training run cuts it."""
+    env = FourRoomsEnv(layout=layout)
     env.reset(seed=0)
     env._pos = start
     obs = env._obs()
@@ -62,19 +76,58 @@ def scripted_window(start: tuple[int, int], policy: Policy, steps: int) -> Windo
     raise AssertionError(f"{steps} steps did not make a window")  # unreachable: the buffer cuts at W steps
 
 
-def examples(window_len: int = 10) -> list[LabelExample]:
-    """Three windows and the scores the discrete scorer gives them (what the rubric says): through a door
-    toward the goal, pressed against a wall, and walking away from the goal."""
-    scorer = SimulatedScorer("discrete", -window_len, window_len)
+def examples(window_len: int = 10, layout: int = 0) -> list[LabelExample]:
+    """Three windows of ``layout`` and the scores the discrete scorer gives them (what the rubric says): through
+    a door toward the goal, pressed against a wall, and walking away from the goal.
+
+    Where they start: ``STEPS_BEFORE_DOOR`` cells straight back from the door by which the shortest way from the
+    start enters the goal's room; the start, pressing against a wall (or, where it touches none, the cell that
+    moving up from it leads to); the first cell near the goal, going back along that way, from which
+    ``window_len`` steps away from the goal all add distance. On the report's map: (21, 13), (28, 1), (11, 25).
+    """
+    env = FourRoomsEnv(layout=layout)
+    way = _shortest_way(env)
+    door = max(i for i, cell in enumerate(way) if cell in env.rooms.doors)
+    move = int(np.flatnonzero((np.subtract(way[door], way[door - 1]) == MOVES).all(1))[0])
+    closer = _cell_along(way[door], move, -STEPS_BEFORE_DOOR)
+    walks = (scripted_window(cell, _greedy(+1), window_len, layout) for cell in way[-3::-1])
+    away = next((w for w in walks if w.truth is not None and (w.truth[w.mask] == -1).all()), None)
     cases = [
-        ((21, 13), _greedy(-1), "Every step brings it closer to the goal: up through the door, then on."),
-        ((28, 1), lambda env: 1, "It presses against the wall and does not move: neutral, neither closer nor farther."),
-        ((11, 25), _greedy(+1), "Every step takes it farther from the goal."),
+        (scripted_window(closer, _greedy(-1), window_len, layout),
+         f"Every step brings it closer to the goal: {DIRECTIONS[move]} through the door, then on."),
+        (scripted_window(*_against_wall(env), window_len, layout),
+         "It presses against the wall and does not move: neutral, neither closer nor farther."),
+        (away or scripted_window(way[-3], _greedy(+1), window_len, layout),
+         "Every step takes it farther from the goal."),
     ]  # fmt: skip
+    scorer = SimulatedScorer("discrete", -window_len, window_len)
     out = []
-    for start, policy, why in cases:
-        w = scripted_window(start, policy, window_len)
+    for w, why in cases:
         score = scorer.score(w)
         assert score is not None
         out.append(LabelExample(w, score, why))
     return out
+
+
+def _shortest_way(env: FourRoomsEnv) -> list[tuple[int, int]]:
+    """The cells from the start to the goal, each step the first move in ``MOVES`` order that gets closer."""
+    way = [env.start]
+    while way[-1] != env.goal:
+        r, c = way[-1]
+        way.append(
+            next((r + dr, c + dc) for dr, dc in MOVES if env.dist[r + dr, c + dc] == env.dist[r, c] - 1)
+        )
+    return way
+
+
+def _cell_along(cell: tuple[int, int], move: int, steps: int) -> tuple[int, int]:
+    return int(cell[0] + steps * MOVES[move][0]), int(cell[1] + steps * MOVES[move][1])
+
+
+def _against_wall(env: FourRoomsEnv) -> tuple[tuple[int, int], Policy]:
+    """A cell beside a wall and the policy that keeps moving into it: the start, if it touches a wall."""
+    cell = env.start
+    while not any(env.walls[_cell_along(cell, a, 1)] for a in range(4)):
+        cell = _cell_along(cell, 0, 1)
+    bump = next(a for a in range(4) if env.walls[_cell_along(cell, a, 1)])
+    return cell, lambda env: bump

@@ -5,6 +5,7 @@
     python -m experiments.four_rooms --reward sparse --seed 1             # baseline
     python -m experiments.four_rooms --reward dense --truth progress      # baseline with the true shaping
     python -m experiments.four_rooms --reward-model runs/x/rp.pt          # offline: sparse + frozen RP
+    python -m experiments.four_rooms --layout 101                         # a generated map (0: the report's)
 
 Writes ``runs/<name>/``: the queue ``feedback.sqlite``, the reward model ``rp.pt``, SB3's ``progress.csv`` as
 ``metrics.csv``, ``eval.csv`` (success vs transitions) and ``summary.json``.
@@ -50,6 +51,7 @@ class Args:
         "discrete"
     )
     truth: Truth = "progress"  # the per-step truth the scorer sums and the dense baseline adds
+    layout: int = 0  # the four-rooms map: 0 the report's, n > 0 generated (tune on 0-9; 100-104 are held out)
     seed: int = 0
     steps: int = 300_000  # environment transitions (all sub-envs together)
     budget: int = 100  # label budget
@@ -126,10 +128,10 @@ FIT_FIGURES = ("rp_val_loss", "rp_train_loss", "rp_truth_corr", "candidate_var_m
 
 
 def evaluate(
-    model: Any, truth: Truth, episodes: int, seed: int, deterministic: bool = False
+    model: Any, truth: Truth, episodes: int, seed: int, deterministic: bool = False, layout: int = 0
 ) -> dict[str, float]:
     """Runs ``episodes`` episodes in lockstep; success rate, final BFS distance and true return (means)."""
-    envs = [FourRoomsEnv(truth=truth) for _ in range(episodes)]
+    envs = [FourRoomsEnv(truth=truth, layout=layout) for _ in range(episodes)]
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
     alive = np.ones(episodes, dtype=bool)
     success = np.zeros(episodes)
@@ -154,6 +156,8 @@ def evaluate(
 
 def run_name(a: Args) -> str:
     """A default run name from the settings that differ between studies."""
+    if a.layout:
+        return f"layout{a.layout}-{run_name(dataclasses.replace(a, layout=0))}"
     if a.reward_model:
         return f"offline-{a.truth}-s{a.seed}"
     if a.reward != "feedback":
@@ -199,9 +203,9 @@ def feedback_callback(a: Args, out: Path) -> TrajectoryFeedbackCallback | None:
         run_name=out.name,
         db=a.db or None,
         prior_scale=None if a.prior_scale < 0 else a.prior_scale,
-        task=rubric.TASK,  # what the page tells the people scoring, with three examples
+        task=rubric.task(a.layout),  # what the page tells the people scoring, with three examples
         rubric=rubric.RUBRIC,
-        examples=rubric.examples(a.window_len),
+        examples=rubric.examples(a.window_len, a.layout),
     )
 
 
@@ -218,7 +222,7 @@ def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any
     torch.set_num_threads(1)  # studies run one agent per core
 
     # The agent: PPO, or the one a resumed run checkpointed.
-    env_kwargs = {"truth": a.truth}
+    env_kwargs = {"truth": a.truth, "layout": a.layout}
     wrapper = (lambda e: DenseShaping(e, a.dense_scale)) if a.reward == "dense" else None
     env = make_vec_env(
         "FourRooms-v0", n_envs=a.n_envs, seed=a.seed, env_kwargs=env_kwargs, wrapper_class=wrapper
@@ -250,7 +254,10 @@ def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any
         return len(learner.labels) if learner is not None else 0
 
     evaluator = PeriodicEval(
-        lambda m: {**evaluate(m, a.truth, a.eval_episodes, 10_000 + a.seed), "labels": float(labels())},
+        lambda m: {
+            **evaluate(m, a.truth, a.eval_episodes, 10_000 + a.seed, layout=a.layout),
+            "labels": float(labels()),
+        },
         a.eval_every,
     )
     callbacks: list[BaseCallback] = [evaluator, *extra_callbacks]
@@ -271,8 +278,8 @@ def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any
 
     # The final evaluation, on more episodes, and the run directory's files.
     episodes = max(a.eval_episodes, 20)
-    final = evaluate(model, a.truth, episodes, seed=20_000 + a.seed)
-    final_det = evaluate(model, a.truth, 1, seed=0, deterministic=True)
+    final = evaluate(model, a.truth, episodes, seed=20_000 + a.seed, layout=a.layout)
+    final_det = evaluate(model, a.truth, 1, seed=0, deterministic=True, layout=a.layout)
     curve = evaluator.curve
     if not curve or curve[-1]["transitions"] < model.num_timesteps:
         curve.append({"transitions": float(model.num_timesteps), **final, "labels": labels()})
@@ -282,6 +289,7 @@ def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any
         progress.replace(out / "metrics.csv")
     summary = {
         "args": dataclasses.asdict(a),
+        "layout": a.layout,
         "success": final["success"],
         "final_distance": final["final_distance"],
         "true_return": final["true_return"],

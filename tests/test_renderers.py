@@ -226,3 +226,33 @@ def test_the_readme_renderer_snippet_draws_every_step_and_names_the_entry_point_
     assert Image.open(io.BytesIO(gif)).n_frames == 5
     assert f'[project.entry-points."{ENTRY_POINT_GROUP}"]' in readme
     assert "--renderer corridor_render:register" in readme
+
+
+def test_a_run_on_a_generated_layout_is_drawn_on_that_layout_by_the_page(tmp_path):
+    """PPO + the callback on layout 7 for a few rollouts; the page draws its windows (and examples) on layout 7."""
+    from experiments import four_rooms, four_rooms_rubric
+    from experiments.envs import four_rooms_layout
+    from experiments.renderers import FOUR_ROOMS_PALETTE, WALL
+    from experiments.renderers import register as four_rooms_renderers
+
+    args = four_rooms.Args(
+        layout=7, steps=1024, budget=10, n_steps=128, n_epochs=1, eval_every=0, eval_episodes=2,
+        runs=str(tmp_path), name="l7", progress_bar=False,
+    )  # fmt: skip
+    summary = four_rooms.main(args)
+    assert summary["layout"] == 7 and summary["labels_used"] > 0
+    queue = FeedbackQueue(tmp_path / "l7" / "feedback.sqlite", create=False)
+    run = queue.runs()[0].id
+    config = queue.run_config(run)
+    assert config["env_spec"]["kwargs"]["layout"] == 7 and config["task"] == four_rooms_rubric.task(7)
+    client = TestClient(
+        create_app(Settings(db=tmp_path / "l7" / "feedback.sqlite"), renderers=[four_rooms_renderers])
+    )
+    for url in ("/api/windows/1/gif", *(f"/api/runs/{run}/examples/{i}/gif" for i in range(3))):
+        gif = client.get(url)
+        assert gif.status_code == 200, gif.text
+        frame = np.asarray(Image.open(io.BytesIO(gif.content)).convert("RGB"))
+        px = frame.shape[1] // 30
+        cells = frame[px // 2 : 30 * px : px, px // 2 :: px].astype(int)
+        is_wall = np.abs(cells - FOUR_ROOMS_PALETTE[WALL]).sum(-1) < 30
+        assert np.array_equal(is_wall, four_rooms_layout(7).walls()), url

@@ -406,8 +406,7 @@ class FeedbackQueue:
                 last = int(conn.execute(text("SELECT last_insert_rowid()")).scalar_one())
                 ids = list(range(last - len(rows) + 1, last + 1))
             else:
-                stmt = insert(WindowRow).returning(col(WindowRow.id), sort_by_parameter_order=True)
-                ids = [int(i) for i in conn.execute(stmt, rows).scalars() if i is not None]
+                ids = _copy_windows(conn, rows)
             conn.execute(
                 text("UPDATE runs SET asked = asked + :n WHERE id = :r"), {"n": len(rows), "r": run_id}
             )
@@ -812,6 +811,31 @@ class FeedbackQueue:
         stmt = stmt.on_conflict_do_update(index_elements=["window_id"], set_={**values, "created_at": now})
         with self.fast_engine.begin() as conn:
             conn.execute(stmt)
+
+
+def _copy_windows(conn: Any, rows: list[dict[str, Any]]) -> list[int]:
+    """Inserts window rows on PostgreSQL with COPY, in ``conn``'s transaction; returns their ids in order.
+
+    The ids are drawn from the table's own sequence first, so they rise in the order given, as SQLite's do.
+    A multi-row INSERT ... RETURNING spent most of its time having the driver parse its thousands of
+    placeholders; COPY sends the rows as data.
+    """
+    ids = sorted(
+        int(i)
+        for i in conn.execute(
+            text("SELECT nextval(pg_get_serial_sequence('windows', 'id')) FROM generate_series(1, :n)"),
+            {"n": len(rows)},
+        ).scalars()
+    )
+    columns = ["id", *rows[0]]
+    cursor = conn.connection.driver_connection.cursor()  # the same connection, so the same transaction
+    try:
+        with cursor.copy(f"COPY windows ({', '.join(columns)}) FROM STDIN") as copy:
+            for window_id, row in zip(ids, rows, strict=True):
+                copy.write_row((window_id, *row.values()))
+    finally:
+        cursor.close()
+    return ids
 
 
 def _row_to_window(row: WindowRow) -> Window:

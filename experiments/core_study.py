@@ -2,6 +2,11 @@
 
     python -m experiments.core_study                       # 3 seeds x 6 conditions, 300K transitions each
     python -m experiments.core_study --quick               # a smoke run (seconds), for the tests
+    python -m experiments.core_study --layouts 0,100,101   # each condition on each four-rooms layout
+
+A condition runs on every layout of ``--layouts`` (0, the report's map, by default), unless it sets ``layout``
+itself; its runs on layout n > 0 are reported as ``<condition>/layout-<n>``, and a condition run on several
+generated layouts also gets ``<condition>/layouts-<a>,<b>,..``: all their runs together, the mean over layouts.
 
 Writes ``<out>/results.json`` (every run and the per-condition aggregate), ``<out>/results.csv`` and
 ``<out>/curves.png`` (success vs transitions, mean and range over seeds).
@@ -74,7 +79,7 @@ DEFAULT = [
 
 # results.csv: one line per run.
 CSV_COLUMNS = (
-    "condition", "seed", "success", "deterministic_success", "labels_used", "windows_queued",
+    "condition", "layout", "seed", "success", "deterministic_success", "labels_used", "windows_queued",
     "final_distance", "transitions", "seconds", "rp_val_loss", "rp_truth_corr",
 )  # fmt: skip
 
@@ -90,6 +95,7 @@ class StudyArgs:
     out: str = "results/core"  # committed figures and numbers
     runs: str = "runs/core"  # per-run directories (not committed)
     quick: bool = False  # a tiny smoke run
+    layouts: str = "0"  # comma-separated four-rooms layouts (0: the report's; 0-9 tune, 100-104 are held out)
     reuse: bool = (
         False  # take a run whose runs/<name>/summary.json has the same settings instead of rerunning it
     )
@@ -97,19 +103,29 @@ class StudyArgs:
 
 def _one(job: tuple[str, int, dict[str, Any], bool]) -> dict[str, Any]:
     name, seed, overrides, reuse = job
+    layout = int(overrides.get("layout", 0))
+    tag = f"{name}/layout-{layout}" if layout else name
     # A string setting may name its seed's file, e.g. an offline study's "runs/rp-s{seed}.pt".
     overrides = {k: v.format(seed=seed) if isinstance(v, str) else v for k, v in overrides.items()}
-    args = Args(**overrides, seed=seed, progress_bar=False, fresh=True, name=f"{name}-s{seed}")
+    run_dir = f"{name}-layout{layout}-s{seed}" if layout else f"{name}-s{seed}"
+    args = Args(**overrides, seed=seed, progress_bar=False, fresh=True, name=run_dir)
     done = Path(args.runs) / args.name / "summary.json"
     if (
         reuse
         and done.is_file()
-        and json.loads(done.read_text())["args"] == json.loads(json.dumps(dataclasses.asdict(args)))
+        # a run from before layouts existed was on layout 0
+        and {"layout": 0, **json.loads(done.read_text())["args"]}
+        == json.loads(json.dumps(dataclasses.asdict(args)))
     ):
         summary = json.loads(done.read_text())  # the same run, finished earlier (a study resumed)
     else:
         summary = main(args)
-    return {"condition": name, "seed": seed, **{k: v for k, v in summary.items() if k != "args"}}
+    return {
+        "condition": tag,
+        "layout": layout,
+        "seed": seed,
+        **{k: v for k, v in summary.items() if k != "args"},
+    }
 
 
 def run(
@@ -133,7 +149,13 @@ def run(
     if a.quick:
         common.update(n_steps=128, n_epochs=1, eval_episodes=4)
     seeds = range(a.first_seed, a.first_seed + a.seeds)
-    jobs = [(n, s, {**common, **table[n]}, a.reuse) for n in names for s in seeds]
+    layouts = [int(n) for n in a.layouts.split(",") if n.strip()]
+    jobs = [
+        (n, s, {**common, "layout": lay, **table[n]}, a.reuse)
+        for n in names
+        for lay in ([table[n]["layout"]] if "layout" in table[n] else layouts)
+        for s in seeds
+    ]
     if a.workers > 1:
         with mp.get_context("spawn").Pool(a.workers) as pool:
             rows = pool.map(_one, jobs, chunksize=1)
@@ -143,7 +165,7 @@ def run(
         "settings": dataclasses.asdict(a),
         "ppo": _ppo_settings(common),
         "runs": rows,
-        "aggregate": aggregate(rows),
+        "aggregate": aggregate(rows + _pooled_over_layouts(rows)),
     }
     out = Path(a.out)
     write_json(out / "results.json", results)
@@ -174,6 +196,21 @@ def study_main(
     name = Path(out).name
     defaults = {"conditions": ",".join(conditions), "out": out, "runs": f"runs/{name}"}
     return run(parse_args(StudyArgs, argv, defaults=defaults, doc=doc), conditions, title)
+
+
+def _pooled_over_layouts(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each condition's runs on its generated layouts, as one condition, where there are two or more layouts."""
+    out = []
+
+    def base(r: dict[str, Any]) -> str:
+        return str(r["condition"]).removesuffix(f"/layout-{r['layout']}")
+
+    for name in dict.fromkeys(base(r) for r in rows):
+        runs = [r for r in rows if r["layout"] and base(r) == name]
+        layouts = sorted({r["layout"] for r in runs})
+        if len(layouts) > 1:
+            out += [{**r, "condition": f"{name}/layouts-{','.join(map(str, layouts))}"} for r in runs]
+    return out
 
 
 def _ppo_settings(common: dict[str, Any]) -> dict[str, Any]:

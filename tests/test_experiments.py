@@ -132,6 +132,20 @@ def test_core_study_quick_writes_results(tmp_path):
     assert len(list(csv.reader((out / "results.csv").open()))) == 3
 
 
+def test_core_study_runs_each_condition_on_each_layout_asked_for(tmp_path):
+    out, runs = tmp_path / "out", tmp_path / "r"
+    args = core_study.StudyArgs("sparse,pinned", layouts="100,101", quick=True, out=str(out), runs=str(runs))
+    table = {"sparse": {"reward": "sparse"}, "pinned": {"reward": "sparse", "layout": 102}}
+    results = core_study.run(args, table)
+    assert list(results["aggregate"]) == [
+        "sparse/layout-100", "sparse/layout-101", "pinned/layout-102", "sparse/layouts-100,101",
+    ]  # fmt: skip
+    assert results["aggregate"]["sparse/layouts-100,101"]["seeds"] == 2
+    assert [r["layout"] for r in csv.DictReader((out / "results.csv").open())] == ["100", "101", "102"]
+    summary = json.loads((runs / "pinned-layout102-s0" / "summary.json").read_text())
+    assert summary["layout"] == summary["args"]["layout"] == 102
+
+
 def test_unknown_condition_is_refused(tmp_path):
     with pytest.raises(SystemExit, match="unknown condition"):
         core_study.run(core_study.StudyArgs(conditions="nope", quick=True, out=str(tmp_path)))

@@ -2,6 +2,7 @@
 
     python -m experiments.reward_maps                  # 50 and 200 windows, 3 seeds each (about a minute)
     python -m experiments.reward_maps --quick          # a smoke run
+    python -m experiments.reward_maps --layout 101     # on a generated four-rooms layout
 
 Windows are random walks from random free cells, scored by the discrete simulated scorer on the `progress`
 truth; the fitted potential-form RP's Phi per cell is drawn beside the true potential (-BFS distance), and
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 
 from experiments.cli import parse_args
-from experiments.envs import GOAL, FourRoomsEnv, random_walk_windows
+from experiments.envs import FourRoomsEnv, random_walk_windows
 from experiments.outputs import write_json
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig
@@ -32,12 +33,13 @@ class MapArgs:
     seeds: int = 3
     out: str = "results/reward_maps"
     quick: bool = False
+    layout: int = 0  # the four-rooms map (0: the report's)
 
 
 def potential_map(model: RewardModel, env: FourRoomsEnv) -> np.ndarray:
-    """The ensemble-mean Phi of every free cell, (30, 30) with NaN on walls."""
-    free = np.argwhere(~env.walls)
-    obs = torch.as_tensor(np.array([[r, c, *GOAL] for r, c in free], dtype=np.float32) / 30)
+    """The ensemble-mean Phi of every free cell of the env's layout, (30, 30) with NaN on walls."""
+    free, cell_obs = env.free_cells()
+    obs = torch.as_tensor(cell_obs)
     with torch.no_grad():
         phi = (model.f(model.feat.obs(obs)) - model.phi_center[:, None]).mean(0).numpy()
     out = np.full(env.walls.shape, np.nan)
@@ -47,7 +49,7 @@ def potential_map(model: RewardModel, env: FourRoomsEnv) -> np.ndarray:
 
 def run(a: MapArgs) -> dict[str, Any]:
     torch.set_num_threads(1)
-    env = FourRoomsEnv()
+    env = FourRoomsEnv(layout=a.layout)
     truth = np.where(env.walls, np.nan, -env.dist.astype(float))
     counts = [int(n) for n in a.windows.split(",")] if not a.quick else [10]
     seeds = 1 if a.quick else a.seeds
@@ -56,7 +58,7 @@ def run(a: MapArgs) -> dict[str, Any]:
     for n in counts:
         for seed in range(seeds):
             labels = LabelSet()
-            for w in random_walk_windows(n, seed=1000 + seed):
+            for w in random_walk_windows(n, seed=1000 + seed, layout=a.layout):
                 labels.add(w, scorer.score(w))  # type: ignore[arg-type]
             model = RewardModel(env.observation_space, env.action_space, RewardNetConfig(), seed=seed)
             fit = fit_reward_model(model, *labels.batch(), np.random.default_rng(seed))
@@ -81,12 +83,14 @@ def run(a: MapArgs) -> dict[str, Any]:
         },
     }
     write_json(out / "summary.json", summary)
-    _plot(out / "maps.png", truth, maps, summary["mean_corr"])
+    _plot(out / "maps.png", truth, maps, summary["mean_corr"], env.goal)
     print(json.dumps(summary["mean_corr"]))
     return summary
 
 
-def _plot(path: Path, truth: np.ndarray, maps: dict[int, np.ndarray], corr: dict[str, float]) -> None:
+def _plot(
+    path: Path, truth: np.ndarray, maps: dict[int, np.ndarray], corr: dict[str, float], goal: tuple[int, int]
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -98,7 +102,7 @@ def _plot(path: Path, truth: np.ndarray, maps: dict[int, np.ndarray], corr: dict
     ]
     for ax, (title, img) in zip(np.atleast_1d(axes), panels, strict=True):
         ax.imshow(img, cmap="viridis")
-        ax.plot(GOAL[1], GOAL[0], "r*", markersize=10)
+        ax.plot(goal[1], goal[0], "r*", markersize=10)
         ax.set_title(title, fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])

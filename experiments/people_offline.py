@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from experiments.envs import GOAL, FourRoomsEnv, bfs_distances, four_rooms_walls, random_walk_windows
+from experiments.envs import FourRoomsEnv, random_walk_windows
 from labeller.people import THREE_PEOPLE, Panel, Person
 from rp_callback import RewardModel, RewardNetConfig, Window
 from rp_callback.config import score_to_target
@@ -59,15 +59,13 @@ class Args:
     refits: int = 6  # fits in a row (calibration alternates with each)
 
 
-def potential_correlation(model: RewardModel) -> float:
-    """Correlation of the ensemble-mean Phi with -BFS distance to the goal over every free cell."""
-    walls = four_rooms_walls()
-    dist = bfs_distances(walls, GOAL)
-    cells = np.argwhere(~walls)
-    obs = np.concatenate([cells, np.tile(GOAL, (len(cells), 1))], axis=1).astype(np.float32) / 30
+def potential_correlation(model: RewardModel, layout: int = 0) -> float:
+    """Correlation of the ensemble-mean Phi with -BFS distance to the goal over every free cell of ``layout``."""
+    env = FourRoomsEnv(layout=layout)
+    cells, obs = env.free_cells()
     with torch.no_grad():
         phi = model.f_of(torch.as_tensor(obs)).mean(0).numpy()
-    return float(np.corrcoef(phi, -dist[cells[:, 0], cells[:, 1]])[0, 1])
+    return float(np.corrcoef(phi, -env.dist[cells[:, 0], cells[:, 1]])[0, 1])
 
 
 def _model(seed: int, **options: Any) -> RewardModel:

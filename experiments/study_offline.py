@@ -33,7 +33,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from experiments import four_rooms
 from experiments.cli import parse_args
 from experiments.core_study import StudyArgs, run
-from experiments.envs import GOAL, FourRoomsEnv
+from experiments.envs import FourRoomsEnv
 from experiments.outputs import write_json
 from experiments.reward_maps import potential_map
 from labeller.scorer import SimulatedScorer
@@ -50,6 +50,7 @@ class OfflineArgs:
     collect_steps: int = 300_000  # the dense agent's training run that the windows come from
     pool: int = 5000  # windows kept from the dense run
     optimism: float = 0.0
+    layout: int = 0  # the four-rooms map of every run and fit (0: the report's)
     workers: int = 2
     eval_every: int = 20_000
     out: str = "results/offline"
@@ -104,7 +105,7 @@ def collect_and_fit(
     summary = four_rooms.main(dense, extra_callbacks=[collector])
     order = np.random.default_rng(seed).permutation(len(collector.windows))
     scorer = SimulatedScorer("discrete", -10, 10)
-    env = FourRoomsEnv()
+    env = FourRoomsEnv(layout=a.layout)
     free = ~env.walls
     rows = []
     for n in counts:
@@ -130,16 +131,15 @@ def collect_and_fit(
     return rows
 
 
-def local_maxima(model: RewardModel, optimism: float = 0.0) -> list[dict[str, int]]:
+def local_maxima(model: RewardModel, optimism: float = 0.0, layout: int = 0) -> list[dict[str, int]]:
     """Free cells whose paid potential (mean + optimism * std over members) beats all their neighbours'.
 
     Apart from the goal, each is a trap: an agent paid this potential gains by going there and staying.
     """
-    env = FourRoomsEnv()
-    free = np.argwhere(~env.walls)
-    obs = torch.as_tensor(np.array([[r, c, *GOAL] for r, c in free], dtype=np.float32) / 30)
+    env = FourRoomsEnv(layout=layout)
+    free, obs = env.free_cells()
     with torch.no_grad():
-        values = model._phi(model.feat.obs(obs), optimism).numpy()
+        values = model._phi(model.feat.obs(torch.as_tensor(obs)), optimism).numpy()
     phi = np.full(env.walls.shape, -np.inf)
     phi[tuple(free.T)] = values
     out = []
@@ -156,7 +156,7 @@ def traps(a: OfflineArgs, optimisms: tuple[float, ...] = (0.0, -0.5, -1.0, -2.0)
     for path in sorted(Path(a.runs).glob("rp-n*-s*.pt")):
         model = RewardModel.load(path)
         for o in optimisms:
-            rows.append({"rp": path.name, "optimism": o, "maxima": local_maxima(model, o)})
+            rows.append({"rp": path.name, "optimism": o, "maxima": local_maxima(model, o, a.layout)})
     return {"runs": rows}
 
 
@@ -173,7 +173,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             a, counts="20", seeds=1, steps=2048, collect_steps=2048, pool=100, eval_every=1024
         )
     counts = [int(c) for c in a.counts.split(",")]
-    common: dict[str, Any] = {"runs": a.runs, "eval_every": a.eval_every, "steps": a.steps}
+    common: dict[str, Any] = {
+        "runs": a.runs,
+        "eval_every": a.eval_every,
+        "steps": a.steps,
+        "layout": a.layout,
+    }
     if a.quick:
         common.update(n_steps=128, n_epochs=1, eval_episodes=4)
     Path(a.runs).mkdir(parents=True, exist_ok=True)

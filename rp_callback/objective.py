@@ -27,7 +27,8 @@ from torch import Tensor
 from rp_callback.config import RewardNetConfig
 
 MIN_SLOPE = 0.05  # a labeller's map stays increasing: a higher return never means a lower score
-NOISE_RATIO = (0.1, 10.0)  # weigh_labellers: a labeller's variance, as a share of the pooled one, stays in this
+# weigh_labellers: a labeller's variance, as a share of the pooled one, stays in this range
+NOISE_RATIO = (0.1, 10.0)
 
 
 def labeller_groups(labellers: Sequence[str] | None, n: int) -> tuple[np.ndarray, list[str]]:

@@ -301,6 +301,7 @@ def _loss_and_gradients(
         pred = (r * mask).sum(-1)
     ret = pred + offset[:, None]
     if flat.still_grad is not None:  # less softplus(raw) per step that changes nothing
+        assert model.still_raw is not None
         still, raw = inputs["still"][idx], model.still_raw.detach()
         ret = ret - nn.functional.softplus(raw)[:, None] * still
     if objective is None:

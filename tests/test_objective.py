@@ -135,7 +135,9 @@ def test_calibrating_one_labeller_fits_exactly_as_the_plain_fit():
     held_out = np.random.default_rng(1).random(len(targets)) < 0.2
     plain, calibrated = _model(), _model(calibration="affine")
     for _ in range(2):  # the second fit starts from the first's calibration
-        a = fit_reward_model(plain, batch, targets, np.random.default_rng(0), held_out, ["eye"] * len(targets))
+        a = fit_reward_model(
+            plain, batch, targets, np.random.default_rng(0), held_out, ["eye"] * len(targets)
+        )
         b = fit_reward_model(calibrated, batch, targets, np.random.default_rng(0), held_out, ["eye"] * 120)
         assert a["epochs"] == b["epochs"]
     assert calibrated.calibration == {"eye": (1.0, 0.0)}

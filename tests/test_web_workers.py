@@ -1,5 +1,7 @@
-"""``python -m webui --workers 2`` on either database: both processes serve, and a window's GIF is built once
-and then served from the queue's cache by whichever worker gets the request."""
+"""``python -m webui --workers 2``: both processes serve, and a window's GIF is built once and then served from
+the queue's cache by whichever worker gets the request. On PostgreSQL, the case workers are for; on SQLite the
+workers are processes sharing one file, as the two-process test's trainer and page are (add it to the
+parametrisation to run it there too)."""
 
 from __future__ import annotations
 
@@ -38,7 +40,7 @@ def _workers(pid: int) -> list[int]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+@pytest.mark.parametrize("backend", ["postgresql"])  # add "sqlite" to run it on a file as well
 def test_two_workers_share_one_queue_and_build_each_gif_once(tmp_path, backend, request):
     db = str(tmp_path / "q.sqlite") if backend == "sqlite" else request.getfixturevalue("postgres").database()
     queue = FeedbackQueue(db)

@@ -71,6 +71,7 @@ class Args:
     calibration: Literal["none", "affine"] = "none"  # per-labeller calibration of the reward-model fit
     loss: Literal["mse", "student_t"] = "mse"  # the fit's per-window loss
     rank_weight: float = 0.0  # share of the fit's pairwise ranking loss within each labeller
+    reset_agent: bool = False  # re-initialise the agent once the budget is spent and fitted
     weigh_labellers: bool = False  # weigh each labeller by how well the model explains their scores
     optimism_floor: float = 0.0  # optimism pays only the spread above this quantile of it on labelled states
     still_cost: bool = False  # potential form: learn a cost for steps that change nothing (wall bumps)
@@ -170,7 +171,7 @@ FEEDBACK_FIELDS = (
     "window_len", "ensemble_size", "form", "gate", "threshold", "uniform_fraction", "budget_horizon",
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
     "calibration", "loss", "rank_weight", "still_cost", "optimism_floor",
-    "weigh_labellers",
+    "weigh_labellers", "reset_agent",
 )  # fmt: skip
 
 

@@ -193,6 +193,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.background_fit = False  # config.background_fit, once a fit process is up
         self._worker: FitWorker | None = None  # background_fit: the child process that fits
         self._fit: dict[str, np.ndarray] | None = None  # the labelled batch of the fit in progress
+        self._reset_pending = False  # reset_agent, on-policy: re-initialise at the next rollout's start
         self._fit_figures: dict[str, float] = {}
         # On-policy: the rollout buffer whose returns are computed after shaping, and the step count at which
         # the last rollout was shaped (a rollout is shaped once, whichever path reaches it first).
@@ -263,11 +264,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._init_replay_shaping()
         else:
             self._rollout = RolloutRecord(self.model.rollout_buffer.buffer_size)  # type: ignore[attr-defined]
-        if self.config.reset_agent and not (self.off_policy and self.train_reward_model):
+        if self.config.reset_agent and not self.train_reward_model:
             raise ValueError(
-                "reset_agent is for an off-policy agent (SAC, TD3, DQN) whose reward model is being trained: "
-                "an on-policy agent keeps no buffer to learn from after a reset, and a frozen model never "
-                "changes; drop reset_agent=True"
+                "reset_agent re-initialises the agent once the reward model it is learning is finished; a "
+                "frozen model never changes, so there is nothing to wait for: drop reset_agent=True"
             )
         if not self.train_reward_model:
             return
@@ -489,6 +489,13 @@ class TrajectoryFeedbackCallback(BaseCallback):
             if "terminal_observation" in infos[i]:  # VecNormalize normalised it in place
                 nxt[i] = vn.unnormalize_obs(infos[i]["terminal_observation"])
         return obs, nxt
+
+    def _on_rollout_start(self) -> None:
+        if self._reset_pending:  # reset_agent, on-policy: a new policy and optimiser collect this rollout
+            buffer = self.model.rollout_buffer  # type: ignore[attr-defined]
+            self.model._setup_model()
+            self.model.rollout_buffer = buffer  # type: ignore[attr-defined]  # the one collect_rollouts fills
+            self._reset_pending = False
 
     def _on_rollout_end(self) -> None:
         if not self.off_policy and self._shaped_at != self.num_timesteps:  # SB3 did not call the hook
@@ -723,7 +730,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
             figures.update(self.update_reward_model())  # the labels that arrived after the last fit
         if self._fit is not None:
             return figures
-        self.model._setup_model()
+        if self.off_policy:
+            self.model._setup_model()
+        else:
+            self._reset_pending = (
+                True  # at the next rollout's start: this rollout is the old policy's to train on
+            )
         self.figures["agent_resets"] += 1
         figures["agent_reset_step"] = float(self.num_timesteps)
         if self.verbose:

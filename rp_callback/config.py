@@ -112,9 +112,10 @@ class FeedbackConfig:
     background_fit: bool | None = None  # fit in a child process while the agent trains, joined before the
     # next rollout is shaped: the inline run bit for bit. None: on for on-policy agents (PPO, A2C) with 2+
     # CPU cores; off-policy agents would join at their next step, so it cannot pay there
-    reset_agent: bool = False  # off-policy: once the budget is spent and every label is in and fitted,
-    # re-initialise the agent's networks and optimisers once, keeping its (re-shaped) replay buffer, so it
-    # learns from the finished reward rather than carrying what it learned while the reward was changing
+    reset_agent: bool = False  # once the budget is spent and every label is in and fitted, re-initialise the
+    # agent's networks and optimisers once (off-policy: keeping its re-shaped replay buffer; on-policy: from the
+    # next rollout), so it learns from the finished reward rather than carrying what it learned, or a policy
+    # that collapsed, while the reward was changing
     wait_for_labels: bool | None = (
         None  # while someone is labelling, hold the agent at a sync while more than
     )

@@ -234,16 +234,23 @@ class _PolicySpy(BaseCallback):
         return True
 
 
-def test_reset_agent_starts_sac_over_once_every_label_is_fitted_and_keeps_the_buffer(tmp_path):
-    env = make_vec_env(PointEnv, n_envs=2, seed=0)
-    model, fresh = _sac(env), _sac(make_vec_env(PointEnv, n_envs=2, seed=0))
-    buffer, captured, setup = model.replay_buffer, [], model._setup_model
+def _capture_setups(model):
+    """Wraps SB3's ``_setup_model`` to record the policy it builds (and SAC's entropy coefficient) each time."""
+    captured, setup = [], model._setup_model
 
     def setup_and_capture():
         setup()
-        captured.extend([copy.deepcopy(model.policy.state_dict()), float(model.log_ent_coef)])
+        ent = float(model.log_ent_coef) if hasattr(model, "log_ent_coef") else None
+        captured.append((copy.deepcopy(model.policy.state_dict()), ent))
 
     model._setup_model = setup_and_capture
+    return captured
+
+
+def test_reset_agent_starts_sac_over_once_every_label_is_fitted_and_keeps_the_buffer(tmp_path):
+    env = make_vec_env(PointEnv, n_envs=2, seed=0)
+    model, fresh = _sac(env), _sac(make_vec_env(PointEnv, n_envs=2, seed=0))
+    buffer, captured = model.replay_buffer, _capture_setups(model)
     # retrain_every=15 of a 20-label budget: without the reset's own fit the last labels would never be fit
     settings = dict(label_budget=20, retrain_every=15, initial_fraction=0.5, budget_horizon=0.3)
     fb, spy = sac_feedback(tmp_path / "feedback.sqlite", reset_agent=True, **settings), _PolicySpy()
@@ -255,11 +262,11 @@ def test_reset_agent_starts_sac_over_once_every_label_is_fitted_and_keeps_the_bu
     assert model.replay_buffer is buffer and buffer.pos == 500
     # the networks it starts over with are the seed's fresh ones (SB3 re-seeds in _setup_model), as is the
     # entropy coefficient; the trained ones are gone
-    at_reset = captured[0]
+    at_reset, log_ent_coef = captured[0]
     for k, v in fresh.policy.state_dict().items():
         assert torch.equal(at_reset[k], v), k
     assert any(not torch.equal(spy.policies[0][1].state_dict()[k], v) for k, v in at_reset.items())
-    assert captured[1] == float(fresh.log_ent_coef)
+    assert log_ent_coef == float(fresh.log_ent_coef)
     # a resumed run that has reset already does not reset again
     fb2, spy2 = (
         sac_feedback(tmp_path / "feedback.sqlite", reset_agent=True, resume=True, **settings),
@@ -275,11 +282,38 @@ def test_reset_agent_is_refused_where_it_cannot_help(tmp_path):
             db=tmp_path / "q.sqlite", label_budget=None, gate="threshold", reset_agent=True
         )
     ppo = PPO("MlpPolicy", make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_steps=64, batch_size=64)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "p.sqlite", scorer=SimulatedScorer("discrete", -10, 10), reset_agent=True
-    )
-    with pytest.raises(ValueError, match="off-policy"):
+    rm = RewardModel(ppo.observation_space, ppo.action_space)
+    fb = TrajectoryFeedbackCallback(reward_model=rm, reset_agent=True)
+    with pytest.raises(ValueError, match="frozen model never changes"):
         ppo.learn(64, callback=fb)
+
+
+def test_reset_agent_starts_ppo_over_at_the_rollout_after_every_label_is_fitted(tmp_path):
+    """On-policy: the rollout collected before the reset trains the old policy; the next one is collected by
+    a fresh policy (the seed's), into the same rollout buffer."""
+    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)
+    fresh = PPO("MlpPolicy", make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_steps=64, seed=0)
+    buffer, captured = model.rollout_buffer, _capture_setups(model)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("discrete", -10, 10),
+        label_budget=12,
+        initial_fraction=0.5,
+        budget_horizon=0.3,
+        retrain_every=5,
+        reset_agent=True,
+    )
+    spy = _PolicySpy()
+    model.learn(2048, callback=[fb, spy])
+    assert fb.figures["agent_resets"] == 1 and len(spy.policies) == 2
+    reset_step = fb.queue.latest_figures(fb.run_id)["agent_reset_step"]
+    assert reset_step % 128 == 0 and spy.policies[1][0] == reset_step + 2  # the next rollout's first step
+    assert fb._labels_at_fit == len(fb.labels) == 12
+    assert model.rollout_buffer is buffer
+    for k, v in fresh.policy.state_dict().items():  # SB3 re-seeds in _setup_model: the seed's fresh policy
+        assert torch.equal(captured[0][0][k], v), k
+    assert any(not torch.equal(spy.policies[0][1].state_dict()[k], v) for k, v in captured[0][0].items())
 
 
 def test_dqn_discrete_off_policy_works(tmp_path):

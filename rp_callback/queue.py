@@ -458,14 +458,15 @@ class FeedbackQueue:
         if exclude:
             run_clause += " AND id NOT IN :exclude"
             params["exclude"] = [int(i) for i in exclude]
-        # The first term matches the partial indexes (tables.OPEN_WINDOW_INDEXES), so the top of one is read.
+        # A lease reads the top of a partial index over the open windows (tables.OPEN_WINDOW_INDEXES).
+        # SQLite's planner, without statistics (a queue file is never analysed), may sort every pending window
+        # instead: the index is named, with the term that lets SQLite use it. PostgreSQL proves that term from
+        # the OR by itself, and given it, multiplies the two estimates and sorts a bitmap scan instead.
         # SQLite runs one writer at a time, so the inner SELECT sees no lease being taken. A server runs them
         # side by side: each inner SELECT locks the row it picks and passes over rows another is taking.
-        lock = "" if self.path is not None else " FOR UPDATE SKIP LOCKED"
-        # SQLite's planner, without statistics (a queue file is never analysed), may sort every pending window
-        # instead of reading the top of the index: it is named.
-        open_windows = "windows"
+        lock, open_windows, open_term = " FOR UPDATE SKIP LOCKED", "windows", ""
         if self.path is not None:
+            lock, open_term = "", "status IN ('pending', 'leased') AND "
             open_windows += " INDEXED BY " + ("ix_windows_open" if run_id is None else "ix_windows_open_run")
 
         def statement(sql: str) -> Any:
@@ -485,7 +486,7 @@ class FeedbackQueue:
             got = conn.execute(
                 statement(
                     f"UPDATE windows SET status = 'leased', lease_owner = :who, lease_expires = :exp WHERE id IN ("
-                    f"SELECT id FROM {open_windows} WHERE status IN ('pending', 'leased') AND (status = 'pending' OR "
+                    f"SELECT id FROM {open_windows} WHERE {open_term}(status = 'pending' OR "
                     f"(status = 'leased' AND lease_expires < :now)) "
                     f"{run_clause} ORDER BY priority DESC, id ASC LIMIT 1{lock}) RETURNING id"
                 ),

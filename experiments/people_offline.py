@@ -10,8 +10,9 @@ Two parts, each fitting reward models on scored windows (no agent is trained):
    per-person maps are plotted against the true ones. The pooled scale is the model's own, so estimates
    are compared after one common scale and shift, fitted by least squares, which the figure states.
 2. **Options against labellers.** For each labeller (the noise-free discrete scorer; the noisy scorer at 1
-   point; the three-person panel; the 99 windows scored by eye in the browser, ``shared/data``) and each
-   option (plain MSE; Student-t; half ranking; calibration; calibration with Student-t or half ranking), the learned
+   point; the three-person panel; the labeller who scores standing still as bad; the 99 windows scored by eye
+   in the browser, ``shared/data``) and each option (plain MSE; Student-t; half ranking; calibration;
+   calibration with Student-t, half ranking or each labeller weighed; a learned cost for still steps), the learned
    potential's correlation with minus the BFS distance to the goal over every free cell, over 5 seeds.
 """
 
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 
 from experiments.envs import FourRoomsEnv, random_walk_windows
-from labeller.people import THREE_PEOPLE, Panel, Person
+from labeller.people import THREE_PEOPLE, Panel, Person, StuckIsBad
 from rp_callback import RewardModel, RewardNetConfig, Window
 from rp_callback.config import score_to_target
 from rp_callback.trainer import fit_reward_model
@@ -41,6 +42,8 @@ OPTIONS: dict[str, dict[str, Any]] = {
     "calibrated": {"calibration": "affine"},
     "calibrated_student_t": {"calibration": "affine", "loss": "student_t"},
     "calibrated_rank_0.5": {"calibration": "affine", "rank_weight": 0.5},
+    "calibrated_weighed": {"calibration": "affine", "weigh_labellers": True},
+    "still_cost": {"still_cost": True},
 }
 SIX_PEOPLE = (
     Person("harsh", 1.0, 5.5, noise_std=0.5),
@@ -128,13 +131,17 @@ def calibration_part(a: Args) -> dict[str, Any]:
 def options_part(a: Args) -> dict[str, dict[str, list[float]]]:
     eye_windows, eye_targets = _by_eye()
     out: dict[str, dict[str, list[float]]] = {}
-    for labeller in ("discrete", "noisy_1", "panel", "by_eye"):
+    for labeller in ("discrete", "noisy_1", "panel", "stuck_is_bad", "by_eye"):
         out[labeller] = {}
         for option, cfg in OPTIONS.items():
             corr = []
             for seed in range(a.seeds):
                 if labeller == "by_eye":
                     windows, targets, names = eye_windows, eye_targets, ["eye"] * len(eye_targets)
+                elif labeller == "stuck_is_bad":
+                    windows = random_walk_windows(a.windows, seed=1000 + seed)
+                    targets = np.array([score_to_target(StuckIsBad().score(w)) for w in windows], np.float32)
+                    names = ["stuck-is-bad"] * len(windows)
                 else:
                     windows = random_walk_windows(a.windows, seed=1000 + seed)
                     people = {"discrete": (Person("discrete"),), "noisy_1": (Person("noisy", noise_std=1.0),)}

@@ -2,6 +2,8 @@
 
     python -m experiments.study_labellers --seeds 5       # 12 conditions x 5 seeds, 300K transitions each
     python -m experiments.study_labellers --quick         # a smoke run
+    python -m experiments.study_labellers --seeds 5 --out results/labellers_early --conditions \
+        discrete-early,noisy-1-early,noisy-1-early-floor,panel-early,panel-calibrated-early,stuck-is-bad-early,stuck-is-bad-early-still-cost
 
 The labellers (``labeller.people``): the noise-free ``discrete`` scorer; ``noisy`` with 1 score point of
 Gaussian noise; the three-person ``panel`` (harsh: the lower half of the scale; generous: the upper half;
@@ -36,6 +38,22 @@ CONDITIONS = {
     for name, labeller in LABELLERS.items()
     for suffix, fit in FITS.items()
 }
+# The budget spent over the first half of the run (the library's default budget_horizon, where the studies
+# above spend it over 0.8): the agent then trains on a reward that no longer moves for half the run.
+EARLY = {**FEEDBACK_NOW, "budget_horizon": 0.5}
+CONDITIONS.update(
+    {
+        "discrete-early": EARLY,
+        "noisy-1-early": {**EARLY, **LABELLERS["noisy-1"]},
+        # the optimism bonus only where members disagree more than on 90% of labelled states
+        "noisy-1-early-floor": {**EARLY, **LABELLERS["noisy-1"], "optimism_floor": 0.9},
+        "panel-early": {**EARLY, **LABELLERS["panel"]},
+        "panel-calibrated-early": {**EARLY, **LABELLERS["panel"], "calibration": "affine"},
+        "stuck-is-bad-early": {**EARLY, **LABELLERS["stuck-is-bad"]},
+        # a learned cost for every step that changes nothing (RewardNetConfig.still_cost)
+        "stuck-is-bad-early-still-cost": {**EARLY, **LABELLERS["stuck-is-bad"], "still_cost": True},
+    }
+)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

@@ -35,8 +35,9 @@ class WindowRow(SQLModel, table=True):
     env_index: int = 0
     start_step: int = 0
     length: int = 0
-    priority: float = 0.0  # leases read it through OPEN_WINDOW_INDEXES (a queue of an earlier release also has
-    # ix_windows_priority, and windows.digest an index: neither is read, and new queues have neither)
+    # Leases read priority through OPEN_WINDOW_INDEXES. A queue of an earlier release also has an index on it
+    # (ix_windows_priority) and one on digest: neither is read, and new queues have neither.
+    priority: float = 0.0
     status: str = Field(default="pending", index=True)
     lease_owner: str | None = None
     lease_expires: float | None = None

@@ -23,6 +23,7 @@ from rp_callback.fit_worker import FitWorker
 from rp_callback.labellers import fit_figures, logger_figures, record_fit_figures
 from rp_callback.potential_map import potential_grid
 from rp_callback.queue import AlreadyLabelledError, FeedbackQueue, RunExistsError
+from rp_callback.repeats import RepeatPicker, ScorePairs, open_digests
 from rp_callback.replay import shape_replay_buffer
 from rp_callback.reward_net import RewardModel, check_spaces, space_to_dict
 from rp_callback.scoring import Scorer, score_pending
@@ -178,6 +179,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.figures: dict[str, float] = dict.fromkeys(COUNTERS, 0.0)
         self._candidates: list[Window] = []
         self._asked: set[str] = set()  # digests of the windows this run has queued: none is asked twice
+        # repeat_fraction: labelled windows shown again (rp_callback.repeats), and every label read as (digest,
+        # labeller, score), whose pairs on one window give the agreement figures
+        self.repeats = RepeatPicker(self.config.repeat_fraction, self.config.seed)
+        self._scored: list[tuple[str, str, float]] = []
+        self._agreement: dict[str, float] = {}
         self._reservoir: list[Window] = []  # a uniform sample of every window seen that has a truth
         self._reservoir_rng = np.random.default_rng([self.config.seed, 0xD1A6])  # its own stream
         self._truth_seen = 0
@@ -665,8 +671,15 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self.queue.latest_label_id(self.run_id) > self._last_label_id:  # often none, with people
             for scored in self.queue.labels_since(self._last_label_id, self.run_id):
                 self._last_label_id = scored.label_id
+                # A repeat's label is a second measurement of its window: a sample of its own in the fit (its
+                # side of the held-out split is drawn for it alone, as every label's is).
                 if self.labels.add(scored.window, scored.score, scored.labeller):
                     self._label_window_ids.append(scored.window_id)
+                    self.repeats.add_labelled(scored.window)
+                self._scored.append((scored.window.digest(), scored.labeller, scored.score))
+            if self._scored:
+                keys, who, scores = zip(*self._scored, strict=True)
+                self._agreement = ScorePairs.of(keys, who, scores).logger_figures()
 
     def _fit_if_due(self) -> dict[str, float]:
         """The figures of a background fit joined since the last sync, and of a fit started now if one is due
@@ -682,6 +695,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         figures = {k: float(self.figures[k]) for k in COUNTERS}
         figures["labels_used"] = float(len(self.labels))
         figures["labels_dropped"] = float(self.labels.dropped)
+        if self.config.repeat_fraction:
+            figures["repeats_queued"] = float(self.figures.get("repeats_queued", 0.0))
+        figures.update(self._agreement)
         if self.model.ep_info_buffer:
             figures["ep_rew_mean"] = float(np.mean([ep["r"] for ep in self.model.ep_info_buffer]))
         if self.model.ep_success_buffer:
@@ -752,17 +768,23 @@ class TrajectoryFeedbackCallback(BaseCallback):
         batch = stack_windows(cands)
         _, var = self.reward_model.predict_windows(batch)
         decision = self.gate.select(var, self.num_timesteps, self.total_timesteps)
-        picked = [cands[i] for i in decision.picked]
+        picked, priorities = [cands[i] for i in decision.picked], var[decision.picked].tolist()
+        picked, repeats, priorities = self._with_repeats(picked, priorities)
         self._asked.update(w.digest() for w in picked)
-        if picked:  # within the run's budget, which the queue enforces for every trainer of the run
+        # Within the run's budget, which the queue enforces for every trainer of the run.
+        if picked or repeats:
             ids = self.queue.enqueue(
                 self.run_id,
-                picked,
-                var[decision.picked].tolist(),
+                picked + repeats,
+                priorities,
                 env_id=self.env_id,
                 render_kind=self.capture.kind,
             )
             self.figures["windows_queued"] += len(ids)
+            if repeats:
+                self.figures["repeats_queued"] = self.figures.get("repeats_queued", 0.0) + max(
+                    0, len(ids) - len(picked)
+                )
             self.gate.asked = self.queue.asked(self.run_id)
         out = {"gate_threshold": decision.threshold, "candidate_var_mean": float(var.mean())}
         # Diagnostic, once per model: how the freshly fit model's per-step reward tracks the truth on new windows.
@@ -776,6 +798,23 @@ class TrajectoryFeedbackCallback(BaseCallback):
             if pred.std() > 0 and truth.std() > 0:
                 out["rp_truth_corr"] = float(np.corrcoef(pred, truth)[0, 1])
         return out
+
+    def _with_repeats(
+        self, picked: list[Window], priorities: list[float]
+    ) -> tuple[list[Window], list[Window], list[float]]:
+        """``repeat_fraction``: gives up the gate's least uncertain picks to labelled windows shown again
+        (``rp_callback.repeats``), which bypass the dedupe on purpose. Returns the new picks, the repeats and
+        every priority in that order: a repeat takes the priority of the pick it replaced, so the page serves
+        it among this batch's windows (its own variance, low once labelled, would put it behind every new one).
+        """
+        assert self.queue is not None
+        n = self.repeats.how_many(len(picked))
+        repeats = self.repeats.draw(n, open_digests(self.queue, self.run_id)) if n else []
+        if not repeats:
+            return picked, [], priorities
+        order = np.argsort(-np.asarray(priorities), kind="stable")
+        keep, give_up = order[: len(picked) - len(repeats)], order[len(picked) - len(repeats) :]
+        return [picked[i] for i in keep], repeats, [priorities[i] for i in (*keep, *give_up)]
 
     def _not_asked_yet(self, cands: list[Window]) -> list[Window]:
         """The candidates unlike any window this run has queued (and unlike each other): a person is never
@@ -881,7 +920,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self.off_policy:
             self._unshaped_from, self._steps_since_flush = self.model.replay_buffer.pos, 0  # type: ignore[attr-defined]
             out["replay_shaping_ms"] = self._shape_replay()
-        pending = self.queue.pending(self.run_id)
+        # A repeat keeps the priority it was queued with (see _with_repeats).
+        pending = [
+            (i, w) for i, w in self.queue.pending(self.run_id) if w.digest() not in self.repeats.labelled
+        ]
         if pending:
             _, pvar = self.reward_model.predict_windows(stack_windows([w for _, w in pending]))
             self.queue.update_priorities([i for i, _ in pending], pvar.tolist())

@@ -105,6 +105,9 @@ class FeedbackConfig:
     budget_horizon: float = 0.5  # "budget" mode: spend the budget over this fraction of the run
     initial_fraction: float = 0.1  # "budget" mode: share of the budget allowed at the first gate
     uniform_fraction: float = 0.25  # share of each gate's picks drawn uniformly instead of by variance
+    repeat_fraction: float = 0.0  # share of the windows asked that re-show one this run has labelled (drawn
+    # uniformly, never one still waiting for a score), scored again to measure test-retest and inter-labeller
+    # agreement (rp_callback.repeats); repeats count against label_budget
     retrain_every: int = 10  # retrain the reward model once this many new labels have arrived ...
     retrain_growth: float = (
         0.0  # ... and the label set has grown by this share since the last fit (0.2: fewer fits)
@@ -150,6 +153,11 @@ class FeedbackConfig:
             raise ValueError("gate='budget' needs a label_budget; use gate='threshold' for an unlimited run")
         if not 0.0 <= self.uniform_fraction <= 1.0:
             raise ValueError(f"uniform_fraction must be in [0, 1], got {self.uniform_fraction}")
+        if not 0.0 <= self.repeat_fraction <= 0.5:
+            raise ValueError(
+                f"repeat_fraction must be in [0, 0.5], got {self.repeat_fraction}: it is the share of the asked "
+                "windows that re-show a labelled one (e.g. 0.1), and at least half must be new windows"
+            )
         if not 0.0 < self.budget_horizon <= 1.0:
             raise ValueError(f"budget_horizon must be in (0, 1], got {self.budget_horizon}")
         if self.short_windows not in ("mask", "drop"):

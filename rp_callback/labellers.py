@@ -2,8 +2,9 @@
 
 Two halves, read by the labelling page side by side:
 
-- the queue's own record (``label_log``): every label's labeller, score, seconds taken and time, from which the
-  page counts labels, takes the median seconds per label and draws labels over time and score histograms;
+- the queue's own record (``label_log``): every label's labeller, score, seconds taken, time and window digest,
+  from which the page counts labels, takes the median seconds per label, draws labels over time and score
+  histograms, and pairs up the labels of one window (``rp_callback.repeats``) for the agreement figures;
 - the trainer's, after each fit (``fit_figures``): per labeller, the labels the fit used, the RMS and the mean
   of their score minus the model's predicted score for the same window (score points, on the 1..10 scale),
   and where the fit calibrates (``RewardNetConfig.calibration="affine"``) their map's scale and offset and the
@@ -35,7 +36,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 
 from rp_callback.config import SCORE_HIGH, SCORE_LOW
-from rp_callback.tables import LabelRow
+from rp_callback.tables import LabelRow, WindowRow
 
 if TYPE_CHECKING:
     from rp_callback.queue import FeedbackQueue
@@ -210,18 +211,21 @@ def latest_fit_figures(queue: FeedbackQueue, run_id: int) -> FitRecord | None:
 
 @dataclass(frozen=True)
 class LabelLog:
-    """Every label of a run, oldest first: (N,) arrays of who, score, seconds taken (NaN: not sent) and time."""
+    """Every label of a run, oldest first: (N,) arrays of who, score, seconds taken (NaN: not sent), time and
+    the window's digest (``Window.digest``; None for a window queued before digests were stored)."""
 
     labeller: np.ndarray
     score: np.ndarray
     seconds: np.ndarray
     created_at: np.ndarray
+    digest: np.ndarray
 
 
 def label_log(queue: FeedbackQueue, run_id: int) -> LabelLog:
     """The run's labels as the queue holds them (no windows, no truth)."""
     q = (
-        select(LabelRow.labeller, LabelRow.score, LabelRow.seconds, LabelRow.created_at)  # type: ignore[call-overload]
+        select(LabelRow.labeller, LabelRow.score, LabelRow.seconds, LabelRow.created_at, WindowRow.digest)  # type: ignore[call-overload]
+        .join(WindowRow, WindowRow.id == LabelRow.window_id)
         .where(LabelRow.run_id == int(run_id))
         .order_by(LabelRow.id)
     )
@@ -232,4 +236,5 @@ def label_log(queue: FeedbackQueue, run_id: int) -> LabelLog:
         score=np.array([r[1] for r in rows], dtype=np.float64),
         seconds=np.array([np.nan if r[2] is None else r[2] for r in rows], dtype=np.float64),
         created_at=np.array([r[3] for r in rows], dtype=np.float64),
+        digest=np.array([r[4] for r in rows], dtype=object),
     )

@@ -34,7 +34,7 @@ from rp_callback.queue import FeedbackQueue
 from rp_callback.trainer import LabelSet, fit_reward_model
 from webui.app import create_app
 from webui.labellers import flags
-from webui.schemas import LabellerOut
+from webui.schemas import AgreementOut, LabellerOut
 from webui.settings import Settings
 
 TOKEN = "a-long-random-labeller-token"
@@ -222,6 +222,17 @@ def test_flags_pick_out_the_careless_labeller_of_a_panel():
     assert "barely follow" in flags(_row("reversed", 0.9, scale=0.05), [0.8], calibrated=True)[0]
 
 
+def test_a_labeller_far_from_their_own_earlier_scores_is_flagged():
+    row = _row("ada", 1.0)
+    row.test_retest = AgreementOut(pairs=4, mean_abs_diff=2.5, correlation=0.1)
+    (flag,) = flags(row, [1.0], calibrated=True)
+    assert "shown a window again" in flag and "2.5 points" in flag and "4 windows" in flag
+    row.test_retest = AgreementOut(pairs=2, mean_abs_diff=4.0)
+    assert flags(row, [1.0], calibrated=True) == []  # two windows are too few to judge
+    row.test_retest = AgreementOut(pairs=9, mean_abs_diff=1.1)  # a noise of one point: no flag
+    assert flags(row, [1.0], calibrated=True) == []
+
+
 def _client(db, **kw):
     return TestClient(create_app(Settings(db=db, **kw), renderers=[register]))
 
@@ -249,6 +260,12 @@ def test_the_api_serves_each_labellers_figures_and_flags_the_bad_ones(tmp_path):
     assert not any("cannot explain" in f for f in fair["flags"])
     assert any("one label" in f for f in by[HOSTILE]["flags"])
     assert by["late"]["labels_used"] == 0 and by["late"]["rms"] is None
+    assert (out["labels"], out["repeats"], out["test_retest"]["pairs"], fair["with_others"]["pairs"]) == (
+        61,
+        0,
+        0,
+        0,
+    )
     assert client.get("/api/stats").json()["run_id"] == 1
 
 
@@ -318,6 +335,7 @@ def test_the_page_has_the_labellers_table_and_a_closed_diagnostics_section(tmp_p
     client = _client(db)
     page = client.get("/").text
     assert 'id="labellers"' in page and '<details id="diagnostics"' in page and " open" not in page
+    assert 'id="repeats-note"' in page and 'id="agreement-note"' in page and ">again</th>" in page
     js = client.get("/static/labeller.js").text
     assert not re.search(r"\.(inner|outer)HTML|insertAdjacentHTML|document\.write", js)  # names: text only
     assert HOSTILE not in page

@@ -1,6 +1,7 @@
 """Repeats: labelled windows shown again, within the budget, and the agreement figures measured on them."""
 
 import math
+import os
 
 import pytest
 from conftest import random_four_rooms_windows
@@ -17,8 +18,6 @@ from rp_callback.config import FeedbackConfig
 from rp_callback.queue import FeedbackQueue
 from rp_callback.repeats import Agreement, RepeatPicker, ScorePairs, open_digests, repeat_count
 from webui.app import create_app
-from webui.labellers import flags
-from webui.schemas import AgreementOut, LabellerOut
 from webui.settings import Settings
 
 
@@ -124,8 +123,9 @@ def test_a_panel_scores_repeats_by_several_people_and_the_api_serves_the_agreeme
     assert fb.figures["agreement/inter_labeller/pairs"] == out["inter_labeller"]["pairs"]
 
 
-def test_the_api_pairs_repeats_on_sqlite_and_postgresql(db_url):
-    q = FeedbackQueue(db_url)
+def _repeated_queue(db) -> tuple[FeedbackQueue, int, list]:
+    """Six windows ada scored; four of them queued again, three scored (two by ada, one by bob)."""
+    q = FeedbackQueue(db)
     run = q.ensure_run("rooms", env_id="FourRooms-v0", label_budget=12)
     windows = random_four_rooms_windows(6, seed=4)
     ids = q.enqueue(run, windows, [0.0] * 6)
@@ -134,6 +134,11 @@ def test_the_api_pairs_repeats_on_sqlite_and_postgresql(db_url):
     again = q.enqueue(run, windows[:4], [0.0] * 4)  # repeats: the same windows, new rows
     for wid, s, who in zip(again[:3], [3, 4, 9], ["ada", "ada", "bob"], strict=True):
         q.label(wid, s, who)
+    return q, run, windows
+
+
+def test_the_api_pairs_repeats_on_sqlite_and_postgresql(db_url):
+    q, run, windows = _repeated_queue(db_url)
     assert open_digests(q, run) == {windows[3].digest()}  # the fourth is still waiting
     out = TestClient(create_app(Settings(db=db_url), renderers=[register])).get(f"/api/runs/{run}/labellers")
     assert out.status_code == 200 and "NaN" not in out.text
@@ -234,20 +239,33 @@ def test_a_repeat_fraction_out_of_range_is_refused(bad, tmp_path):
         TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", repeat_fraction=bad)
 
 
-def test_a_labeller_far_from_their_own_scores_is_flagged():
-    row = LabellerOut(
-        name="ada",
-        labels=30,
-        labels_used=30,
-        median_seconds=2.0,
-        distinct_scores=8,
-        mean_score=5.5,
-        rms=1.0,
-        bias=0.0,
-        test_retest=AgreementOut(pairs=4, mean_abs_diff=2.5, correlation=0.1),
-        flags=[],
-    )
-    (flag,) = flags(row, [1.0], calibrated=False)
-    assert "shown a window again" in flag and "2.5 points" in flag and "4 windows" in flag
-    row.test_retest = AgreementOut(pairs=2, mean_abs_diff=4.0)
-    assert flags(row, [1.0], calibrated=False) == []  # two windows are too few to judge
+@pytest.mark.browser
+def test_the_page_says_how_many_labels_were_repeats(tmp_path):
+    from test_browser import CHROMIUM, CHROMIUM_ARGS, _require_browser, serve
+
+    _require_browser()
+    from playwright.sync_api import sync_playwright
+
+    db = tmp_path / "feedback.sqlite"
+    _repeated_queue(db)
+    app = create_app(Settings(db=db, renderers=["experiments.renderers:register"]))
+    for url in serve(app):
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
+            try:
+                page = browser.new_page(viewport={"width": 1000, "height": 1200})
+                page.goto(url)
+                page.fill("#name", "cy")
+                page.click("#name-form button[type=submit]")
+                page.wait_for_function("() => !document.getElementById('repeats-note').hidden")
+                note = page.inner_text("#repeats-note")
+                assert note.startswith("3 of the 9 labels were repeats") and "label budget" in note
+                agreement = page.inner_text("#agreement-note")
+                assert "by the same person, 0.5 points apart on average (2 pairs)" in agreement
+                assert "by different people, 3.0 points apart on average (1 pair)" in agreement
+                cells = page.eval_on_selector_all("#labellers tbody tr", "rs => rs.map(r => r.innerText)")
+                assert any(c.startswith("ada") and "0.5 (2)" in c and "3.0 (1)" in c for c in cells), cells
+                if os.environ.get("QC_SCREENSHOT"):  # to look at the panel by eye
+                    page.locator("#progress").screenshot(path=os.environ["QC_SCREENSHOT"])
+            finally:
+                browser.close()

@@ -261,8 +261,10 @@ async def example_gif(
 def labellers(run_id: RunId, queue: QueueDep, intros: IntrosDep, served: RunDep) -> LabellersOut:
     """Per labeller: labels given and used by the last fit, median seconds per label, how far their scores
     sit from the model's predicted scores (RMS and mean, score points) and, with calibration, their map's scale
-    and offset; ``flags`` says in plain words what looks wrong (one label, one score for everything, scores the
-    model cannot explain)."""
+    and offset; for windows scored more than once (repeats, ``repeat_fraction``), their own test-retest and
+    their agreement with others, and the run's (pairs, mean absolute difference, r); ``flags`` says in plain
+    words what looks wrong (one label, one score for everything, scores the model cannot explain, a window
+    scored far from their own earlier score)."""
     intro = _served_run(run_id, served, intros)
     return run_labellers(queue, run_id, intro.name)
 

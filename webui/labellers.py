@@ -14,7 +14,8 @@ import numpy as np
 from rp_callback.labellers import FitRecord, finite, label_log, latest_fit_figures
 from rp_callback.objective import MIN_SLOPE
 from rp_callback.queue import FeedbackQueue
-from webui.schemas import DiagnosticsOut, LabellerOut, LabellersOut, PotentialOut
+from rp_callback.repeats import Agreement, ScorePairs, repeat_count
+from webui.schemas import AgreementOut, DiagnosticsOut, LabellerOut, LabellersOut, PotentialOut
 
 MIN_JUDGED = 3  # labels a fit used before a labeller's distance from the model is judged
 FAR_RMS = 2.5  # score points: a labeller scoring 1..10 at random sits about 2.9 from any model
@@ -24,6 +25,8 @@ FAR_FACTOR, FAR_MARGIN = (
 )  # ... or this many times the others' typical distance, and this many points more
 FAR_BIAS = 1.5  # score points, without calibration: a labeller this far above or below the model on average
 MAX_POINTS = 2000  # scatter points served (the newest fitted windows)
+FAR_RETEST = 2.0  # score points: shown a window again, a labeller this far from their own score on average
+# (random 1..10 scores: 3.3; Gaussian noise of 1.5 points: about 1.7)
 
 
 def _judged(fig: LabellerOut) -> float | None:
@@ -65,6 +68,12 @@ def flags(fig: LabellerOut, others: list[float], calibrated: bool) -> list[str]:
         )
     if dist is not None and fig.scale is not None and fig.scale <= 2 * MIN_SLOPE and fig.distinct_scores > 1:
         out.append(f"their scores barely follow the model's: their estimated scale is x{fig.scale:.2f}")
+    retest = fig.test_retest
+    if retest.pairs >= MIN_JUDGED and retest.mean_abs_diff is not None and retest.mean_abs_diff >= FAR_RETEST:
+        out.append(
+            f"shown a window again, they scored it {retest.mean_abs_diff:.1f} points from their first score "
+            f"on average ({retest.pairs} windows)"
+        )
     if not calibrated and dist is not None and fig.bias is not None and abs(fig.bias) >= FAR_BIAS:
         side = "above" if fig.bias > 0 else "below"
         out.append(f"scores {abs(fig.bias):.1f} points {side} the model on average")
@@ -72,8 +81,10 @@ def flags(fig: LabellerOut, others: list[float], calibrated: bool) -> list[str]:
 
 
 def run_labellers(queue: FeedbackQueue, run_id: int, run: str) -> LabellersOut:
-    """Every labeller of the run, most labels first, with the last fit's figures and flags."""
+    """Every labeller of the run, most labels first, with the last fit's figures, their agreement on windows
+    scored more than once, and flags."""
     log = label_log(queue, run_id)
+    pairs = ScorePairs.of(log.digest.tolist(), log.labeller.tolist(), log.score.tolist())
     fit = latest_fit_figures(queue, run_id)
     model: dict[str, dict] = fit.figures.get("labellers", {}) if fit is not None else {}
     calibrated = bool(fit is not None and fit.figures.get("calibrated"))
@@ -99,6 +110,8 @@ def run_labellers(queue: FeedbackQueue, run_id: int, run: str) -> LabellersOut:
                 rms_calibrated=m.get("rms_calibrated"),
                 scale=m.get("scale"),
                 offset=m.get("offset"),
+                test_retest=_agreement(pairs.test_retest(name)),
+                with_others=_agreement(pairs.with_others(name)),
                 flags=[],
             )
         )
@@ -111,8 +124,16 @@ def run_labellers(queue: FeedbackQueue, run_id: int, run: str) -> LabellersOut:
         run=run,
         fit_step=None if fit is None else fit.step,
         calibrated=calibrated,
+        labels=len(log.score),
+        repeats=repeat_count(log.digest.tolist()),
+        test_retest=_agreement(pairs.test_retest()),
+        inter_labeller=_agreement(pairs.inter_labeller()),
         labellers=figs,
     )
+
+
+def _agreement(a: Agreement) -> AgreementOut:
+    return AgreementOut(pairs=a.pairs, mean_abs_diff=a.mean_abs_diff, correlation=a.correlation)
 
 
 def run_diagnostics(queue: FeedbackQueue, run_id: int) -> DiagnosticsOut:

@@ -238,6 +238,19 @@ class ValidationErrorOut(BaseModel):
     errors: list[FieldError]
 
 
+class AgreementOut(BaseModel):
+    """How closely the scores of one window, scored more than once, agree (``rp_callback.repeats``)."""
+
+    pairs: int = Field(default=0, description="pairs of labels of one window")
+    mean_abs_diff: float | None = Field(
+        default=None, description="mean absolute difference of a pair's scores, score points (None: no pair)"
+    )
+    correlation: float | None = Field(
+        default=None,
+        description="Pearson's r of the pairs (None below 3 pairs, or where the scores do not vary)",
+    )
+
+
 class LabellerOut(BaseModel):
     """One labeller's figures in a run: from the queue (labels, seconds) and from the trainer's last fit."""
 
@@ -258,6 +271,15 @@ class LabellerOut(BaseModel):
     )
     scale: float | None = Field(None, description="calibration on: their map's slope (1: the pooled scale)")
     offset: float | None = Field(None, description="calibration on: their map's offset, score points")
+    test_retest: AgreementOut = Field(
+        default_factory=lambda: AgreementOut(),
+        description="their own scores of a window they scored more than once",
+    )
+    with_others: AgreementOut = Field(
+        default_factory=lambda: AgreementOut(),
+        description="their score of a window against another labeller's of the same window (r: theirs against "
+        "the other's)",
+    )
     flags: list[str] = Field(description="plain-words warnings about their scores; empty when none")
 
 
@@ -268,6 +290,19 @@ class LabellersOut(BaseModel):
     run: str
     fit_step: int | None = Field(description="the trainer's step at the last fit (None: no fit yet)")
     calibrated: bool = Field(description="the last fit calibrated each labeller's use of the scale")
+    labels: int = Field(default=0, description="labels given in this run")
+    repeats: int = Field(
+        default=0,
+        description="of them, labels of a window labelled before (repeats, which count against the budget)",
+    )
+    test_retest: AgreementOut = Field(
+        default_factory=lambda: AgreementOut(),
+        description="pairs of labels of one window by the same labeller",
+    )
+    inter_labeller: AgreementOut = Field(
+        default_factory=lambda: AgreementOut(),
+        description="pairs of labels of one window by two different labellers",
+    )
     labellers: list[LabellerOut]
 
 

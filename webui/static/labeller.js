@@ -257,6 +257,8 @@
       cell(row, points(l.rms_calibrated === null ? l.rms : l.rms_calibrated));
       cell(row, signed(l.bias));
       if (out.calibrated) cell(row, l.scale === null ? "-" : "\u00d7" + l.scale.toFixed(2) + " " + signed(l.offset));
+      agreementCell(row, l.test_retest);
+      agreementCell(row, l.with_others);
       if (l.flags.length) {
         row.className = "flagged";
         name.textContent = "\u26a0 " + l.name;
@@ -270,7 +272,32 @@
       }
       tbody.append(row);
     }
-    if (!out.labellers.length) { const row = document.createElement("tr"); cell(row, "none yet").colSpan = 6; tbody.append(row); }
+    if (!out.labellers.length) { const row = document.createElement("tr"); cell(row, "none yet").colSpan = 8; tbody.append(row); }
+    showAgreement(out);
+  }
+
+  // Repeats: windows already labelled shown again, so the scores of one window can be compared. The page
+  // never says which window is a repeat, so it is scored blind.
+  function agreementText(a) {
+    let text = points(a.mean_abs_diff) + " points apart on average (" + a.pairs + (a.pairs === 1 ? " pair" : " pairs");
+    if (a.correlation !== null && a.correlation !== undefined) text += ", r " + a.correlation.toFixed(2);
+    return text + ")";
+  }
+  function agreementCell(row, a) {
+    const td = cell(row, a.pairs ? points(a.mean_abs_diff) + " (" + a.pairs + ")" : "-");
+    if (a.pairs) td.title = agreementText(a);
+  }
+  function showAgreement(out) {
+    const repeats = $("repeats-note");
+    repeats.hidden = !out.repeats;
+    repeats.textContent = out.repeats + " of the " + out.labels + " labels were repeats of a window already " +
+      "scored, to measure agreement; they count against the label budget.";
+    const parts = [];
+    if (out.test_retest.pairs) parts.push("by the same person, " + agreementText(out.test_retest));
+    if (out.inter_labeller.pairs) parts.push("by different people, " + agreementText(out.inter_labeller));
+    const note = $("agreement-note");
+    note.hidden = !parts.length;
+    note.textContent = "Windows scored more than once: " + parts.join("; ") + ".";
   }
 
   const SVG = "http://www.w3.org/2000/svg";

@@ -269,3 +269,15 @@ def test_the_page_says_how_many_labels_were_repeats(tmp_path):
                     page.locator("#progress").screenshot(path=os.environ["QC_SCREENSHOT"])
             finally:
                 browser.close()
+
+
+def test_a_repeat_replaces_the_least_uncertain_picks_and_takes_their_priority(tmp_path):
+    fb = TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", repeat_fraction=0.5, seed=0)
+    fb._run_id = fb.queue.ensure_run("run")
+    labelled, new = random_four_rooms_windows(3, seed=6), random_four_rooms_windows(4, seed=7)
+    for w in labelled:
+        fb.repeats.add_labelled(w)
+    picked, repeats, priorities = fb._with_repeats(new, [0.3, 0.1, 0.4, 0.2])
+    assert [w.digest() for w in picked] == [new[2].digest(), new[0].digest()]  # the most uncertain kept
+    assert len(repeats) == 2 and {w.digest() for w in repeats} <= set(fb.repeats.labelled)
+    assert priorities == [0.4, 0.3, 0.2, 0.1]  # the repeats take the priorities of the picks they replaced

@@ -380,7 +380,8 @@ class LabelSet:
 
     Each window is put on the validation side with probability ``val_fraction`` when it is added, and stays
     there for the run (``held_out``), so refits of a warm-started model never validate on what an earlier
-    fit trained on.
+    fit trained on; a window scored again (``FeedbackConfig.repeat_fraction``) goes where it went first, so
+    no fit validates on a window it trained on.
 
     Args:
         val_fraction: the share of windows held out for validation.
@@ -393,6 +394,7 @@ class LabelSet:
         self.val_fraction = val_fraction
         self._side = np.random.default_rng([seed, 0x5EED])  # its own stream: the fit's generator is untouched
         self._held_out: list[bool] = []
+        self._side_of: dict[str, bool] = {}  # a window scored again (a repeat) stays on its first side
         self._labellers: list[str] = []
         self.dropped = 0  # windows refused for NaN/inf
 
@@ -406,7 +408,10 @@ class LabelSet:
             return False
         self.windows.append(window)
         self.targets.append(score_to_target(score))
-        self._held_out.append(bool(self._side.random() < self.val_fraction))
+        digest = window.digest()
+        if digest not in self._side_of:
+            self._side_of[digest] = bool(self._side.random() < self.val_fraction)
+        self._held_out.append(self._side_of[digest])
         self._labellers.append(labeller)
         return True
 

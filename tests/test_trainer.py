@@ -227,3 +227,19 @@ def test_flushing_zeroes_subnormals_only():
     _flush_subnormals(x)
     expected = [0.0, -0.0, 0.0, 0.0, SMALLEST_NORMAL, -SMALLEST_NORMAL, 1.0, float("nan"), float("inf")]
     np.testing.assert_array_equal(x.numpy(), np.array(expected, dtype=np.float32))
+
+
+def test_a_window_scored_again_stays_on_its_first_side_of_the_split():
+    """A repeat is a second score of a window already held out or trained on: it goes to the same side, and a
+    label set without repeats draws its sides as before (one draw per window)."""
+    windows = random_four_rooms_windows(60, seed=9)
+    once, twice = LabelSet(seed=4), LabelSet(seed=4)
+    for w in windows:
+        once.add(w, 5.0)
+        twice.add(w, 5.0)
+    for w in windows[:30]:  # the first 30 scored again
+        twice.add(w, 6.0)
+    sides = twice.held_out()
+    np.testing.assert_array_equal(sides[:60], once.held_out())
+    np.testing.assert_array_equal(sides[60:], sides[:30])
+    assert 0 < sides[:60].sum() < 60

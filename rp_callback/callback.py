@@ -399,6 +399,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self.locals.get("total_timesteps", getattr(self.model, "_total_timesteps", 1))
         )
         self._shaped_at = -1
+        self._started = (time.monotonic(), self.num_timesteps)  # for the time left the page shows
         if self._vec_normalize is not None and not self.off_policy:
             self._raw_obs = np.array(self._vec_normalize.get_original_obs())  # a copy
         if not self.off_policy:
@@ -693,6 +694,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         """The run's counters, the label set's size, and the agent's own figures on the env's reward
         (``Monitor`` sits inside the shaping), for the logger and the page."""
         figures = {k: float(self.figures[k]) for k in COUNTERS}
+        figures.update(self._time_left())
         figures["labels_used"] = float(len(self.labels))
         figures["labels_dropped"] = float(self.labels.dropped)
         if self.config.repeat_fraction:
@@ -702,6 +704,18 @@ class TrajectoryFeedbackCallback(BaseCallback):
             figures["ep_rew_mean"] = float(np.mean([ep["r"] for ep in self.model.ep_info_buffer]))
         if self.model.ep_success_buffer:
             figures["success"] = float(np.mean(self.model.ep_success_buffer))
+        return figures
+
+    def _time_left(self) -> dict[str, float]:
+        """How far through its ``learn()`` the run is, and the seconds left at this call's pace so far."""
+        total = getattr(self, "total_timesteps", 0)
+        if not total or not hasattr(self, "_started"):
+            return {}
+        t0, steps0 = self._started
+        done, elapsed = self.num_timesteps - steps0, time.monotonic() - t0
+        figures = {"progress": min(1.0, self.num_timesteps / total)}
+        if done > 0 and elapsed > 0:
+            figures["seconds_left"] = max(0.0, (total - self.num_timesteps) * elapsed / done)
         return figures
 
     def _score_pending(self) -> None:

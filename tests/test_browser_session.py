@@ -92,7 +92,7 @@ def test_a_whole_session_paces_the_trainer_uses_every_label_and_ends_on_the_fini
                 # The trainer is held while the window on screen is unanswered, and the page says so.
                 page.wait_for_function(NEW_WINDOW, arg="", timeout=30_000)
                 page.wait_for_function(
-                    "() => document.getElementById('stat-trainer').textContent === 'waiting for your labels'",
+                    "() => document.getElementById('stat-trainer').textContent.startsWith('waiting for your labels, ')",
                     timeout=15_000,
                 )
                 held_at = trainer.model.num_timesteps
@@ -120,6 +120,7 @@ def test_a_whole_session_paces_the_trainer_uses_every_label_and_ends_on_the_fini
                     timeout=10_000,
                 )
                 assert page.inner_text("#stat-trainer") == "finished" and page.is_hidden("#replay")
+                assert page.inner_text("#stat-useful") == "0"
                 assert page.inner_text("#stat-pending") == "0"
             finally:
                 browser.close()

@@ -307,7 +307,11 @@ def test_reset_agent_starts_ppo_over_at_the_rollout_after_every_label_is_fitted(
     spy = _PolicySpy()
     model.learn(2048, callback=[fb, spy])
     assert fb.figures["agent_resets"] == 1 and len(spy.policies) == 2
-    reset_step = fb.queue.latest_figures(fb.run_id)["agent_reset_step"]
+    latest = fb.queue.latest_figures(fb.run_id)
+    assert (
+        0.9 < latest["progress"] <= 1.0 and latest["seconds_left"] >= 0.0
+    )  # what the page's Trainer line says
+    reset_step = latest["agent_reset_step"]
     assert reset_step % 128 == 0 and spy.policies[1][0] == reset_step + 2  # the next rollout's first step
     assert fb._labels_at_fit == len(fb.labels) == 12
     assert model.rollout_buffer is buffer

@@ -213,13 +213,17 @@ def test_stats_say_when_the_trainer_waits_and_when_the_run_has_finished(client, 
         None,
         None,
     )
-    queue.record_figures(1, 500, {"waiting_for_labels": 6.0, "labels_used": 3.0})
+    assert (s["progress"], s["seconds_left"], s["labels_still_useful"]) == (None, None, 40)
+    figures = {"waiting_for_labels": 6.0, "labels_used": 3.0, "progress": 0.25, "seconds_left": 181.4}
+    queue.record_figures(1, 500, figures)
     s = client.get("/api/stats").json()
     assert s["waiting_for_labels"] and s["labels_used"] == 3 and 0 <= s["trainer_seen_s"] < 5
+    assert (s["progress"], s["seconds_left"], s["labels_still_useful"]) == (0.25, 181, 40)
     held = _next(client)["id"]
     queue.finish_run(1)
     s = client.get("/api/stats").json()
     assert s["finished"] and not s["waiting_for_labels"]
+    assert (s["seconds_left"], s["labels_still_useful"]) == (None, 0)  # a finished run uses no more labels
     assert _next(client) is None  # a finished run's windows are offered no more ...
     assert (s["pending"], s["leased"]) == (0, 0)  # ... so none of them is waiting or being scored
     assert queue.counts(1)["pending"] == 5 and queue.window_row(held).status == "leased"

@@ -214,6 +214,12 @@ class StatsOut(BaseModel):
     finished: bool = Field(False, description="every run shown has finished training: no window is offered")
     waiting_for_labels: bool = Field(False, description="the trainer holds training until labels come back")
     trainer_seen_s: float | None = Field(None, description="seconds since the trainer last reported")
+    progress: float | None = Field(None, description="share of its training steps the trainer has done")
+    seconds_left: float | None = Field(None, description="the trainer's estimate of its training time left")
+    labels_still_useful: int | None = Field(
+        None,
+        description="labels the live run can still use: its budget less the labels given (0 once finished)",
+    )
     metrics: list[Metric]
 
 

@@ -69,6 +69,13 @@ def page_stats(queue: FeedbackQueue, run_id: int | None, run_name: str | None) -
         finished=finished,
         waiting_for_labels=not finished and latest.get("waiting_for_labels", 0.0) > 0,
         trainer_seen_s=None if last is None else round(max(0.0, time.time() - last), 1),
+        progress=latest.get("progress"),
+        seconds_left=None if finished or "seconds_left" not in latest else round(latest["seconds_left"]),
+        labels_still_useful=0
+        if finished
+        else None
+        if not budgets
+        else max(0, sum(budgets) - counts["labelled"]),
         metrics=[
             Metric(key=k, label=label, value=latest[k]) for k, label in PAGE_METRICS.items() if k in latest
         ],

@@ -184,6 +184,14 @@
     if (state.window) say("This window cannot be replayed; press s to skip it.");
   });
 
+  function timeLeft(s) {  // ", 40% done, about 3 min left" from the trainer's own figures
+    let out = s.progress === null ? "" : ", " + Math.round(100 * s.progress) + "% done";
+    if (s.seconds_left !== null) {
+      out += s.seconds_left < 90 ? ", under 2 min left" : ", about " + Math.round(s.seconds_left / 60) + " min left";
+    }
+    return out;
+  }
+
   function formatValue(v) { return Math.abs(v) >= 100 || Number.isInteger(v) ? String(Math.round(v)) : v.toFixed(3); }
 
   async function refreshStats() {
@@ -208,7 +216,8 @@
     $("stat-trainer").textContent = s.finished ? "finished"
       : s.trainer_seen_s === null ? "not started"
       : s.trainer_seen_s > 120 ? "not heard from for " + Math.round(s.trainer_seen_s / 60) + " min"
-      : s.waiting_for_labels ? "waiting for your labels" : "training";
+      : (s.waiting_for_labels ? "waiting for your labels" : "training") + timeLeft(s);
+    $("stat-useful").textContent = s.labels_still_useful === null ? "no limit" : String(s.labels_still_useful);
     const dl = $("metrics");
     dl.replaceChildren();
     for (const m of s.metrics) {

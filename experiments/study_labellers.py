@@ -1,9 +1,11 @@
 """Labellers who are people (issue: real labellers are not a perfect scorer): four rooms, 200 labels.
 
-    python -m experiments.study_labellers --seeds 5       # 12 conditions x 5 seeds, 300K transitions each
+    python -m experiments.study_labellers --seeds 5       # every condition x 5 seeds, 300K transitions each
     python -m experiments.study_labellers --quick         # a smoke run
     python -m experiments.study_labellers --seeds 5 --out results/labellers_early --conditions \
-        discrete-early,noisy-1-early,noisy-1-early-floor,panel-early,panel-calibrated-early,stuck-is-bad-early,stuck-is-bad-early-still-cost
+        discrete-early,noisy-1-early,noisy-1-early-floor,panel-early,panel-calibrated-early,\
+        panel-calibrated-weighed-early,stuck-is-bad-early,stuck-is-bad-early-still-cost,discrete-early-reset,\
+        noisy-1-early-reset
 
 The labellers (``labeller.people``): the noise-free ``discrete`` scorer; ``noisy`` with 1 score point of
 Gaussian noise; the three-person ``panel`` (harsh: the lower half of the scale; generous: the upper half;
@@ -52,6 +54,15 @@ CONDITIONS.update(
         "stuck-is-bad-early": {**EARLY, **LABELLERS["stuck-is-bad"]},
         # a learned cost for every step that changes nothing (RewardNetConfig.still_cost)
         "stuck-is-bad-early-still-cost": {**EARLY, **LABELLERS["stuck-is-bad"], "still_cost": True},
+        "panel-calibrated-weighed-early": {
+            **EARLY,
+            **LABELLERS["panel"],
+            "calibration": "affine",
+            "weigh_labellers": True,
+        },
+        # a fresh PPO agent once the budget is spent and fitted, on the finished reward
+        "discrete-early-reset": {**EARLY, "reset_agent": True},
+        "noisy-1-early-reset": {**EARLY, **LABELLERS["noisy-1"], "reset_agent": True},
     }
 )
 

@@ -104,11 +104,13 @@ class GymReplay:
         # one step from the last recorded one.
         shown: list[tuple[np.ndarray, Any]] = [(states[i + 1], actions[i]) for i in range(len(states) - 1)]
         shown.append((self._step(u, request.kind, states[-1], actions[-1]), actions[-1]))
-        context: list[tuple[np.ndarray, Any]] = []
+        # The state the window starts from comes first, after the steps before it where they were kept, so the
+        # clip shows where the window's first step began even at an episode's start.
+        context: list[tuple[np.ndarray, Any]] = [(states[0], None)]
         if request.context is not None and len(request.context):
             ctx = _checked(request.context, env_id)
             if ctx.shape[1:] == (width,):
-                context = [(s, None) for s in ctx[1:]] + [(states[0], None)]
+                context = [(s, None) for s in ctx[1:]] + context
         if request.kind == MUJOCO:
             centre_camera(u, [s for s, _ in context + shown])
         frames = [self._draw(env, request.kind, s, a) for s, a in context + shown]

@@ -91,20 +91,23 @@ def test_frames_of_a_zero_code_window_are_its_recorded_states(tmp_path, env_id):
             w = queue.window(wid)
             states, actions = w.render_states[w.mask], w.actions[w.mask]
             view = store.view(wid)
-            assert env_id in view.legend and view.context_frames == 0
+            assert env_id in view.legend and view.context_frames == 1  # the state the window starts from
             frames = gif_frames(store.gif(wid))
-            assert len(frames) == w.length
-            # frame i is what step i led to: the next step's recorded start, and one simulated step at the end
-            targets = [*states[1:], step_from(env, kind, states[-1], actions[-1])]
+            assert len(frames) == 1 + w.length
+            # first the window's start, then frame i is what step i led to: the next step's recorded start,
+            # and one simulated step at the end
+            targets = [*states, step_from(env, kind, states[-1], actions[-1])]
             if kind == MUJOCO:  # the page points the env's camera at the window
                 centre_camera(env.unwrapped, targets)
             for i, (frame, target) in enumerate(zip(frames, targets, strict=True)):
+                if i == 0:  # drawn faded, as context: the page tells it from the window's own steps
+                    continue
                 right = np.abs(frame - expected_frame(env, kind, target)).mean()
                 assert right < 4.0, (env_id, i, right)  # what GIF quantisation leaves
             # the frames follow the states: the first frame is not what the last state looks like
-            wrong = np.abs(frames[0] - expected_frame(env, kind, targets[-1])).mean()
+            wrong = np.abs(frames[1] - expected_frame(env, kind, targets[-1])).mean()
             moved = np.abs(
-                expected_frame(env, kind, targets[0]) - expected_frame(env, kind, targets[-1])
+                expected_frame(env, kind, targets[1]) - expected_frame(env, kind, targets[-1])
             ).mean()
             assert moved < 0.5 or wrong > right
     finally:

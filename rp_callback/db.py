@@ -205,13 +205,12 @@ def _server_schema(conn: Any, shown: str, create: bool) -> None:
         )
     if not has_queue and not create:
         raise FileNotFoundError(f"no queue in {shown}; start a training run with db={shown!r} first")
-    if version == SCHEMA_VERSION:
-        _add_indexes(conn)
-        return
-    SQLModel.metadata.create_all(conn)
-    conn.execute(text(f"CREATE TABLE IF NOT EXISTS {SCHEMA_TABLE} (version INTEGER NOT NULL)"))
-    conn.execute(text(f"DELETE FROM {SCHEMA_TABLE}"))
-    conn.execute(text(f"INSERT INTO {SCHEMA_TABLE} (version) VALUES (:v)"), {"v": SCHEMA_VERSION})
+    SQLModel.metadata.create_all(conn)  # on every open, as on SQLite: a table added since is created
+    _add_indexes(conn)
+    if version != SCHEMA_VERSION:
+        conn.execute(text(f"CREATE TABLE IF NOT EXISTS {SCHEMA_TABLE} (version INTEGER NOT NULL)"))
+        conn.execute(text(f"DELETE FROM {SCHEMA_TABLE}"))
+        conn.execute(text(f"INSERT INTO {SCHEMA_TABLE} (version) VALUES (:v)"), {"v": SCHEMA_VERSION})
 
 
 def _create_schema(engine: Engine) -> None:

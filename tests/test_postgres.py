@@ -189,3 +189,18 @@ def test_the_page_answers_503_while_the_server_stays_away_and_then_stores_the_la
             postgres.resume()
         res = client.post(f"/api/windows/{ids[0]}/label", json={"score": 3, "labeller": "ada"})
         assert res.status_code in (200, 201) and app.state.queue.counts(run)["labels"] == 1
+
+
+def test_a_table_missing_from_a_queue_is_created_when_it_is_opened(postgres):
+    """As on SQLite: a table added by a later release (here: gifs, dropped) is created on the next open."""
+    import psycopg
+
+    url = postgres.database()
+    FeedbackQueue(url).engine.dispose()
+    with psycopg.connect(url.replace("+psycopg", ""), autocommit=True) as conn:
+        conn.execute("DROP TABLE gifs")
+    queue = FeedbackQueue(url, create=False)
+    run = queue.ensure_run("r", env_id="FourRooms-v0")
+    (wid,) = queue.enqueue(run, random_four_rooms_windows(1), [0.0])
+    queue.store_gif(wid, "k", b"GIF89a")
+    assert queue.cached_gif(wid, "k") == b"GIF89a"

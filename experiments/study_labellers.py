@@ -2,10 +2,7 @@
 
     python -m experiments.study_labellers --seeds 5       # every condition x 5 seeds, 300K transitions each
     python -m experiments.study_labellers --quick         # a smoke run
-    python -m experiments.study_labellers --seeds 5 --out results/labellers_early --conditions \
-        discrete-early,noisy-1-early,noisy-1-early-floor,panel-early,panel-calibrated-early,\
-        panel-calibrated-weighed-early,stuck-is-bad-early,stuck-is-bad-early-still-cost,discrete-early-reset,\
-        noisy-1-early-reset
+    python -m experiments.study_labellers --early --seeds 5  # EARLY_CONDITIONS into results/labellers_early
 
 The labellers (``labeller.people``): the noise-free ``discrete`` scorer; ``noisy`` with 1 score point of
 Gaussian noise; the three-person ``panel`` (harsh: the lower half of the scale; generous: the upper half;
@@ -67,9 +64,26 @@ CONDITIONS.update(
 )
 
 
+# What ``--early`` runs: the labellers with the budget spent over the first half, and the options for people.
+EARLY_CONDITIONS = (
+    "discrete-early",
+    "noisy-1-early",
+    "noisy-1-early-floor",
+    "panel-early",
+    "panel-calibrated-early",
+    "panel-calibrated-weighed-early",
+    "stuck-is-bad-early",
+    "stuck-is-bad-early-still-cost",
+)
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--early" in argv:  # the same as --conditions <EARLY_CONDITIONS> --out results/labellers_early
+        argv.remove("--early")
+        argv = ["--conditions", ",".join(EARLY_CONDITIONS), "--out", "results/labellers_early", *argv]
     return study_main(CONDITIONS, "results/labellers", "Labellers: success vs transitions", __doc__, argv)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

@@ -44,6 +44,7 @@ HOPPER_RESET = (
     "--budgets 250 500 1000 --first-seed S --seeds 1 --dense-from results/hopper/results.json "
     "--conditions rp-B --runs-dir runs/hopper_1m_agentreset --out-dir results/hopper_1m_agentreset_rp-B_sS"
 )
+LABELLERS_EARLY = "python -m experiments.study_labellers --early --seeds 5"
 HOPPER_SPARSE = (
     "python -m experiments.hopper --net-arch 64 64 --milestone 1.0 --dense-from results/hopper/results.json "
     "--runs-dir runs/hopper_1m --conditions sparse --seeds 3 --out-dir results/hopper_1m_sparse"
@@ -199,6 +200,16 @@ def glance(root: Path = ROOT) -> str:
         f"{reset[f'rp-{b}']['fraction_of_dense']:.2f} ({b:,} labels)" for b in (250, 500, 1000)
     )
     seeds = "/".join(sorted({str(reset[f"rp-{b}"]["seeds"]) for b in (250, 500, 1000)}))
+    people = _load(root, "results/labellers_early/results.json")["aggregate"]
+    labellers = ", ".join(
+        f"{label} {people[name]['success_mean']:.2f}"
+        for name, label in (
+            ("discrete-early", "noise-free"),
+            ("noisy-1-early", "1 point of noise"),
+            ("panel-early", "three people"),
+            ("stuck-is-bad-early", "standing still scored bad"),
+        )
+    )
     return f"""\
 - **Four rooms, PPO, 300K transitions.** Sparse reward alone: success {sparse["success_mean"]:.2f}
   ({sparse["seeds"]} seeds; dense `progress` shaping: {dense["success_mean"]:.2f}); plus the reward learned
@@ -206,6 +217,8 @@ def glance(root: Path = ROOT) -> str:
   ({b200["solved_seeds"]} solved); from 100: {b100["success_mean"]:.2f}.
   `results/core_optimism/results.json` from `{CORE_OPTIMISM}`; baselines `results/core/results.json` from
   `python -m experiments.core_study`.
+- **Labellers like people** (200 labels, [docs/people.md](docs/people.md)): success with {labellers}
+  (5 seeds each). `results/labellers_early/results.json` from `{LABELLERS_EARLY}`.
 - **Sparse Hopper, SAC, 100K transitions** (+1 per 1 m, `reset_agent=True`): {hopper} of dense SAC's true
   return ({seeds} seeds each); the sparse reward alone {hopper_sparse["fraction_of_dense"]:.2f}.
   `results/hopper_1m_agentreset/results.json` from `{HOPPER_RESET}` per budget B and seed S, merged with

@@ -238,11 +238,11 @@ def test_windows_of_a_users_env_and_of_zero_code_envs_are_labelled_in_the_browse
                 gif = Image.open(
                     io.BytesIO(page.request.get(url + page.get_attribute("#replay", "src")).body())
                 )
-                context = 0
-                if run == "cartpole":
-                    context = min(2, queue.window(int(shown)).episode_step or 0)
-                    if context:
-                        assert "faded" in page.inner_text("#position")
+                context = 0  # the corridor's own renderer draws each step
+                if run != "corridor":  # zero-code replay: the window's start leads, after the steps kept before it
+                    kept = 2 if run == "cartpole" else 0  # context_steps
+                    context = max(1, min(kept, queue.window(int(shown)).episode_step or 0))
+                    assert "faded" in page.inner_text("#position")
                 assert gif.n_frames == context + row.length
                 legend = page.inner_text("#legend")
                 assert {

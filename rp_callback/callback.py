@@ -672,8 +672,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self.queue.latest_label_id(self.run_id) > self._last_label_id:  # often none, with people
             for scored in self.queue.labels_since(self._last_label_id, self.run_id):
                 self._last_label_id = scored.label_id
-                # A repeat's label is a second measurement of its window: a sample of its own in the fit (its
-                # side of the held-out split is drawn for it alone, as every label's is).
+                # A repeat's label is a second measurement of its window: a sample of its own in the fit, on
+                # the side of the held-out split its window was first put on (LabelSet.add).
                 if self.labels.add(scored.window, scored.score, scored.labeller):
                     self._label_window_ids.append(scored.window_id)
                     self.repeats.add_labelled(scored.window)

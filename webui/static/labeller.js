@@ -36,7 +36,8 @@
                  (win.episode_end ? ", which ended here." : "."));
     }
     if (win.context_frames) {
-      parts.push("The first " + win.context_frames + " faded frames show the steps just before it.");
+      parts.push(win.context_frames === 1 ? "The first frame, faded, is from before the window's first step."
+                 : "The first " + win.context_frames + " frames, faded, are from before the window's first step.");
     }
     return parts.join(" ");
   }
@@ -185,6 +186,7 @@
   });
 
   function timeLeft(s) {  // ", 40% done, about 3 min left" from the trainer's own figures
+    if (s.progress !== null && s.progress >= 1) return ", all its steps done";
     let out = s.progress === null ? "" : ", " + Math.round(100 * s.progress) + "% done";
     if (s.seconds_left !== null) {
       out += s.seconds_left < 90 ? ", under 2 min left" : ", about " + Math.round(s.seconds_left / 60) + " min left";

@@ -1,8 +1,9 @@
 """Crash safety and load, end to end with real processes (``benchmarks.reliability`` holds the procedures;
 ``python -m benchmarks.reliability`` runs them for the README's figures), on a SQLite file and on the
-PostgreSQL server (with fewer kills and a shorter load there, to keep the suite's time).
+PostgreSQL server, with fewer kills and a shorter load than the benchmark's (fewest on the server), to keep the
+suite's time.
 
-Slow (about five minutes together): deselect with ``-m 'not slow'``; ``.ci/run`` runs them.
+Slow (about seven minutes together): deselect with ``-m 'not slow'``; ``.ci/run`` runs them.
 """
 
 import pytest
@@ -22,7 +23,7 @@ def _db(backend, request, tmp_path, name):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_trainer_survives_sigkill_at_random_moments_and_every_crash_point(tmp_path, backend, request):
-    random_kills = 10 if backend == "sqlite" else 1
+    random_kills = 4 if backend == "sqlite" else 1  # the benchmark's loop does 10 (python -m benchmarks.reliability)
     db = None if backend == "sqlite" else _db(backend, request, tmp_path, "")
     r = reliability.kill_trainer(tmp_path / "run", random_kills=random_kills, db=db)
     assert r["kills"] >= random_kills + len(reliability.CRASH_POINTS)
@@ -45,9 +46,9 @@ def test_a_label_is_stored_and_acknowledged_or_retried_when_the_server_is_killed
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_sixteen_labellers_for_a_minute_beside_a_running_trainer(tmp_path, backend, request):
+def test_sixteen_labellers_at_once_beside_a_running_trainer(tmp_path, backend, request):
     db = None if backend == "sqlite" else _db(backend, request, tmp_path, "")
-    r = reliability.load(tmp_path / "load", seconds=60 if backend == "sqlite" else 15, clients=16, db=db)
+    r = reliability.load(tmp_path / "load", seconds=30 if backend == "sqlite" else 15, clients=16, db=db)
     assert r["trainer_running_throughout"] and r["labels_acknowledged"] > (100 if backend == "sqlite" else 20)
     assert r["labels_lost"] == 0 and r["labels_duplicated"] == 0 and r["locked_errors"] == 0
     assert not any(code.startswith("5") for code in r["status_codes"])

@@ -3,10 +3,12 @@
 Never downloads a browser. Without /usr/bin/chromium the test skips locally and fails in CI (``CI=true``).
 """
 
+import contextlib
 import io
 import os
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -71,6 +73,25 @@ def serve(app: Any) -> Any:
     yield f"http://127.0.0.1:{port}"
     server.should_exit = True
     thread.join(10)
+
+
+@contextlib.contextmanager
+def signed_in_page(app: Any, name: str, height: int) -> Iterator[Any]:
+    """The page ``app`` serves, open in Chromium (1000 x ``height``) with ``name`` signed in."""
+    _require_browser()
+    from playwright.sync_api import sync_playwright
+
+    for url in serve(app):
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
+            try:
+                page = browser.new_page(viewport={"width": 1000, "height": height})
+                page.goto(url)
+                page.fill("#name", name)
+                page.click("#name-form button[type=submit]")
+                yield page
+            finally:
+                browser.close()
 
 
 @pytest.fixture
@@ -239,7 +260,9 @@ def test_windows_of_a_users_env_and_of_zero_code_envs_are_labelled_in_the_browse
                     io.BytesIO(page.request.get(url + page.get_attribute("#replay", "src")).body())
                 )
                 context = 0  # the corridor's own renderer draws each step
-                if run != "corridor":  # zero-code replay: the window's start leads, after the steps kept before it
+                if (
+                    run != "corridor"
+                ):  # zero-code replay: the window's start leads, after the steps kept before it
                     kept = 2 if run == "cartpole" else 0  # context_steps
                     context = max(1, min(kept, queue.window(int(shown)).episode_step or 0))
                     assert "faded" in page.inner_text("#position")

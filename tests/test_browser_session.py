@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
-from test_browser import CHROMIUM, CHROMIUM_ARGS, _require_browser, serve
+from test_browser import _require_browser, signed_in_page
 
 from experiments import four_rooms_rubric as rubric
 from labeller.scorer import SimulatedScorer
@@ -57,7 +57,6 @@ class Trainer(threading.Thread):
 
 def test_a_whole_session_paces_the_trainer_uses_every_label_and_ends_on_the_finished_page(tmp_path):
     _require_browser()
-    from playwright.sync_api import sync_playwright
 
     db = tmp_path / "feedback.sqlite"
     queue = FeedbackQueue(db)
@@ -65,65 +64,56 @@ def test_a_whole_session_paces_the_trainer_uses_every_label_and_ends_on_the_fini
     person = SimulatedScorer("discrete", -10, 10)  # scores as the rubric says, from what the window shows
     trainer = Trainer(db)
     offered: list[int] = []
-    for url in serve(app):
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
-            try:
-                page = browser.new_page(viewport={"width": 1000, "height": 900})
-                page.goto(url)
-                page.fill("#name", "ada")
-                page.click("#name-form button[type=submit]")
-                trainer.start()
+    with signed_in_page(app, "ada", 900) as page:
+        trainer.start()
 
-                # A first-time labeller: the run's examples, with their scores, before the first window.
-                page.wait_for_selector("#intro:not([hidden])", timeout=30_000)
-                scores = page.locator(".example strong").all_inner_texts()
-                assert scores == ["Score 10", "Score 6", "Score 1"]
-                assert page.inner_text("#intro-task") == f"Task: {rubric.TASK}"
-                assert "5 or 6" in page.inner_text("#intro-rubric")
-                page.wait_for_function(
-                    "() => [...document.querySelectorAll('.example img')].every(i => i.complete && i.naturalWidth > 0)"
-                )
-                page.screenshot(path=str(DOCS / "labelling_page_examples.png"), full_page=True)
-                page.keyboard.press("7")  # no score reaches the window behind the examples
-                assert queue.counts()["labels"] == 0
-                page.keyboard.press("Enter")
+        # A first-time labeller: the run's examples, with their scores, before the first window.
+        page.wait_for_selector("#intro:not([hidden])", timeout=30_000)
+        scores = page.locator(".example strong").all_inner_texts()
+        assert scores == ["Score 10", "Score 6", "Score 1"]
+        assert page.inner_text("#intro-task") == f"Task: {rubric.TASK}"
+        assert "5 or 6" in page.inner_text("#intro-rubric")
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('.example img')].every(i => i.complete && i.naturalWidth > 0)"
+        )
+        page.screenshot(path=str(DOCS / "labelling_page_examples.png"), full_page=True)
+        page.keyboard.press("7")  # no score reaches the window behind the examples
+        assert queue.counts()["labels"] == 0
+        page.keyboard.press("Enter")
 
-                # The trainer is held while the window on screen is unanswered, and the page says so.
-                page.wait_for_function(NEW_WINDOW, arg="", timeout=30_000)
-                page.wait_for_function(
-                    "() => document.getElementById('stat-trainer').textContent.startsWith('waiting for your labels, ')",
-                    timeout=15_000,
-                )
-                held_at = trainer.model.num_timesteps
-                time.sleep(1.0)
-                assert trainer.model.num_timesteps == held_at and trainer.is_alive()
-                assert page.inner_text("#task") == f"Task: {rubric.TASK}"
-                assert page.inner_text("#rubric") == f"How to score: {rubric.RUBRIC}"
+        # The trainer is held while the window on screen is unanswered, and the page says so.
+        page.wait_for_function(NEW_WINDOW, arg="", timeout=30_000)
+        page.wait_for_function(
+            "() => document.getElementById('stat-trainer').textContent.startsWith('waiting for your labels, ')",
+            timeout=15_000,
+        )
+        held_at = trainer.model.num_timesteps
+        time.sleep(1.0)
+        assert trainer.model.num_timesteps == held_at and trainer.is_alive()
+        assert page.inner_text("#task") == f"Task: {rubric.TASK}"
+        assert page.inner_text("#rubric") == f"How to score: {rubric.RUBRIC}"
 
-                shown = ""
-                while True:
-                    shown = page.get_attribute("#replay", "data-window-id") or ""
-                    offered.append(int(shown))
-                    if len(offered) == 3:  # the whole clip played: the start, the ordered trail
-                        page.wait_for_timeout(3400)
-                        page.screenshot(path=str(DOCS / "labelling_page.png"), full_page=True)
-                    score = person.score(queue.window(int(shown)))
-                    page.keyboard.press("0" if score == 10 else str(int(score)))
-                    page.wait_for_function(
-                        f"shown => ({NEW_WINDOW})(shown) || ({FINISHED})()", arg=shown, timeout=40_000
-                    )
-                    if page.evaluate(FINISHED):
-                        break
-                page.wait_for_function(
-                    f"() => document.getElementById('message').textContent.includes('{BUDGET} of the labels')",
-                    timeout=10_000,
-                )
-                assert page.inner_text("#stat-trainer") == "finished" and page.is_hidden("#replay")
-                assert page.inner_text("#stat-useful") == "0"
-                assert page.inner_text("#stat-pending") == "0"
-            finally:
-                browser.close()
+        shown = ""
+        while True:
+            shown = page.get_attribute("#replay", "data-window-id") or ""
+            offered.append(int(shown))
+            if len(offered) == 3:  # the whole clip played: the start, the ordered trail
+                page.wait_for_timeout(3400)
+                page.screenshot(path=str(DOCS / "labelling_page.png"), full_page=True)
+            score = person.score(queue.window(int(shown)))
+            page.keyboard.press("0" if score == 10 else str(int(score)))
+            page.wait_for_function(
+                f"shown => ({NEW_WINDOW})(shown) || ({FINISHED})()", arg=shown, timeout=40_000
+            )
+            if page.evaluate(FINISHED):
+                break
+        page.wait_for_function(
+            f"() => document.getElementById('message').textContent.includes('{BUDGET} of the labels')",
+            timeout=10_000,
+        )
+        assert page.inner_text("#stat-trainer") == "finished" and page.is_hidden("#replay")
+        assert page.inner_text("#stat-useful") == "0"
+        assert page.inner_text("#stat-pending") == "0"
     trainer.join(60)
     assert trainer.error is None and not trainer.is_alive()
 

@@ -241,34 +241,24 @@ def test_a_repeat_fraction_out_of_range_is_refused(bad, tmp_path):
 
 @pytest.mark.browser
 def test_the_page_says_how_many_labels_were_repeats(tmp_path):
-    from test_browser import CHROMIUM, CHROMIUM_ARGS, _require_browser, serve
+    from test_browser import _require_browser, signed_in_page
 
     _require_browser()
-    from playwright.sync_api import sync_playwright
 
     db = tmp_path / "feedback.sqlite"
     _repeated_queue(db)
     app = create_app(Settings(db=db, renderers=["experiments.renderers:register"]))
-    for url in serve(app):
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
-            try:
-                page = browser.new_page(viewport={"width": 1000, "height": 1200})
-                page.goto(url)
-                page.fill("#name", "cy")
-                page.click("#name-form button[type=submit]")
-                page.wait_for_function("() => !document.getElementById('repeats-note').hidden")
-                note = page.inner_text("#repeats-note")
-                assert note.startswith("3 of the 9 labels were repeats") and "label budget" in note
-                agreement = page.inner_text("#agreement-note")
-                assert "by the same person, 0.5 points apart on average (2 pairs)" in agreement
-                assert "by different people, 3.0 points apart on average (1 pair)" in agreement
-                cells = page.eval_on_selector_all("#labellers tbody tr", "rs => rs.map(r => r.innerText)")
-                assert any(c.startswith("ada") and "0.5 (2)" in c and "3.0 (1)" in c for c in cells), cells
-                if os.environ.get("QC_SCREENSHOT"):  # to look at the panel by eye
-                    page.locator("#progress").screenshot(path=os.environ["QC_SCREENSHOT"])
-            finally:
-                browser.close()
+    with signed_in_page(app, "cy", 1200) as page:
+        page.wait_for_function("() => !document.getElementById('repeats-note').hidden")
+        note = page.inner_text("#repeats-note")
+        assert note.startswith("3 of the 9 labels were repeats") and "label budget" in note
+        agreement = page.inner_text("#agreement-note")
+        assert "by the same person, 0.5 points apart on average (2 pairs)" in agreement
+        assert "by different people, 3.0 points apart on average (1 pair)" in agreement
+        cells = page.eval_on_selector_all("#labellers tbody tr", "rs => rs.map(r => r.innerText)")
+        assert any(c.startswith("ada") and "0.5 (2)" in c and "3.0 (1)" in c for c in cells), cells
+        if os.environ.get("QC_SCREENSHOT"):  # to look at the panel by eye
+            page.locator("#progress").screenshot(path=os.environ["QC_SCREENSHOT"])
 
 
 def test_a_repeat_replaces_the_least_uncertain_picks_and_takes_their_priority(tmp_path):

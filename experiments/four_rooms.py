@@ -75,6 +75,8 @@ class Args:
     weigh_labellers: bool = False  # weigh each labeller by how well the model explains their scores
     optimism_floor: float = 0.0  # optimism pays only the spread above this quantile of it on labelled states
     still_cost: bool = False  # potential form: learn a cost for steps that change nothing (wall bumps)
+    explore: float = 0.0  # a state-novelty bonus, in learned-reward units per step, fading over explore_horizon
+    explore_horizon: float = 0.5  # share of the run over which the novelty bonus falls to 0
     patience: int = 10  # the reward-model fit's early stop: epochs without improvement (library default)
     min_rel_improvement: float = 0.0  # ... and the share an epoch must improve by (library default)
     dense_scale: float = 0.1  # dense baseline: r_env + dense_scale * truth
@@ -171,14 +173,16 @@ FEEDBACK_FIELDS = (
     "window_len", "ensemble_size", "form", "gate", "threshold", "uniform_fraction", "budget_horizon",
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
     "calibration", "loss", "rank_weight", "still_cost", "optimism_floor",
-    "weigh_labellers", "reset_agent",
+    "weigh_labellers", "reset_agent", "explore", "explore_horizon",
 )  # fmt: skip
 
 
 def feedback_callback(a: Args, out: Path) -> TrajectoryFeedbackCallback | None:
     """The feedback callback of the run: learning from scores, or a frozen reward model; None for baselines."""
     if a.reward_model:
-        return make_feedback(a, ("reward_scale", "optimism"), None, reward_model=a.reward_model)
+        return make_feedback(
+            a, ("reward_scale", "optimism", "explore", "explore_horizon"), None, reward_model=a.reward_model
+        )
     if a.reward != "feedback":
         return None
     # A window's true return spans [-W, W] for progress and [-W, 0] for dijkstra: mapped onto 1..10.

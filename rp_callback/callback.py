@@ -19,6 +19,7 @@ from rp_callback.capture import CaptureMode, RenderCapture, env_spec
 from rp_callback.checkpoint import load_env_rewards, load_terminal_next
 from rp_callback.config import FeedbackConfig
 from rp_callback.examples import LabelExample
+from rp_callback.explore import NoveltyBonus
 from rp_callback.fit_worker import FitWorker
 from rp_callback.labellers import fit_figures, logger_figures, record_fit_figures
 from rp_callback.potential_map import potential_grid
@@ -270,6 +271,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._init_replay_shaping()
         else:
             self._rollout = RolloutRecord(self.model.rollout_buffer.buffer_size)  # type: ignore[attr-defined]
+        if self.config.explore > 0 and self.off_policy:
+            raise ValueError(
+                "explore (the state-novelty bonus) is for on-policy agents (PPO, A2C), whose rollout it is "
+                f"computed over; {type(self.model).__name__} is off-policy: set explore=0"
+            )
+        self._novelty = NoveltyBonus(self.config.explore, self.config.explore_horizon, self.config.explore_k)
         if self.config.reset_agent and not self.train_reward_model:
             raise ValueError(
                 "reset_agent re-initialises the agent once the reward model it is learning is finished; a "
@@ -556,12 +563,22 @@ class TrajectoryFeedbackCallback(BaseCallback):
         it, never overwrites it.
         """
         assert self.reward_model is not None
-        if not self.reward_model.trained:
+        bonus = self._novelty if self.config.explore > 0 else None
+        if not self.reward_model.trained and bonus is None:
             return
         rb = self.model.rollout_buffer  # type: ignore[attr-defined]
         n = rb.buffer_size if rb.full else rb.pos
         obs, actions, next_obs = self._rollout.get(n)
-        r_hat = self._shaped(obs, actions, next_obs)  # env-major, see RolloutRecord.get
+        r_hat = (  # env-major, see RolloutRecord.get
+            self._shaped(obs, actions, next_obs)
+            if self.reward_model.trained
+            else np.zeros(len(obs), dtype=np.float32)
+        )
+        if bonus is not None:
+            extra = bonus(next_obs, self.num_timesteps / max(1, self.total_timesteps))
+            self.logger.record("feedback/explore_bonus", 0.0 if extra is None else float(extra.mean()))
+            if extra is not None:
+                r_hat += self.config.reward_scale * extra
         rb.rewards[:n] += r_hat.reshape(-1, n).T.astype(rb.rewards.dtype)
         if recompute:
             rb.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])

@@ -132,6 +132,10 @@ class FeedbackConfig:
     reward_scale: float = 0.1  # the agent sees r_env + reward_scale * r_hat / sigma(r_hat)
     normalize_reward: bool = True  # divide r_hat by its per-step std on labelled data (sigma above)
     optimism: float = 0.5  # potential form: Phi + optimism * ensemble std(Phi), a pull toward unknown states
+    explore: float = 0.0  # on-policy: a state-novelty bonus (rp_callback.explore) of about this many learned-
+    # reward units per step at the start, paid for reaching states rare in the rollout; 0: none
+    explore_horizon: float = 0.5  # ... falling linearly to 0 over this share of the run
+    explore_k: int = 5  # ... the bonus is the distance to the k-th nearest next state of the rollout
     truth_key: str | None = "dense_reward"  # info key of the per-step truth (simulated scorers, diagnostics)
     nonfinite: Literal["skip", "raise"] = "skip"  # NaN/inf in a window: drop it (counted) or raise
     seed: int = 0  # seeds the ensemble's initialisation, bootstraps and the gate's uniform picks
@@ -166,6 +170,11 @@ class FeedbackConfig:
             raise ValueError("reset_agent waits for the label budget to be spent; set a label_budget")
         if self.label_lag < 0 or self.max_label_wait < 0:
             raise ValueError("label_lag and max_label_wait must be >= 0")
+        if self.explore < 0 or not 0.0 < self.explore_horizon <= 1.0 or self.explore_k < 1:
+            raise ValueError(
+                f"explore must be >= 0 (got {self.explore}), explore_horizon in (0, 1] (got "
+                f"{self.explore_horizon}) and explore_k >= 1 (got {self.explore_k})"
+            )
         if self.retrain_every < 1:
             raise ValueError(f"retrain_every must be >= 1, got {self.retrain_every}")
 

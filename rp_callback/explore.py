@@ -22,7 +22,11 @@ def knn_distance(states: np.ndarray, k: int, reference: np.ndarray | None = None
     Per-dimension scaling keeps one large-valued coordinate (a velocity) from deciding every neighbour.
     """
     x = torch.as_tensor(np.asarray(states, dtype=np.float32).reshape(len(states), -1))
-    ref = x if reference is None else torch.as_tensor(np.asarray(reference, dtype=np.float32).reshape(len(reference), -1))
+    ref = (
+        x
+        if reference is None
+        else torch.as_tensor(np.asarray(reference, dtype=np.float32).reshape(len(reference), -1))
+    )
     if len(ref) == 0 or len(x) == 0:
         return np.zeros(len(x), dtype=np.float32)
     scale = ref.std(dim=0, unbiased=False)

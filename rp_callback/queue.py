@@ -314,13 +314,17 @@ class FeedbackQueue:
             return list(s.exec(select(RunRow).order_by(RunRow.id)))  # type: ignore[arg-type]
 
     @_reconnecting
-    def asked(self, run_id: int) -> int:
-        """How many windows the run has queued so far (its spent label budget), over all its trainers."""
+    def run_by_id(self, run_id: int) -> RunRow:
+        """The run with id ``run_id`` (its name, env id, budget and stored config); raises UnknownRunError."""
         with Session(self.engine) as s:
-            row = s.get(RunRow, run_id)
+            row = s.get(RunRow, int(run_id))
             if row is None:
                 raise UnknownRunError(f"no run with id {run_id}")
-            return int(row.asked)
+            return row
+
+    def asked(self, run_id: int) -> int:
+        """How many windows the run has queued so far (its spent label budget), over all its trainers."""
+        return int(self.run_by_id(run_id).asked)
 
     # --- windows -------------------------------------------------------------------------------------------
     def enqueue(
@@ -701,6 +705,17 @@ class FeedbackQueue:
             out.update({status: int(n) for status, n in s.exec(q)})
             out["labels"] = int(s.exec(lq).one())
             return out
+
+    @_reconnecting
+    def labels_given_since(self, since: float, run_id: int | None = None) -> tuple[int, float | None]:
+        """How many labels were given at or after ``since`` (unix seconds), and when the first of them was
+        (None when there is none): the page's labelling rate."""
+        with Session(self.engine) as s:
+            q = select(func.count(), func.min(LabelRow.created_at)).where(col(LabelRow.created_at) >= since)
+            if run_id is not None:
+                q = q.where(LabelRow.run_id == run_id)
+            n, first = s.exec(q).one()
+            return int(n), None if first is None else float(first)
 
     # --- trainer figures -----------------------------------------------------------------------------------
     @_reconnecting

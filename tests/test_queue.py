@@ -255,6 +255,9 @@ def test_a_run_name_is_created_once_and_its_budget_is_enforced_in_the_queue(queu
     with pytest.raises(RunExistsError):
         queue.create_run("r")
     assert queue.ensure_run("r") == run and queue.run("r").label_budget == 7
+    assert (queue.run_by_id(run).name, queue.run_by_id(run).label_budget) == ("r", 7)
+    with pytest.raises(UnknownRunError, match="no run with id 999"):
+        queue.run_by_id(999)
     windows = random_four_rooms_windows(5)
     assert len(queue.enqueue(run, windows, [0.0] * 5)) == 5
     ids = queue.enqueue(run, windows, [1.0, 2.0, 3.0, 4.0, 5.0])
@@ -327,3 +330,17 @@ def test_a_schema_1_file_gets_each_runs_spent_budget(tmp_path):
     reopened = FeedbackQueue(path)
     assert reopened.asked(run) == 4 and reopened.digests(run) == set()  # old windows have no digest
     assert len(reopened.enqueue(run, random_four_rooms_windows(8), [0.0] * 8)) == 6
+
+
+def test_labels_given_since_counts_each_runs_recent_labels(queue):
+    run, _, ids = _fill(queue, 3)
+    other = queue.ensure_run("other")
+    (theirs,) = queue.enqueue(other, random_four_rooms_windows(1), [0.0])
+    assert queue.labels_given_since(0.0) == (0, None)
+    before = time.time()
+    queue.label(ids[0], 5, "ada")
+    queue.label(ids[1], 6, "ada")
+    queue.label(theirs, 7, "bob")
+    n, first = queue.labels_given_since(before, run)
+    assert n == 2 and first is not None and before <= first <= time.time()
+    assert queue.labels_given_since(before)[0] == 3 and queue.labels_given_since(time.time() + 1) == (0, None)

@@ -12,15 +12,11 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import text
 
 from labeller.render import RenderRequest, draw_gif
 from rp_callback.capture import ENV
 from rp_callback.examples import LabelExample
-from rp_callback.queue import UnknownRunError
 from webui.gifs import GifStore
-
-RUN = text("SELECT name, env_id, config_json FROM runs WHERE id = :id")
 
 
 @dataclass(frozen=True)
@@ -54,19 +50,15 @@ class Intros:
         """The run's introduction; raises UnknownRunError. A config that cannot be read introduces nothing."""
         if run_id in self._runs:
             return self._runs[run_id]
-        with self.queue.engine.connect() as conn:
-            row = conn.execute(RUN, {"id": run_id}).first()
-        if row is None:
-            raise UnknownRunError(f"no run with id {run_id}")
-        name, env_id, raw = row
+        row = self.queue.run_by_id(run_id)
         try:
-            config = json.loads(raw or "{}")
+            config = json.loads(row.config_json or "{}")
             examples = tuple(LabelExample.from_json(e) for e in config.get("examples") or ())
         except (ValueError, KeyError, TypeError):
             config, examples = {}, ()
         intro = RunIntro(
-            run_id, name, env_id or "", str(config.get("task") or ""), str(config.get("rubric") or ""),
-            config.get("env_spec"), examples,
+            run_id, row.name, row.env_id or "", str(config.get("task") or ""),
+            str(config.get("rubric") or ""), config.get("env_spec"), examples,
         )  # fmt: skip
         self._runs[run_id] = intro
         return intro

@@ -185,6 +185,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.repeats = RepeatPicker(self.config.repeat_fraction, self.config.seed)
         self._scored: list[tuple[str, str, float]] = []
         self._agreement: dict[str, float] = {}
+        self._labeller_agreement: dict[str, float] = {}  # each labeller's, logged beside their fit figures
         self._reservoir: list[Window] = []  # a uniform sample of every window seen that has a truth
         self._reservoir_rng = np.random.default_rng([self.config.seed, 0xD1A6])  # its own stream
         self._truth_seen = 0
@@ -643,6 +644,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.figures.update(figures)
         for k, v in figures.items():
             self.logger.record(f"feedback/{k}", v)
+        # Each labeller's agreement: not in the stdout table, as their fit figures are not.
+        for k, v in self._labeller_agreement.items():
+            self.logger.record(f"feedback/{k}", v, exclude=("stdout", "log"))
         self.queue.record_figures(self.run_id, self.num_timesteps, figures)
         return figures
 
@@ -697,7 +701,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 self._scored.append((scored.window.digest(), scored.labeller, scored.score))
             if self._scored:
                 keys, who, scores = zip(*self._scored, strict=True)
-                self._agreement = ScorePairs.of(keys, who, scores).logger_figures()
+                pairs = ScorePairs.of(keys, who, scores)
+                self._agreement, self._labeller_agreement = pairs.logger_figures(), pairs.labeller_figures()
 
     def _fit_if_due(self) -> dict[str, float]:
         """The figures of a background fit joined since the last sync, and of a fit started now if one is due

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from sqlmodel import col, select
 
+from rp_callback.labellers import logger_key
 from rp_callback.tables import WindowRow
 from rp_callback.window import Window
 
@@ -184,6 +185,18 @@ class ScorePairs:
             **self.test_retest().logger_figures("agreement/test_retest"),
             **self.inter_labeller().logger_figures("agreement/inter_labeller"),
         }
+
+    def labeller_figures(self) -> dict[str, float]:
+        """Each paired labeller's own agreement, ``labeller/<logger_key(name)>/{test_retest,with_others}/
+        {pairs,mean_abs_diff,correlation}``: their pairs of their own scores of one window, and their score
+        against another labeller's of the same window (``with_others``), for every labeller with a pair of
+        either kind."""
+        out: dict[str, float] = {}
+        for name in sorted(set(self.who_a.tolist()) | set(self.who_b.tolist())):
+            prefix = f"labeller/{logger_key(name)}"
+            out.update(self.test_retest(name).logger_figures(f"{prefix}/test_retest"))
+            out.update(self.with_others(name).logger_figures(f"{prefix}/with_others"))
+        return out
 
 
 def repeat_count(keys: Sequence[str | None]) -> int:

@@ -1,5 +1,6 @@
 """Repeats: labelled windows shown again, within the budget, and the agreement figures measured on them."""
 
+import csv
 import math
 import os
 
@@ -15,10 +16,13 @@ from labeller.people import Panel, Person
 from labeller.scorer import SimulatedScorer
 from rp_callback import TrajectoryFeedbackCallback
 from rp_callback.config import FeedbackConfig
+from rp_callback.labellers import logger_key
 from rp_callback.queue import FeedbackQueue
 from rp_callback.repeats import Agreement, RepeatPicker, ScorePairs, open_digests, repeat_count
 from webui.app import create_app
 from webui.settings import Settings
+
+HOSTILE = 'bob <b>"the builder"</b>/and\nnewline'
 
 
 def _run(tmp_path, env=None, steps=2048, scorer=None, **kw):
@@ -53,6 +57,13 @@ def _repeats(queue: FeedbackQueue, run_id: int) -> list:
             out.append(row)
         seen.add(row.digest)
     return out
+
+
+def _last_logged(tmp_path) -> dict[str, str]:
+    """The last row of the run's CSV log, the figures it left blank dropped."""
+    with open(tmp_path / "log" / "progress.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: v for k, v in rows[-1].items() if v != ""}
 
 
 def _asserts_never_of_a_pending_window(queue: FeedbackQueue, run_id: int) -> None:
@@ -121,6 +132,17 @@ def test_a_panel_scores_repeats_by_several_people_and_the_api_serves_the_agreeme
     if by["ada"]["test_retest"]["pairs"]:
         assert by["ada"]["test_retest"]["mean_abs_diff"] == 0  # noise-free: the same score again
     assert fb.figures["agreement/inter_labeller/pairs"] == out["inter_labeller"]["pairs"]
+    logged = _last_logged(tmp_path)  # each labeller's own agreement, as the API gives it
+    for name in ("ada", "bob"):
+        for kind in ("test_retest", "with_others"):
+            want = by[name][kind]
+            assert float(logged[f"feedback/labeller/{name}/{kind}/pairs"]) == want["pairs"], (name, kind)
+            for fig in ("mean_abs_diff", "correlation"):
+                key = f"feedback/labeller/{name}/{kind}/{fig}"
+                if want[fig] is None:
+                    assert key not in logged, key
+                else:
+                    assert float(logged[key]) == pytest.approx(want[fig]), key
 
 
 def _repeated_queue(db) -> tuple[FeedbackQueue, int, list]:
@@ -212,6 +234,30 @@ def test_agreement_figures_count_pairs_and_stay_finite():
         "agreement/inter_labeller/pairs",
         "agreement/inter_labeller/mean_abs_diff",
     }
+
+
+def test_each_labellers_agreement_is_logged_under_a_safe_key():
+    keys = ["a", "a", "b", "b", "b", "c", "d"]
+    who = ["ada", "ada", "ada", HOSTILE, HOSTILE, "ada", "cy"]
+    scores = [5, 7, 3, 3, 9, 1, 4]
+    figures = ScorePairs.of(keys, who, scores).labeller_figures()
+    bob = f"labeller/{logger_key(HOSTILE)}"
+    assert figures == {
+        "labeller/ada/test_retest/pairs": 1.0,  # (5, 7)
+        "labeller/ada/test_retest/mean_abs_diff": 2.0,
+        "labeller/ada/with_others/pairs": 2.0,  # ada's 3 with the other's 3 and 9
+        "labeller/ada/with_others/mean_abs_diff": 3.0,
+        f"{bob}/test_retest/pairs": 1.0,  # (3, 9)
+        f"{bob}/test_retest/mean_abs_diff": 6.0,
+        f"{bob}/with_others/pairs": 2.0,
+        f"{bob}/with_others/mean_abs_diff": 3.0,
+    }  # cy scored no window twice, nor one someone else scored: no figures
+    assert all(k.count("/") == 3 for k in figures)
+    assert ScorePairs.of([], [], []).labeller_figures() == {}
+    many = ScorePairs.of(["a", "a", "b", "b", "c", "c"], ["ada"] * 6, [1, 2, 5, 5, 9, 10])
+    assert many.labeller_figures()["labeller/ada/test_retest/correlation"] == pytest.approx(
+        many.test_retest("ada").correlation
+    )
 
 
 def test_the_picker_owes_the_share_and_never_draws_a_window_still_waiting():

@@ -182,7 +182,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._asked: set[str] = set()  # digests of the windows this run has queued: none is asked twice
         # repeat_fraction: labelled windows shown again (rp_callback.repeats), and every label read as (digest,
         # labeller, score), whose pairs on one window give the agreement figures
-        self.repeats = RepeatPicker(self.config.repeat_fraction, self.config.seed)
+        self.repeats = RepeatPicker(
+            self.config.repeat_fraction, self.config.seed, self.config.repeat_min_delay
+        )
         self._scored: list[tuple[str, str, float]] = []
         self._agreement: dict[str, float] = {}
         self._labeller_agreement: dict[str, float] = {}  # each labeller's, logged beside their fit figures

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -108,6 +109,8 @@ class FeedbackConfig:
     repeat_fraction: float = 0.0  # share of the windows asked that re-show one this run has labelled (drawn
     # uniformly, never one still waiting for a score), scored again to measure test-retest and inter-labeller
     # agreement (rp_callback.repeats); repeats count against label_budget
+    repeat_min_delay: int = 20  # labels the run must be given after a window's latest label before it is
+    # shown again (by anyone; 0: no wait), so a labeller does not score a window they still remember
     retrain_every: int = 10  # retrain the reward model once this many new labels have arrived ...
     retrain_growth: float = (
         0.0  # ... and the label set has grown by this share since the last fit (0.2: fewer fits)
@@ -161,6 +164,12 @@ class FeedbackConfig:
             raise ValueError(
                 f"repeat_fraction must be in [0, 0.5], got {self.repeat_fraction}: it is the share of the asked "
                 "windows that re-show a labelled one (e.g. 0.1), and at least half must be new windows"
+            )
+        delay = self.repeat_min_delay
+        if isinstance(delay, bool) or not isinstance(delay, numbers.Integral) or delay < 0:
+            raise ValueError(
+                f"repeat_min_delay must be a whole number of labels >= 0, got {delay!r}: how many labels the run "
+                "must be given after a window's latest label before the window is shown again (0: no wait)"
             )
         if not 0.0 < self.budget_horizon <= 1.0:
             raise ValueError(f"budget_horizon must be in (0, 1], got {self.budget_horizon}")

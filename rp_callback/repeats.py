@@ -1,7 +1,8 @@
 """Repeats: windows already labelled, shown again so the agreement between scores of one window is measured.
 
 ``FeedbackConfig.repeat_fraction`` of the windows the gate asks for re-show a window the run has labelled
-(``RepeatPicker``): in a one-person session the same person scores it again (test-retest), in a panel it may
+(``RepeatPicker``), one whose latest label is ``repeat_min_delay`` labels old or more, so it is not still
+fresh in mind: in a one-person session the same person scores it again (test-retest), in a panel it may
 go to another (inter-labeller). A repeat is a window row like any other, so it counts against the label
 budget, and it carries the digest (``Window.digest``) of the window it repeats: a run's labels of one digest
 are the scores of one window, and ``agreement`` pairs them up. Nothing else marks a repeat, so the queue's
@@ -38,24 +39,40 @@ class RepeatPicker:
 
     How many a gate's picks give up to repeats is counted, not drawn: the share owed is carried from gate to
     gate, so over the run the repeats are ``fraction`` of the windows asked, give or take one (fewer when too
-    few windows are labelled yet). Which windows is drawn uniformly from the distinct labelled ones, from a
-    stream of its own (``seed``), so the gate's draws are those of a run without repeats until a repeat
-    changes what is labelled; ``fraction=0`` draws nothing.
+    few windows are labelled yet). Which windows is drawn uniformly from the distinct labelled ones that
+    waited long enough, from a stream of its own (``seed``), so the gate's draws are those of a run without
+    repeats until a repeat changes what is labelled; ``fraction=0`` draws nothing.
+
+    The wait is counted in labels: a window is drawn only once ``min_delay`` labels of the run have come in
+    after its latest one, whoever gave them. A repeat is queued after that and shown later still, so at least
+    ``min_delay`` other labels lie between two scores of one window.
 
     Args:
         fraction: the share of the windows asked that are repeats (``FeedbackConfig.repeat_fraction``).
         seed: seeds the draw.
+        min_delay: the labels a window waits after its latest label (``FeedbackConfig.repeat_min_delay``).
     """
 
-    def __init__(self, fraction: float, seed: int = 0) -> None:
+    def __init__(self, fraction: float, seed: int = 0, min_delay: int = 0) -> None:
         self.fraction = fraction
+        self.min_delay = min_delay
         self.rng = np.random.default_rng([seed, 0x2E9EA7])  # its own stream: the gate's is untouched
         self.labelled: dict[str, Window] = {}  # digest -> the window, in the order first labelled
+        self.labels = 0  # labels noted so far
+        self._latest: dict[str, int] = {}  # digest -> ``labels`` just after the window's latest label
         self._owed = 0.0
 
     def add_labelled(self, window: Window) -> None:
-        """Notes a window that holds a label (a repeat's label adds nothing new)."""
-        self.labelled.setdefault(window.digest(), window)
+        """Notes a label of ``window``, in the order the labels came in (a repeat's label adds no window, and
+        starts its wait again)."""
+        digest = window.digest()
+        self.labelled.setdefault(digest, window)
+        self.labels += 1
+        self._latest[digest] = self.labels
+
+    def ready(self, digest: str) -> bool:
+        """Whether the labelled window ``digest`` has waited ``min_delay`` labels since its latest label."""
+        return self.labels - self._latest[digest] >= self.min_delay
 
     def how_many(self, asked: int) -> int:
         """Of ``asked`` windows the gate picked, how many to give up to repeats (at most ``asked``)."""
@@ -67,9 +84,10 @@ class RepeatPicker:
         return n
 
     def draw(self, n: int, still_open: set[str]) -> list[Window]:
-        """Up to ``n`` distinct labelled windows, uniformly, none whose digest is in ``still_open`` (a copy
-        waiting for its score: never shown twice at once); a shortfall is owed to the next gate."""
-        pool = [w for d, w in self.labelled.items() if d not in still_open] if n else []
+        """Up to ``n`` distinct labelled windows that waited ``min_delay`` labels, uniformly, none whose digest
+        is in ``still_open`` (a copy waiting for its score: never shown twice at once); a shortfall is owed to
+        the next gate."""
+        pool = [w for d, w in self.labelled.items() if d not in still_open and self.ready(d)] if n else []
         k = min(n, len(pool))
         self._owed += n - k
         if not k:

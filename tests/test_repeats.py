@@ -30,7 +30,7 @@ def _run(tmp_path, env=None, steps=2048, scorer=None, **kw):
     env = env if env is not None else make_vec_env("FourRooms-v0", n_envs=4, seed=0)
     model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0)
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
-    kw = {"label_budget": 20, "repeat_fraction": 0.2, "seed": 0, "max_epochs": 5, **kw}
+    kw = {"label_budget": 20, "repeat_fraction": 0.2, "repeat_min_delay": 0, "seed": 0, "max_epochs": 5, **kw}
     fb = TrajectoryFeedbackCallback(
         db=tmp_path / "q.sqlite",
         scorer=scorer or SimulatedScorer("noisy", -10, 10, noise_std=1.0, seed=0),
@@ -260,6 +260,48 @@ def test_each_labellers_agreement_is_logged_under_a_safe_key():
     )
 
 
+def test_a_window_is_drawn_again_only_once_min_delay_labels_came_in_after_its_latest():
+    windows = random_four_rooms_windows(8, seed=8)
+    picker = RepeatPicker(0.5, seed=0, min_delay=3)
+    picker.add_labelled(windows[0])
+    for w in windows[1:3]:
+        assert picker.draw(8, set()) == []  # 0, then 1 label after the first window's
+        picker.add_labelled(w)
+    assert picker.draw(8, set()) == []  # 2 labels after it: not yet
+    picker.add_labelled(windows[3])
+    assert [w.digest() for w in picker.draw(8, set())] == [windows[0].digest()]  # 3 after it
+    picker.add_labelled(windows[0])  # scored again: it waits again, while the others go on waiting
+    digests = [w.digest() for w in windows]
+    assert [w.digest() for w in picker.draw(8, set())] == [digests[1]]  # 3 after its label
+    for w, ready in ((windows[4], {1, 2}), (windows[5], {1, 2, 3}), (windows[6], {0, 1, 2, 3})):
+        picker.add_labelled(w)
+        assert {w.digest() for w in picker.draw(8, set())} == {digests[i] for i in ready}
+    assert digests[0] not in {w.digest() for w in picker.draw(8, {digests[0]})}  # still open: never
+
+
+def test_a_run_never_shows_a_window_again_within_repeat_min_delay_labels_of_its_last(tmp_path):
+    fb = _run(tmp_path, label_budget=40, repeat_fraction=0.3, repeat_min_delay=8)
+    labels = fb.queue.labels_since(0, fb.run_id)
+    assert len(labels) == 40
+    last: dict[str, int] = {}
+    gaps = []
+    for n, s in enumerate(labels):
+        d = s.window.digest()
+        if d in last:
+            gaps.append(n - last[d] - 1)  # the run's labels in between
+        last[d] = n
+    assert len(gaps) == fb.figures["repeats_queued"] > 0 and min(gaps) >= 8, gaps
+    _asserts_never_of_a_pending_window(fb.queue, fb.run_id)
+
+
+@pytest.mark.parametrize("bad", [-1, 2.5, "20", True, None])
+def test_a_repeat_min_delay_that_is_not_a_whole_number_of_labels_is_refused(bad):
+    with pytest.raises(ValueError, match="repeat_min_delay must be a whole number of labels >= 0"):
+        FeedbackConfig(repeat_min_delay=bad)
+    assert FeedbackConfig(repeat_min_delay=0).repeat_min_delay == 0
+    assert FeedbackConfig().repeat_min_delay == 20
+
+
 def test_the_picker_owes_the_share_and_never_draws_a_window_still_waiting():
     windows = random_four_rooms_windows(10, seed=5)
     picker = RepeatPicker(0.2, seed=0)
@@ -308,7 +350,7 @@ def test_the_page_says_how_many_labels_were_repeats(tmp_path):
 
 
 def test_a_repeat_replaces_the_least_uncertain_picks_and_takes_their_priority(tmp_path):
-    fb = TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", repeat_fraction=0.5, seed=0)
+    fb = TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", repeat_fraction=0.5, repeat_min_delay=0, seed=0)
     fb._run_id = fb.queue.ensure_run("run")
     labelled, new = random_four_rooms_windows(3, seed=6), random_four_rooms_windows(4, seed=7)
     for w in labelled:

@@ -1,4 +1,5 @@
 import io
+import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -345,3 +346,52 @@ def test_the_favicon_is_served_and_linked(client):
     res = client.get("/favicon.ico")
     assert res.status_code == 200 and res.headers["content-type"].startswith("image/svg+xml")
     assert 'rel="icon"' in client.get("/").text
+
+
+def _shown(client, run):
+    """The task and rubric the page shows for the run: with its next window, and in its introduction."""
+    win, info = _next(client), client.get(f"/api/runs/{run}").json()
+    return (win["task"], win["rubric"]), (info["task"], info["rubric"])
+
+
+def test_the_servers_task_and_rubric_are_shown_in_place_of_the_runs_own(db):
+    q = FeedbackQueue(db)
+    bare = q.create_run("bare", env_id="FourRooms-v0", label_budget=5)
+    stated = q.create_run(
+        "stated", env_id="FourRooms-v0", label_budget=5, config={"task": "its own task", "rubric": "its own"}
+    )
+    for run in (bare, stated):
+        q.enqueue(run, random_four_rooms_windows(1), [0.5])
+    mine = ("Reach the green goal.", "10: every step closer; 1: every step away.")
+    for run in (bare, stated):
+        client = TestClient(create_app(Settings(db=db, run=q.run_by_id(run).name), [register], *mine))
+        assert _shown(client, run) == (mine, mine)
+    own = _client(db, run="stated")
+    assert _shown(own, stated) == (("its own task", "its own"),) * 2  # no flag: the run's own
+    none = TestClient(create_app(Settings(db=db, run="stated"), [register], task="", rubric=None))
+    assert _shown(none, stated) == ((None, "its own"),) * 2  # "": no task; the rubric stays the run's
+    assert _client(db, run="bare").get(f"/api/runs/{bare}").json()["task"] is None
+    assert json.loads(q.run_by_id(stated).config_json or "{}")["task"] == "its own task"  # stored as it was
+
+
+def test_the_command_line_states_the_task_and_rubric_for_one_server_or_several_workers(db, monkeypatch):
+    import uvicorn
+
+    from webui import __main__ as entry
+
+    q = FeedbackQueue(db)
+    run = q.ensure_run("rooms", env_id="FourRooms-v0", label_budget=5)
+    q.enqueue(run, random_four_rooms_windows(2), [0.5, 0.4])
+    served: list = []
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: served.append(app))
+    monkeypatch.setenv(entry.WORKER_SETTINGS, "")  # main sets it for the workers; gone after the test
+    argv = ["--db", str(db), "--renderer", "experiments.renderers:register", "--task", " Reach the goal. "]
+    assert entry.parse_args([*argv, "--rubric", "1..10"])["rubric"] == "1..10"
+    assert entry.main([*argv, "--rubric", "10: closer, 1: away"]) == 0
+    client = TestClient(served.pop())
+    assert _shown(client, run) == (("Reach the goal.", "10: closer, 1: away"),) * 2
+    assert entry.main(["--db", str(db), "--workers", "2", "--task", "Reach the goal."]) == 0
+    assert served.pop() == "webui.__main__:worker_app"  # each worker builds its app from the environment
+    worker = TestClient(entry.worker_app())
+    assert worker.get(f"/api/runs/{run}").json()["task"] == "Reach the goal."
+    assert worker.get(f"/api/runs/{run}").json()["rubric"] is None  # no --rubric: the run's own (none)

@@ -3,6 +3,10 @@
 ``--db`` is the queue file, or a database URL (``postgresql+psycopg://user@host:5432/db``) that many trainers
 write; ``--workers N`` serves from N processes, which share one GIF cache in the queue.
 
+``--task`` and ``--rubric`` state what good behaviour is and how to score a window for every run served, in
+place of what each run stored (``FeedbackConfig.task``, ``rubric``): for runs that stored none, or to say it
+better; without them each run shows its own.
+
 Installed, the same is ``trajectory-feedback serve --db ...`` (``trajectory-feedback --version`` prints the
 package's version). The token can come from the environment (``WEBUI_TOKEN``) instead of ``--token``, which
 keeps it out of ``ps``.
@@ -26,7 +30,8 @@ WEB_EXTRA = (
 
 
 def parse_args(argv: list[str] | None = None, prog: str = "python -m webui") -> dict[str, object]:
-    """The command line as ``Settings`` fields (only those given, so ``WEBUI_*`` variables fill the rest)."""
+    """The command line as ``Settings`` fields (only those given, so ``WEBUI_*`` variables fill the rest),
+    and ``task`` and ``rubric`` where given."""
     p = argparse.ArgumentParser(prog=prog, description=__doc__)
     p.add_argument(
         "--db",
@@ -49,6 +54,16 @@ def parse_args(argv: list[str] | None = None, prog: str = "python -m webui") -> 
         "FUNCTION(registry); repeatable",
     )
     p.add_argument("--frame-ms", type=int, help="GIF milliseconds per step, where the renderer sets none")
+    p.add_argument(
+        "--task",
+        help='what the agent should do, shown for every run in place of the run\'s own ("": none); '
+        "default: each run's own",
+    )
+    p.add_argument(
+        "--rubric",
+        help='how to score a window, shown for every run in place of the run\'s own ("": none); '
+        "default: each run's own",
+    )
     p.add_argument("--log-level", default="warning", help="uvicorn log level (default warning)")
     args = vars(p.parse_args(argv))
     return {k: v for k, v in args.items() if v is not None}
@@ -70,6 +85,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
         print(f"{prog}: {WEB_EXTRA} ({e})", file=sys.stderr)
         return 2
     log_level = str(args.pop("log_level"))
+    task, rubric = (_stated(args.pop(k, None)) for k in ("task", "rubric"))  # create_app's, not Settings
     if args.get("renderers") and "" not in sys.path:  # a console script: import plug-ins from here too,
         sys.path.insert(0, os.getcwd())  # as `python -m webui` and uvicorn's module:app do
     try:
@@ -81,7 +97,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
     from rp_callback.db import QueueFileError, describe
 
     try:
-        app = create_app(settings)  # in this process too: a bad plug-in or database stops here, once
+        # In this process too: a bad plug-in or database stops here, once.
+        app = create_app(settings, task=task, rubric=rubric)
     except (PluginError, QueueFileError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
@@ -96,9 +113,14 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
         return 0
     app.state.queue.engine.dispose()  # each worker opens its own connections
     app.state.queue.fast_engine.dispose()
-    os.environ[WORKER_SETTINGS] = json.dumps(_plain(settings))  # the environment: the token stays out of ps
+    os.environ[WORKER_SETTINGS] = worker_settings(settings, task, rubric)  # the token stays out of ps
     uvicorn.run("webui.__main__:worker_app", factory=True, workers=settings.workers, **run)
     return 0
+
+
+def _stated(text: object) -> str | None:
+    """A ``--task`` or ``--rubric`` as shown: None where not given, else without surrounding blanks."""
+    return None if text is None else str(text).strip()
 
 
 def _plain(settings: Any) -> dict[str, Any]:
@@ -108,8 +130,13 @@ def _plain(settings: Any) -> dict[str, Any]:
     return values
 
 
+def worker_settings(settings: Any, task: str | None = None, rubric: str | None = None) -> str:
+    """What ``worker_app`` builds its app from, as JSON: the settings, and the ``--task`` and ``--rubric``."""
+    return json.dumps({"settings": _plain(settings), "task": task, "rubric": rubric})
+
+
 def worker_app() -> Any:
-    """The app of one ``--workers`` process, from the settings ``main`` put in the environment."""
+    """The app of one ``--workers`` process, from what ``main`` put in the environment (``worker_settings``)."""
     from webui.app import create_app
     from webui.settings import Settings
 
@@ -118,7 +145,8 @@ def worker_app() -> Any:
         raise RuntimeError(
             f"worker_app is started by `python -m webui --workers N`, which sets {WORKER_SETTINGS}"
         )
-    return create_app(Settings(**json.loads(raw)))
+    given = json.loads(raw)
+    return create_app(Settings(**given["settings"]), task=given["task"], rubric=given["rubric"])
 
 
 def cli(argv: list[str] | None = None) -> int:

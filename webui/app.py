@@ -6,7 +6,9 @@ import logging
 import threading
 from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -20,8 +22,8 @@ from rp_callback import __version__
 from rp_callback.queue import FeedbackQueue, QueueUnavailableError
 from webui.api import router
 from webui.deps import SettingsDep
-from webui.gifs import GifStore
-from webui.intro import Intros
+from webui.gifs import GifStore, WindowView
+from webui.intro import Intros, RunIntro
 from webui.settings import Settings
 
 HERE = Path(__file__).parent
@@ -75,6 +77,36 @@ class _TooLarge(Exception):
     pass
 
 
+class StatedGifStore(GifStore):
+    """The GIF store, whose windows show ``task`` (``--task``) in place of their run's own where it is not None
+    ("": no task)."""
+
+    def __init__(self, *args: Any, task: str | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.task = task
+
+    def view(self, window_id: int) -> WindowView:
+        view = super().view(window_id)
+        return view if self.task is None else replace(view, task=self.task or None)
+
+
+class StatedIntros(Intros):
+    """The run introductions, with ``task`` and ``rubric`` (``--task``, ``--rubric``) in place of each run's own
+    where they are not None ("": none); what the run stored is left as it is."""
+
+    def __init__(self, gifs: GifStore, task: str | None = None, rubric: str | None = None) -> None:
+        super().__init__(gifs)
+        self.task, self.rubric = task, rubric
+
+    def run(self, run_id: int) -> RunIntro:
+        intro = super().run(run_id)
+        return replace(
+            intro,
+            task=intro.task if self.task is None else self.task,
+            rubric=intro.rubric if self.rubric is None else self.rubric,
+        )
+
+
 def readable_errors(errors: list[dict]) -> tuple[str, list[dict]]:
     """One line saying what is wrong with a request, and the per-field list (without echoing inputs)."""
     fields, parts = [], []
@@ -118,12 +150,19 @@ def renderer_registry(settings: Settings, renderers: Sequence[RendererPlugin] = 
     return registry
 
 
-def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> FastAPI:
+def create_app(
+    settings: Settings,
+    renderers: Sequence[RendererPlugin] = (),
+    task: str | None = None,
+    rubric: str | None = None,
+) -> FastAPI:
     """The labelling app: page, JSON API (documented at ``/docs``) and static files.
 
     Opens the queue at ``settings.db`` (WAL, busy timeout; created if missing unless ``create_db`` is off), so
     the web server may start before the trainer. ``renderers``: plug-in functions called with the renderer
-    registry, as ``--renderer module:function`` is (``renderer_registry``).
+    registry, as ``--renderer module:function`` is (``renderer_registry``). ``task`` and ``rubric``
+    (``--task``, ``--rubric``): shown for every run served in place of the run's own, which stays stored as it
+    is; None: each run's own, "": none.
     """
     registry = renderer_registry(settings, renderers)
     queue = FeedbackQueue(settings.db, create=settings.create_db)
@@ -144,15 +183,16 @@ def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> 
     app.state.queue = queue
     app.state.run_ids = {}
     app.state.write_lock = threading.Lock()
-    app.state.gifs = GifStore(
+    app.state.gifs = StatedGifStore(
         queue,
         registry,
         frame_ms=settings.frame_ms,
         last_frame_ms=settings.last_frame_ms,
         memory_items=settings.gif_memory_items,
         write_lock=app.state.write_lock,
+        task=task,
     )
-    app.state.intros = Intros(app.state.gifs)
+    app.state.intros = StatedIntros(app.state.gifs, task, rubric)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(QueueUnavailableError, _queue_unavailable)
     app.add_middleware(BodyLimit)

@@ -3,10 +3,15 @@
     python -m experiments.core_study                       # 3 seeds x 6 conditions, 300K transitions each
     python -m experiments.core_study --quick               # a smoke run (seconds), for the tests
     python -m experiments.core_study --layouts 0,100,101   # each condition on each four-rooms layout
+    python -m experiments.core_study --db "$FEEDBACK_DB"   # every run's labels in one queue (file or URL)
 
 A condition runs on every layout of ``--layouts`` (0, the report's map, by default), unless it sets ``layout``
 itself; its runs on layout n > 0 are reported as ``<condition>/layout-<n>``, and a condition run on several
 generated layouts also gets ``<condition>/layouts-<a>,<b>,..``: all their runs together, the mean over layouts.
+
+With ``--db`` (every study built on this one has it) each run's queue is that one database, the run under its
+run directory's name (``<condition>-s<seed>``); a study refuses to start while the queue already holds a run
+it would start fresh. Without it, each run keeps its own ``<run dir>/feedback.sqlite``.
 
 Writes ``<out>/results.json`` (every run and the per-condition aggregate), ``<out>/results.csv`` and
 ``<out>/curves.png`` (success vs transitions, mean and range over seeds).
@@ -26,6 +31,7 @@ import numpy as np
 from experiments.cli import parse_args
 from experiments.four_rooms import Args, main
 from experiments.outputs import nanmean, per_condition, plot_curves, write_csv, write_json
+from rp_callback.db import describe
 
 # condition name -> overrides of four_rooms.Args. Feedback conditions pin optimism to the value they were
 # measured with (the sweeps behind the default ran before the default became 0.5).
@@ -99,30 +105,61 @@ class StudyArgs:
     reuse: bool = (
         False  # take a run whose runs/<name>/summary.json has the same settings instead of rerunning it
     )
+    # the label queue of every run: a file or a database URL (postgresql+psycopg://...), each run under its
+    # run directory's name; "": each run's own <run dir>/feedback.sqlite
+    db: str = ""
 
 
-def _one(job: tuple[str, int, dict[str, Any], bool]) -> dict[str, Any]:
-    name, seed, overrides, reuse = job
+Job = tuple[str, int, dict[str, Any], bool]  # condition, seed, overrides of four_rooms.Args, reuse
+
+
+def _job_args(job: Job) -> Args:
+    """The run's arguments: its condition's overrides, its seed, and its run directory (its name in the queue)."""
+    name, seed, overrides, _ = job
     layout = int(overrides.get("layout", 0))
-    tag = f"{name}/layout-{layout}" if layout else name
     # A string setting may name its seed's file, e.g. an offline study's "runs/rp-s{seed}.pt".
     overrides = {k: v.format(seed=seed) if isinstance(v, str) else v for k, v in overrides.items()}
     run_dir = f"{name}-layout{layout}-s{seed}" if layout else f"{name}-s{seed}"
-    args = Args(**overrides, seed=seed, progress_bar=False, fresh=True, name=run_dir)
+    return Args(**overrides, seed=seed, progress_bar=False, fresh=True, name=run_dir)
+
+
+def _finished(args: Args) -> dict[str, Any] | None:
+    """The summary of the same run finished earlier (a study resumed with ``--reuse``), or None."""
     done = Path(args.runs) / args.name / "summary.json"
-    if (
-        reuse
-        and done.is_file()
-        # a run from before layouts existed was on layout 0
-        and {"layout": 0, **json.loads(done.read_text())["args"]}
-        == json.loads(json.dumps(dataclasses.asdict(args)))
-    ):
-        summary = json.loads(done.read_text())  # the same run, finished earlier (a study resumed)
-    else:
-        summary = main(args)
+    if not done.is_file():
+        return None
+    summary: dict[str, Any] = json.loads(done.read_text())
+    # a run from before layouts existed was on layout 0
+    same = {"layout": 0, **summary["args"]} == json.loads(json.dumps(dataclasses.asdict(args)))
+    return summary if same else None
+
+
+def refuse_runs_the_queue_holds(db: str, names: list[str]) -> None:
+    """Stops a study before it trains when the shared queue ``db`` already holds a run it would start fresh.
+
+    A fresh run never continues another run's labels and budget, so the callback would refuse it anyway; this
+    says so for all of them at once, before hours of training, instead of at each run's first step.
+    """
+    from rp_callback.queue import FeedbackQueue
+
+    queue = FeedbackQueue(db)
+    held = sorted({r.name for r in queue.runs()} & set(names))
+    if held:
+        raise SystemExit(
+            f"{queue.where} already holds run(s) {held}, which this study would start fresh (a fresh run never "
+            "continues another's labels and budget; another study's run of a condition of the same name has the "
+            "same name): pass another --db"
+        )
+
+
+def _one(job: Job) -> dict[str, Any]:
+    name, seed, _, reuse = job
+    args = _job_args(job)
+    earlier = _finished(args) if reuse else None
+    summary = earlier if earlier is not None else main(args)
     return {
-        "condition": tag,
-        "layout": layout,
+        "condition": f"{name}/layout-{args.layout}" if args.layout else name,
+        "layout": args.layout,
         "seed": seed,
         **{k: v for k, v in summary.items() if k != "args"},
     }
@@ -145,7 +182,9 @@ def run(
     unknown = [n for n in names if n not in table]
     if unknown:
         raise SystemExit(f"unknown condition(s) {unknown}; choose from {list(table)}")
-    common = {"steps": a.steps, "eval_every": a.eval_every, "runs": a.runs}
+    common: dict[str, Any] = {"steps": a.steps, "eval_every": a.eval_every, "runs": a.runs}
+    if a.db:
+        common["db"] = a.db
     if a.quick:
         common.update(n_steps=128, n_epochs=1, eval_episodes=4)
     seeds = range(a.first_seed, a.first_seed + a.seeds)
@@ -156,13 +195,16 @@ def run(
         for lay in ([table[n]["layout"]] if "layout" in table[n] else layouts)
         for s in seeds
     ]
+    if a.db:
+        fresh = [_job_args(j) for j in jobs]
+        refuse_runs_the_queue_holds(a.db, [r.name for r in fresh if not (a.reuse and _finished(r))])
     if a.workers > 1:
         with mp.get_context("spawn").Pool(a.workers) as pool:
             rows = pool.map(_one, jobs, chunksize=1)
     else:
         rows = [_one(j) for j in jobs]
     results: dict[str, Any] = {
-        "settings": dataclasses.asdict(a),
+        "settings": {**dataclasses.asdict(a), "db": describe(a.db)},  # a URL's password is never written
         "ppo": _ppo_settings(common),
         "runs": rows,
         "aggregate": aggregate(rows + _pooled_over_layouts(rows)),

@@ -36,6 +36,7 @@ Usage::
 
     python -m experiments.hopper                    # the full study (hours on 2 CPU cores)
     python -m experiments.hopper --quick            # a few thousand steps, one seed, one budget: a smoke run
+    python -m experiments.hopper --db "$FEEDBACK_DB"  # the rp-<budget> runs' labels in one queue (file or URL)
     python -m experiments.hopper --measure-windows  # the window-length measurement in hopper_env's docstring
     python -m experiments.hopper --check-forms      # the reward-model comparison above (about a minute)
     python -m experiments.hopper --first-seed 2 --seeds 1 --out-dir results/hopper_s2   # seeds apart, then
@@ -65,11 +66,13 @@ from stable_baselines3.common.utils import set_random_seed
 
 from experiments.callbacks import PeriodicEval, make_feedback
 from experiments.cli import parse_args
+from experiments.core_study import refuse_runs_the_queue_holds
 from experiments.hopper_env import MILESTONE, WINDOW_LEN, RewardMode, SparseHopperEnv, score_range
 from experiments.outputs import per_condition, plot_curves, write_csv, write_json
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback, Window
 from rp_callback.callback import COUNTERS
+from rp_callback.db import describe
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.window import WindowBuffer, stack_windows
 
@@ -106,6 +109,9 @@ class Args:
     threads: int = 1  # torch threads per run (run seeds in parallel processes to use more cores)
     out_dir: str = "results/hopper"
     runs_dir: str = "runs/hopper"
+    # the label queue of every rp-<budget> run: a file or a database URL (postgresql+psycopg://...), each run
+    # as rp-<budget>-s<seed>; "": each run's own <run dir>/feedback.sqlite
+    db: str = ""
     quick: bool = False  # 2,000 steps, one seed, one budget, small nets: checks the pipeline in a minute
     measure_windows: bool = False  # measure window returns and visibility for W in window_lens instead
     window_lens: tuple[int, ...] = (10, 25, 50)
@@ -198,7 +204,14 @@ def feedback_callback(
         budget = int(condition.removeprefix("rp-"))
         name = f"{condition}-s{seed}"
         return make_feedback(
-            args, FEEDBACK_FIELDS, run_dir, scorer=scorer, label_budget=budget, run_name=name, seed=seed
+            args,
+            FEEDBACK_FIELDS,
+            run_dir,
+            scorer=scorer,
+            label_budget=budget,
+            run_name=name,
+            seed=seed,
+            db=args.db or None,
         )
     if condition.startswith("frozen-"):
         rp_path = Path(args.rp_from) / f"rp-{condition.removeprefix('frozen-')}-s{seed}" / "rp.pt"
@@ -314,6 +327,8 @@ def write_outputs(
     out = Path(args.out_dir)
     if settings is None:
         settings = {k: v for k, v in dataclasses.asdict(args).items() if k != "extra"}
+    if settings.get("db"):
+        settings = {**settings, "db": describe(settings["db"])}  # a URL's password is never written
     write_json(out / "results.json", {"args": settings, "summary": summary, "runs": runs})
     rows = [
         {"condition": r["condition"], "seed": r["seed"], **row, "step": int(row["step"])}
@@ -570,7 +585,12 @@ def main(argv: list[str] | None = None) -> None:
     runs = dense_runs_from(args) if args.dense_from else []
     if args.dense_from:
         conditions = [c for c in conditions if c != "dense"]
-    for seed in range(args.first_seed, args.first_seed + args.seeds):
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    if args.db:
+        refuse_runs_the_queue_holds(
+            args.db, [f"{c}-s{s}" for c in conditions if c.startswith("rp-") for s in seeds]
+        )
+    for seed in seeds:
         for cond in conditions:
             r = run_one(args, cond, seed)
             runs.append(r)

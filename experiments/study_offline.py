@@ -4,6 +4,7 @@ scored once, an RP is fit on them, and a fresh PPO agent trains on sparse reward
     python -m experiments.study_offline           # 50/100/200/300 windows x 3 seeds (~15 min)
     python -m experiments.study_offline --quick   # a smoke run
     python -m experiments.study_offline --traps   # afterwards: where each saved RP's potential has a local max
+    python -m experiments.study_offline --db runs/offline/labels.sqlite   # also keep the scored windows
 
 Per seed: PPO trains on dense `progress` shaping for ``collect_steps`` transitions while a collector keeps a
 uniform sample (reservoir) of ``pool`` of the 10-step windows it produced, early exploration and later
@@ -32,12 +33,15 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from experiments import four_rooms
 from experiments.cli import parse_args
-from experiments.core_study import StudyArgs, run
+from experiments.core_study import StudyArgs, refuse_runs_the_queue_holds, run
 from experiments.envs import FourRoomsEnv
 from experiments.outputs import write_json
 from experiments.reward_maps import potential_map
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, Window
+from rp_callback.db import describe
+from rp_callback.queue import FeedbackQueue
+from rp_callback.reward_net import space_to_dict
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.window import WindowBuffer
 
@@ -56,6 +60,10 @@ class OfflineArgs:
     out: str = "results/offline"
     runs: str = "runs/offline"
     quick: bool = False
+    # a label queue (a file or a database URL): each seed's scored windows go into it as a finished run
+    # dense-s<seed> of labelled windows (its first n are the n an RP was fit on), for the page and
+    # ``python -m rp_callback.dataset export``; "": they are kept nowhere
+    db: str = ""
     traps: bool = (
         False  # instead: list the local maxima of the saved RPs' potentials (results/offline/traps.json)
     )
@@ -105,13 +113,17 @@ def collect_and_fit(
     summary = four_rooms.main(dense, extra_callbacks=[collector])
     order = np.random.default_rng(seed).permutation(len(collector.windows))
     scorer = SimulatedScorer("discrete", -10, 10)
+    first = [collector.windows[i] for i in order[: max(counts)]]  # each count's windows are its first n
+    scored: list[tuple[Window, float]] = [(w, scorer.score(w)) for w in first]  # type: ignore[misc]
+    if a.db:
+        record_labels(a.db, dense.name, scored, scorer.name, a.layout)
     env = FourRoomsEnv(layout=a.layout)
     free = ~env.walls
     rows = []
     for n in counts:
         labels = LabelSet()
-        for i in order[:n]:
-            labels.add(collector.windows[i], scorer.score(collector.windows[i]))  # type: ignore[arg-type]
+        for window, score in scored[:n]:
+            labels.add(window, score)
         torch.manual_seed(seed)
         model = RewardModel(env.observation_space, env.action_space, RewardNetConfig(), seed=seed)
         fit = fit_reward_model(model, *labels.batch(), np.random.default_rng(seed))
@@ -129,6 +141,25 @@ def collect_and_fit(
             }
         )
     return rows
+
+
+def record_labels(db: str, name: str, scored: list[tuple[Window, float]], labeller: str, layout: int) -> int:
+    """Puts scored windows into the queue ``db`` as a new finished run ``name`` of labelled windows, recorded
+    like a callback's run (window length, the env's spaces and spec), so it exports as a dataset that ``fit``
+    reads; returns the run's id. Raises RunExistsError if the queue holds ``name``."""
+    env = FourRoomsEnv(layout=layout)
+    config = {
+        "window_len": 10,
+        "observation_space": space_to_dict(env.observation_space),
+        "action_space": space_to_dict(env.action_space),
+        "env_spec": {"id": "FourRooms-v0", "kwargs": {"truth": "progress", "layout": layout}},
+    }
+    queue = FeedbackQueue(db)
+    run_id = queue.create_run(name, env_id="FourRooms-v0", label_budget=len(scored), config=config)
+    ids = queue.enqueue(run_id, [w for w, _ in scored], [0.0] * len(scored), env_id="FourRooms-v0")
+    queue.label_many([(i, score) for i, (_, score) in zip(ids, scored, strict=True)], labeller)
+    queue.finish_run(run_id)  # nothing of it is left to score
+    return run_id
 
 
 def local_maxima(model: RewardModel, optimism: float = 0.0, layout: int = 0) -> list[dict[str, int]]:
@@ -182,6 +213,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if a.quick:
         common.update(n_steps=128, n_epochs=1, eval_episodes=4)
     Path(a.runs).mkdir(parents=True, exist_ok=True)
+    if a.db:
+        refuse_runs_the_queue_holds(a.db, [f"dense-s{s}" for s in range(a.seeds)])
     torch.set_num_threads(1)
     collection = [row for s in range(a.seeds) for row in collect_and_fit(a, s, counts, common)]
     conditions = {
@@ -200,7 +233,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     results = run(study, conditions, "Offline: sparse + frozen RP from n scored windows of a dense agent")
     results["collection"] = collection
-    results["offline_settings"] = dataclasses.asdict(a)
+    # a URL's password is never written
+    results["offline_settings"] = {**dataclasses.asdict(a), "db": describe(a.db)}
     write_json(Path(a.out) / "results.json", results)
     for n in counts:
         rs = [r for r in collection if r["windows"] == n]

@@ -53,9 +53,10 @@ def _suffix(path: Path) -> str:
     """The dataset format ``path`` names by its suffix; raises DatasetError for any other."""
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
+        found = f"not {suffix!r}" if suffix else "and this name has none"
         raise DatasetError(
             f"{path}: a labels dataset is a .npz (NumPy) or .parquet (Apache Parquet) file, chosen by the "
-            f"name's suffix, not {suffix or 'no suffix'!r}: name it {path.stem}.npz or {path.stem}.parquet"
+            f"name's suffix, {found}: name it {path.stem}.npz or {path.stem}.parquet"
         )
     return suffix
 

@@ -130,7 +130,8 @@ def _finished(args: Args) -> dict[str, Any] | None:
         return None
     summary: dict[str, Any] = json.loads(done.read_text())
     # a run from before layouts existed was on layout 0
-    same = {"layout": 0, **summary["args"]} == json.loads(json.dumps(dataclasses.asdict(args)))
+    mine = {**dataclasses.asdict(args), "db": describe(args.db)}  # as four_rooms writes it
+    same = {"layout": 0, **summary["args"]} == json.loads(json.dumps(mine))
     return summary if same else None
 
 

@@ -39,6 +39,7 @@ from labeller.people import make_scorer
 from labeller.scorer import SimulatedScorer
 from rp_callback import TrajectoryFeedbackCallback, Window
 from rp_callback.checkpoint import AgentCheckpoint, load_agent
+from rp_callback.db import describe
 from rp_callback.scoring import Scorer
 
 
@@ -75,7 +76,7 @@ class Args:
     weigh_labellers: bool = False  # weigh each labeller by how well the model explains their scores
     optimism_floor: float = 0.0  # optimism pays only the spread above this quantile of it on labelled states
     still_cost: bool = False  # potential form: learn a cost for steps that change nothing (wall bumps)
-    explore: float = 0.0  # a state-novelty bonus, in learned-reward units per step, fading over explore_horizon
+    explore: float = 0.0  # a novelty bonus, learned-reward units per step, fading over explore_horizon
     explore_horizon: float = 0.5  # share of the run over which the novelty bonus falls to 0
     patience: int = 10  # the reward-model fit's early stop: epochs without improvement (library default)
     min_rel_improvement: float = 0.0  # ... and the share an epoch must improve by (library default)
@@ -293,7 +294,7 @@ def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any
     if progress.exists():
         progress.replace(out / "metrics.csv")
     summary = {
-        "args": dataclasses.asdict(a),
+        "args": {**dataclasses.asdict(a), "db": describe(a.db)},  # a URL's password is never written
         "layout": a.layout,
         "success": final["success"],
         "final_distance": final["final_distance"],

@@ -8,10 +8,7 @@ from __future__ import annotations
 
 import time
 
-from sqlalchemy import func, select
-
 from rp_callback.queue import FeedbackQueue
-from rp_callback.tables import LabelRow
 from webui.schemas import Metric, StatsOut
 
 PAGE_METRICS: dict[str, str] = {
@@ -29,14 +26,10 @@ RATE_WINDOW_S = 300.0
 def labels_per_minute(queue: FeedbackQueue, run_id: int | None, now: float | None = None) -> float:
     """Labels per minute over the last five minutes (or since the first of them, if later)."""
     now = time.time() if now is None else now
-    q = select(func.count(), func.min(LabelRow.created_at)).where(LabelRow.created_at >= now - RATE_WINDOW_S)  # type: ignore[arg-type]
-    if run_id is not None:
-        q = q.where(LabelRow.run_id == run_id)  # type: ignore[arg-type]
-    with queue.engine.connect() as conn:
-        n, first = conn.execute(q).one()
-    if not n:
+    n, first = queue.labels_given_since(now - RATE_WINDOW_S, run_id)
+    if not n or first is None:
         return 0.0
-    return 60.0 * n / max(60.0, now - float(first))
+    return 60.0 * n / max(60.0, now - first)
 
 
 def page_stats(queue: FeedbackQueue, run_id: int | None, run_name: str | None) -> StatsOut:

@@ -62,6 +62,9 @@ class Args:
     gate: Literal["budget", "threshold"] = "budget"
     threshold: float = 0.01  # variance threshold for --gate threshold (label units^2)
     uniform_fraction: float = 0.25
+    return_fraction: float = (
+        0.0  # share of the gate's picks by highest predicted return (where the agent goes)
+    )
     budget_horizon: float = 0.8  # spend the label budget over this fraction of the run
     noise_std: float = 1.0  # score points, for --scorer noisy
     score_range: float = 0.0  # the window return mapped onto 1 and 10 is -R..R (progress); 0: the whole -W..W
@@ -174,7 +177,7 @@ FEEDBACK_FIELDS = (
     "window_len", "ensemble_size", "form", "gate", "threshold", "uniform_fraction", "budget_horizon",
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
     "calibration", "loss", "rank_weight", "still_cost", "optimism_floor",
-    "weigh_labellers", "reset_agent", "explore", "explore_horizon",
+    "weigh_labellers", "reset_agent", "explore", "explore_horizon", "return_fraction",
 )  # fmt: skip
 
 

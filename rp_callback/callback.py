@@ -804,8 +804,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if not cands:
             return {}
         batch = stack_windows(cands)
-        _, var = self.reward_model.predict_windows(batch)
-        decision = self.gate.select(var, self.num_timesteps, self.total_timesteps)
+        ret, var = self.reward_model.predict_windows(batch)
+        decision = self.gate.select(var, self.num_timesteps, self.total_timesteps, returns=ret)
         picked, priorities = [cands[i] for i in decision.picked], var[decision.picked].tolist()
         picked, repeats, priorities = self._with_repeats(picked, priorities)
         self._asked.update(w.digest() for w in picked)

@@ -106,6 +106,9 @@ class FeedbackConfig:
     budget_horizon: float = 0.5  # "budget" mode: spend the budget over this fraction of the run
     initial_fraction: float = 0.1  # "budget" mode: share of the budget allowed at the first gate
     uniform_fraction: float = 0.25  # share of each gate's picks drawn uniformly instead of by variance
+    return_fraction: float = 0.0  # share of each gate's picks taken by the highest predicted window return
+    # instead of by variance: the windows the model pays most for, where the agent is drawn and where an
+    # over-estimate (a ridge the agent climbs and stays on) is corrected by a label; 0: none
     repeat_fraction: float = 0.0  # share of the windows asked that re-show one this run has labelled (drawn
     # uniformly, never one still waiting for a score), scored again to measure test-retest and inter-labeller
     # agreement (rp_callback.repeats); repeats count against label_budget
@@ -160,6 +163,11 @@ class FeedbackConfig:
             raise ValueError("gate='budget' needs a label_budget; use gate='threshold' for an unlimited run")
         if not 0.0 <= self.uniform_fraction <= 1.0:
             raise ValueError(f"uniform_fraction must be in [0, 1], got {self.uniform_fraction}")
+        if not 0.0 <= self.return_fraction <= 1.0 - self.uniform_fraction:
+            raise ValueError(
+                f"return_fraction must be in [0, 1 - uniform_fraction] = [0, {1.0 - self.uniform_fraction:g}], got "
+                f"{self.return_fraction}: the uniform and the return-ranked picks are shares of one gate's picks"
+            )
         if not 0.0 <= self.repeat_fraction <= 0.5:
             raise ValueError(
                 f"repeat_fraction must be in [0, 0.5], got {self.repeat_fraction}: it is the share of the asked "

@@ -28,8 +28,10 @@ class UncertaintyGate:
       uncertain candidates up to what the schedule allows now.
     - ``"threshold"``: every candidate whose variance exceeds ``threshold``, capped by the budget if one is set.
 
-    In both, ``uniform_fraction`` of the picks are drawn uniformly from the candidates not picked by variance,
-    so the labelled set also covers what the ensemble is wrongly sure about.
+    In both, ``return_fraction`` of the picks are the candidates with the highest predicted return among
+    those not picked by variance (where the agent is drawn: an over-estimate there is what it exploits), and
+    ``uniform_fraction`` are drawn uniformly from the rest, so the labelled set also covers what the ensemble
+    is wrongly sure about.
     """
 
     def __init__(self, config: FeedbackConfig, rng: np.random.Generator) -> None:
@@ -49,8 +51,11 @@ class UncertaintyGate:
         )
         return int(budget * min(1.0, frac))
 
-    def select(self, variances: np.ndarray, step: int, total_steps: int) -> GateDecision:
-        """Picks candidates to queue; ``variances`` is (N,) and finite. Updates the count of labels asked."""
+    def select(
+        self, variances: np.ndarray, step: int, total_steps: int, returns: np.ndarray | None = None
+    ) -> GateDecision:
+        """Picks candidates to queue; ``variances`` (and ``returns``, the ensemble-mean predicted return, needed
+        when ``return_fraction`` > 0) are (N,) and finite. Updates the count of labels asked."""
         n = len(variances)
         room = max(0, self.allowed(step, total_steps) - self.asked)
         if n == 0 or room == 0:
@@ -62,12 +67,21 @@ class UncertaintyGate:
         else:
             k = min(room, n)
         n_uniform = int(round(k * self.config.uniform_fraction))
-        by_var = order[: k - n_uniform]
-        rest = order[k - n_uniform :]
+        n_return = int(round(k * self.config.return_fraction))
+        if n_return and returns is None:
+            raise ValueError("return_fraction > 0 needs the candidates' predicted returns")
+        by_var = order[: max(0, k - n_uniform - n_return)]
+        rest = order[len(by_var) :]
+        if n_return:
+            assert returns is not None
+            ranked = rest[np.argsort(-returns[rest], kind="stable")]
+            by_return, rest = ranked[:n_return], ranked[n_return:]
+        else:
+            by_return = rest[:0]
         uniform = (
             self.rng.choice(rest, size=min(n_uniform, len(rest)), replace=False) if n_uniform else rest[:0]
         )
-        picked = np.concatenate([by_var, uniform]).astype(np.int64)
+        picked = np.concatenate([by_var, by_return, uniform]).astype(np.int64)
         self.asked += len(picked)
         threshold = float(variances[by_var[-1]]) if len(by_var) else float("nan")
         return GateDecision(picked, threshold)

@@ -34,6 +34,27 @@ def test_picks_the_most_uncertain_plus_a_uniform_share():
     assert d.threshold == 94.0
 
 
+def test_return_share_takes_the_windows_the_model_pays_most_for():
+    var = np.arange(100, dtype=float)  # window i: variance i
+    returns = -np.arange(100, dtype=float)  # the least uncertain windows are predicted best
+    cfg = FeedbackConfig(label_budget=8, initial_fraction=1.0, uniform_fraction=0.25, return_fraction=0.25)
+    d = UncertaintyGate(cfg, np.random.default_rng(0)).select(var, 0, 1000, returns=returns)
+    assert d.picked[:4].tolist() == [99, 98, 97, 96]  # by variance
+    assert d.picked[4:6].tolist() == [0, 1]  # by predicted return, among the rest
+    assert len(set(d.picked.tolist())) == 8 and all(2 <= p < 96 for p in d.picked[6:])  # uniform
+    assert d.threshold == 96.0
+    with pytest.raises(ValueError, match="predicted returns"):
+        UncertaintyGate(cfg, np.random.default_rng(0)).select(var, 0, 1000)
+
+
+def test_no_return_share_draws_exactly_what_it_drew_before():
+    var = np.random.default_rng(3).random(50)
+    cfg = FeedbackConfig(label_budget=10, initial_fraction=1.0, uniform_fraction=0.3)
+    a = UncertaintyGate(cfg, np.random.default_rng(0)).select(var, 0, 1000)
+    b = UncertaintyGate(cfg, np.random.default_rng(0)).select(var, 0, 1000, returns=np.zeros(50))
+    assert a.picked.tolist() == b.picked.tolist()
+
+
 def test_threshold_gate_asks_above_the_line_only_within_budget():
     cfg = FeedbackConfig(gate="threshold", threshold=0.5, label_budget=None, uniform_fraction=0.0)
     gate = UncertaintyGate(cfg, np.random.default_rng(0))
@@ -55,6 +76,8 @@ def test_threshold_gate_asks_above_the_line_only_within_budget():
         ({"window_len": 0}, "window_len"),
         ({"gate": "budget", "label_budget": None}, "budget"),
         ({"uniform_fraction": 1.5}, "uniform_fraction"),
+        ({"uniform_fraction": 0.5, "return_fraction": 0.6}, "return_fraction"),
+        ({"return_fraction": -0.1}, "return_fraction"),
     ],
 )
 def test_bad_config_says_what_to_change(kwargs, match):

@@ -14,7 +14,7 @@ import io
 import json
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ParamSpec, TypeVar
@@ -439,6 +439,36 @@ class FeedbackQueue:
         with Session(self.engine) as s:
             return s.get(WindowRow, window_id)
 
+    def _lease_scope(self, run_id: int | None, exclude: Sequence[int]) -> tuple[str, str, dict[str, Any]]:
+        """What every lease query reads: the condition on a window's run and id (of ``run_id``, of a live run,
+        not in ``exclude``), the condition that it is open to a lease now (pending, or leased with its lease
+        run out), and their parameters (``now`` among them)."""
+        scope = "" if run_id is None else "AND run_id = :run"
+        scope += " AND run_id NOT IN (SELECT id FROM runs WHERE finished_at IS NOT NULL)"  # live runs only
+        params: dict[str, Any] = {"now": time.time(), "run": run_id}
+        if exclude:
+            scope += " AND windows.id NOT IN :exclude"
+            params["exclude"] = [int(i) for i in exclude]
+        # The open windows are read from the top of a partial index (tables.OPEN_WINDOW_INDEXES). SQLite's
+        # planner, without statistics (a queue file is never analysed), may sort every pending window instead:
+        # the index is named (``_open_windows``), with the term that lets SQLite use it. PostgreSQL proves that
+        # term from the OR by itself, and given it, multiplies the two estimates and sorts a bitmap scan instead.
+        is_open = "(status = 'pending' OR (status = 'leased' AND lease_expires < :now))"
+        if self.path is not None:
+            is_open = f"status IN ('pending', 'leased') AND {is_open}"
+        return scope, is_open, params
+
+    def _open_windows(self, run_id: int | None) -> str:
+        """The windows table as the lease queries name it: on SQLite, with the open-window index to read."""
+        if self.path is None:
+            return "windows"
+        return "windows INDEXED BY " + ("ix_windows_open" if run_id is None else "ix_windows_open_run")
+
+    @staticmethod
+    def _statement(sql: str, exclude: Sequence[int]) -> Any:
+        stmt = text(sql)
+        return stmt.bindparams(bindparam("exclude", expanding=True)) if exclude else stmt
+
     @_reconnecting
     def next_window(
         self,
@@ -453,50 +483,58 @@ class FeedbackQueue:
         whose lease has expired, and not in ``exclude`` (windows the page could not show). A labeller who already holds a live lease gets that window again (a page reload
         does not burn another window).
         """
-        now = time.time()
-        run_clause = "" if run_id is None else "AND run_id = :run"
-        run_clause += (
-            " AND run_id NOT IN (SELECT id FROM runs WHERE finished_at IS NOT NULL)"  # live runs only
-        )
-        params: dict[str, Any] = {"exp": now + lease_seconds, "who": labeller, "now": now, "run": run_id}
-        if exclude:
-            run_clause += " AND id NOT IN :exclude"
-            params["exclude"] = [int(i) for i in exclude]
-        # A lease reads the top of a partial index over the open windows (tables.OPEN_WINDOW_INDEXES).
-        # SQLite's planner, without statistics (a queue file is never analysed), may sort every pending window
-        # instead: the index is named, with the term that lets SQLite use it. PostgreSQL proves that term from
-        # the OR by itself, and given it, multiplies the two estimates and sorts a bitmap scan instead.
+        scope, is_open, params = self._lease_scope(run_id, exclude)
+        params.update(exp=params["now"] + lease_seconds, who=labeller)
         # SQLite runs one writer at a time, so the inner SELECT sees no lease being taken. A server runs them
         # side by side: each inner SELECT locks the row it picks and passes over rows another is taking.
-        lock, open_windows, open_term = " FOR UPDATE SKIP LOCKED", "windows", ""
-        if self.path is not None:
-            lock, open_term = "", "status IN ('pending', 'leased') AND "
-            open_windows += " INDEXED BY " + ("ix_windows_open" if run_id is None else "ix_windows_open_run")
-
-        def statement(sql: str) -> Any:
-            stmt = text(sql)
-            return stmt.bindparams(bindparam("exclude", expanding=True)) if exclude else stmt
-
+        lock = "" if self.path is not None else " FOR UPDATE SKIP LOCKED"
         with self.fast_engine.begin() as conn:
             held = conn.execute(
-                statement(
+                self._statement(
                     f"UPDATE windows SET lease_expires = :exp WHERE id IN (SELECT id FROM windows WHERE status = 'leased' "
-                    f"AND lease_owner = :who AND lease_expires >= :now {run_clause} ORDER BY priority DESC LIMIT 1{lock}) RETURNING id"
+                    f"AND lease_owner = :who AND lease_expires >= :now {scope} ORDER BY priority DESC LIMIT 1{lock}) RETURNING id",
+                    exclude,
                 ),
                 params,
             ).scalar_one_or_none()
             if held is not None:
                 return int(held)
             got = conn.execute(
-                statement(
+                self._statement(
                     f"UPDATE windows SET status = 'leased', lease_owner = :who, lease_expires = :exp WHERE id IN ("
-                    f"SELECT id FROM {open_windows} WHERE {open_term}(status = 'pending' OR "
-                    f"(status = 'leased' AND lease_expires < :now)) "
-                    f"{run_clause} ORDER BY priority DESC, id ASC LIMIT 1{lock}) RETURNING id"
+                    f"SELECT id FROM {self._open_windows(run_id)} WHERE {is_open} {scope} "
+                    f"ORDER BY priority DESC, id ASC LIMIT 1{lock}) "
+                    "RETURNING id",
+                    exclude,
                 ),
                 params,
             ).scalar_one_or_none()
         return None if got is None else int(got)
+
+    @_reconnecting
+    def upcoming(
+        self,
+        n: int,
+        run_id: int | None = None,
+        exclude: Sequence[int] = (),
+        without_gif_key: str | Collection[str] = (),
+    ) -> list[int]:
+        """The ids of the next ``n`` windows ``next_window`` would lease now with the same ``run_id`` and
+        ``exclude``, in the order it would lease them, less those whose GIF is cached under ``without_gif_key``
+        (a key, or several: ``GifStore.key``); so it may return fewer than ``n``. Reads only: nothing is leased.
+        """
+        if n <= 0:
+            return []
+        keys = {without_gif_key} if isinstance(without_gif_key, str) else set(without_gif_key)
+        scope, is_open, params = self._lease_scope(run_id, exclude)
+        sql = (
+            f'SELECT windows.id, gifs."key" FROM {self._open_windows(run_id)} '
+            f"LEFT JOIN gifs ON gifs.window_id = windows.id WHERE {is_open} {scope} "
+            "ORDER BY priority DESC, windows.id ASC LIMIT :n"
+        )
+        with self.engine.connect() as conn:
+            rows = conn.execute(self._statement(sql, exclude), {**params, "n": int(n)}).all()
+        return [int(i) for i, key in rows if key not in keys]
 
     @_reconnecting
     def release(self, window_id: int, labeller: str) -> None:
@@ -819,12 +857,16 @@ class FeedbackQueue:
     def store_gif(
         self, window_id: int, key: str, gif: bytes, legend: str = "", context_frames: int = 0
     ) -> None:
-        """Stores (or replaces) the window's GIF, so every web worker serves it without building it again."""
+        """Stores the window's GIF, so every web worker serves it without building it again; replaces one built
+        with another key, and keeps one already built with this key (the first of several processes that built
+        it at once wins, and the others' writes change nothing)."""
         now = time.time()
         values = {"key": key, "gif": gif, "legend": legend, "context_frames": int(context_frames)}
         upsert = sqlite_insert if self.path is not None else postgresql_insert
         stmt = upsert(GifRow).values(window_id=int(window_id), created_at=now, **values)
-        stmt = stmt.on_conflict_do_update(index_elements=["window_id"], set_={**values, "created_at": now})
+        stmt = stmt.on_conflict_do_update(
+            index_elements=["window_id"], set_={**values, "created_at": now}, where=col(GifRow.key) != key
+        )
         with self.fast_engine.begin() as conn:
             conn.execute(stmt)
 

@@ -1,13 +1,16 @@
 """``python -m webui --workers 2``: both processes serve, and a window's GIF is built once and then served from
-the queue's cache by whichever worker gets the request. On PostgreSQL, the case workers are for; on SQLite the
-workers are processes sharing one file, as the two-process test's trainer and page are (add it to the
-parametrisation to run it there too)."""
+the queue's cache by whichever worker gets the request; both prefetch the next windows' GIFs, and a window both
+build at once is stored once. On PostgreSQL, the case workers are for; on SQLite the workers are processes
+sharing one file, as the two-process test's trainer and page are (add it to the first test's parametrisation
+to run it there too)."""
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -39,18 +42,14 @@ def _workers(pid: int) -> list[int]:
     return out
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("backend", ["postgresql"])  # add "sqlite" to run it on a file as well
-def test_two_workers_share_one_queue_and_build_each_gif_once(tmp_path, backend, request):
-    db = str(tmp_path / "q.sqlite") if backend == "sqlite" else request.getfixturevalue("postgres").database()
-    queue = FeedbackQueue(db)
-    run = queue.ensure_run("w", env_id="FourRooms-v0")
-    ids = queue.enqueue(run, random_four_rooms_windows(6), [float(i) for i in range(6)])
+@contextlib.contextmanager
+def _two_workers(db: str, tmp_path: Path, *options: str) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """``python -m webui --workers 2`` over ``db``, once both workers are up: its URL and process."""
     port = _free_port()
     log = open(tmp_path / "web.log", "w")  # noqa: SIM115
     server = subprocess.Popen(
         [sys.executable, "-m", "webui", "--db", db, "--port", str(port), "--workers", "2", "--renderer",
-         "experiments.renderers:register"],
+         "experiments.renderers:register", *options],
         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
     )  # fmt: skip
     url = f"http://127.0.0.1:{port}"
@@ -68,25 +67,78 @@ def test_two_workers_share_one_queue_and_build_each_gif_once(tmp_path, backend, 
                 pass
             assert time.monotonic() < deadline, "the workers did not come up"
             time.sleep(0.2)
+        yield url, server
+    finally:
+        server.terminate()
+        server.wait(30)
+        log.close()
+
+
+def _database(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> str:
+    return (
+        str(tmp_path / "q.sqlite") if backend == "sqlite" else request.getfixturevalue("postgres").database()
+    )
+
+
+def _stamps(queue: FeedbackQueue) -> dict[int, float]:
+    """When each cached GIF was stored, by window."""
+    with queue.engine.connect() as conn:
+        return dict(conn.exec_driver_sql("SELECT window_id, created_at FROM gifs").all())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["postgresql"])  # add "sqlite" to run it on a file as well
+def test_two_workers_share_one_queue_and_build_each_gif_once(tmp_path, backend, request):
+    db = _database(backend, tmp_path, request)
+    queue = FeedbackQueue(db)
+    run = queue.ensure_run("w", env_id="FourRooms-v0")
+    ids = queue.enqueue(run, random_four_rooms_windows(6), [float(i) for i in range(6)])
+    with _two_workers(db, tmp_path, "--prefetch", "0") as (url, server):  # each GIF built when asked for
+        assert _stamps(queue) == {}
         for i in ids:  # the first request builds each GIF and stores it
             assert httpx.get(f"{url}/api/windows/{i}/gif", timeout=10).status_code == 200
         built = {i: queue.window_meta(i).gif_key for i in ids}
-        with queue.engine.connect() as conn:
-            stamps = dict(conn.exec_driver_sql("SELECT window_id, created_at FROM gifs").all())
+        stamps = _stamps(queue)
         assert set(stamps) == set(ids) and all(built.values())
         for _ in range(4):  # new connections, spread over both workers: served from the cache
             for i in ids:
                 res = httpx.get(f"{url}/api/windows/{i}/gif", timeout=10)
                 assert res.status_code == 200 and res.headers["content-type"] == "image/gif"
-        with queue.engine.connect() as conn:
-            assert dict(conn.exec_driver_sql("SELECT window_id, created_at FROM gifs").all()) == stamps
+        assert _stamps(queue) == stamps
         got = httpx.post(f"{url}/api/next", json={"labeller": "ada"}, timeout=10).json()["window"]
         res = httpx.post(
             f"{url}/api/windows/{got['id']}/label", json={"score": 8, "labeller": "ada"}, timeout=10
         )
         assert res.status_code == 201 and queue.label_of(got["id"]).score == 8
         assert len(_workers(server.pid)) == 2
-    finally:
-        server.terminate()
-        server.wait(30)
-        log.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_two_workers_prefetch_the_next_windows_and_store_each_gif_once(tmp_path, backend, request):
+    db = _database(backend, tmp_path, request)
+    queue = FeedbackQueue(db)
+    run = queue.ensure_run("w", env_id="FourRooms-v0")
+    ids = queue.enqueue(run, random_four_rooms_windows(8), [float(i) for i in range(8)])
+    line = ids[::-1]  # lease order: highest priority first
+    with _two_workers(db, tmp_path, "--prefetch", "5") as (url, _server):
+        deadline = time.monotonic() + 60
+        while set(_stamps(queue)) != set(line[:5]):  # both workers prefetch the same 5, with no request
+            assert time.monotonic() < deadline, f"prefetched: {sorted(_stamps(queue))}"
+            time.sleep(0.1)
+        stamps = _stamps(queue)
+        time.sleep(1.0)  # passes of both workers: each finds the 5 cached, and whoever built one second kept
+        assert _stamps(queue) == stamps  # the first GIF stored
+        for _ in range(3):  # leased by either worker: built already
+            got = httpx.post(f"{url}/api/next", json={"labeller": "ada"}, timeout=10).json()["window"]
+            assert got["id"] in stamps
+            res = httpx.get(f"{url}{got['gif_url']}", timeout=10)
+            assert res.status_code == 200 and res.headers["content-type"] == "image/gif"
+            res = httpx.post(
+                f"{url}/api/windows/{got['id']}/label", json={"score": 5, "labeller": "ada"}, timeout=10
+            )
+            assert res.status_code == 201
+        while set(_stamps(queue)) != set(line):  # the line moved up by 3: its last 3 are prefetched too
+            assert time.monotonic() < deadline, f"prefetched: {sorted(_stamps(queue))}"
+            time.sleep(0.1)
+        assert {i: t for i, t in _stamps(queue).items() if i in stamps} == stamps

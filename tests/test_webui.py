@@ -364,11 +364,12 @@ def test_the_servers_task_and_rubric_are_shown_in_place_of_the_runs_own(db):
         q.enqueue(run, random_four_rooms_windows(1), [0.5])
     mine = ("Reach the green goal.", "10: every step closer; 1: every step away.")
     for run in (bare, stated):
-        client = TestClient(create_app(Settings(db=db, run=q.run_by_id(run).name), [register], *mine))
+        settings = Settings(db=db, run=q.run_by_id(run).name, task=mine[0], rubric=mine[1])
+        client = TestClient(create_app(settings, [register]))
         assert _shown(client, run) == (mine, mine)
     own = _client(db, run="stated")
     assert _shown(own, stated) == (("its own task", "its own"),) * 2  # no flag: the run's own
-    none = TestClient(create_app(Settings(db=db, run="stated"), [register], task="", rubric=None))
+    none = TestClient(create_app(Settings(db=db, run="stated", task="", rubric=None), [register]))
     assert _shown(none, stated) == ((None, "its own"),) * 2  # "": no task; the rubric stays the run's
     assert _client(db, run="bare").get(f"/api/runs/{bare}").json()["task"] is None
     assert json.loads(q.run_by_id(stated).config_json or "{}")["task"] == "its own task"  # stored as it was
@@ -395,3 +396,94 @@ def test_the_command_line_states_the_task_and_rubric_for_one_server_or_several_w
     worker = TestClient(entry.worker_app())
     assert worker.get(f"/api/runs/{run}").json()["task"] == "Reach the goal."
     assert worker.get(f"/api/runs/{run}").json()["rubric"] is None  # no --rubric: the run's own (none)
+
+
+def _gif_keys(queue, ids):
+    """Each window's cached GIF key (None: no GIF cached)."""
+    return {i: queue.window_meta(i).gif_key for i in ids}
+
+
+def _wait_for(condition, timeout=30.0):
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
+
+
+def test_upcoming_is_the_lease_order_less_the_windows_whose_gif_is_cached(queue):
+    assert queue.upcoming(4) == [4, 2, 6, 3] == queue.upcoming(4, run_id=1)  # priority, highest first
+    assert queue.upcoming(0) == [] and queue.upcoming(10, run_id=99) == []
+    assert queue.upcoming(3, exclude=[2]) == [4, 6, 3]
+    queue.store_gif(2, "bars@300/1200ms", b"GIF89a")
+    queue.store_gif(2, "bars@300/1200ms", b"GIF89a, built again")  # by another worker at the same time
+    assert queue.cached_gif(2, "bars@300/1200ms") == b"GIF89a"  # the first one stored is kept
+    assert queue.upcoming(3, without_gif_key="bars@300/1200ms") == [4, 6]  # of the next 3, those uncached
+    assert queue.upcoming(3, without_gif_key={"other", "bars@300/1200ms"}) == [4, 6]
+    assert queue.upcoming(3, without_gif_key="other") == [4, 2, 6]  # cached under another key: rebuilt
+    assert queue.next_window("ada", lease_seconds=0.2) == 4
+    assert queue.upcoming(2) == [2, 6]  # leased: not next in line ...
+    time.sleep(0.3)
+    assert queue.upcoming(2) == [4, 2]  # ... until its lease runs out
+    other = queue.ensure_run("other")
+    queue.enqueue(other, random_four_rooms_windows(1, seed=4), [5.0])
+    assert queue.upcoming(1) == [7] and queue.upcoming(1, run_id=1) == [4]
+    queue.finish_run(other)
+    assert queue.upcoming(1) == [4]  # a finished run's windows are leased no more
+
+
+def test_the_next_windows_gifs_are_built_ahead_of_any_request(db, queue):
+    order = [4, 2, 6, 3, 5, 1]  # the fixture's windows in lease order
+    with TestClient(create_app(Settings(db=db, prefetch=3), [register])) as client:
+        _wait_for(lambda: all(_gif_keys(queue, order[:3]).values()))
+        time.sleep(0.6)  # a few more passes: nothing past the next 3
+        assert not any(_gif_keys(queue, order[3:]).values())
+        gifs = client.app.state.gifs
+        assert all(gifs.in_memory(i) for i in order[:3])  # the lease and the GIF request find them built
+        assert _next(client)["id"] == 4
+        _wait_for(lambda: _gif_keys(queue, [3])[3] is not None)  # the line moved up: the 4th is built
+        assert _gif_keys(queue, [5, 1]) == {5: None, 1: None}
+        res = client.get("/api/windows/4/gif")
+        assert res.status_code == 200 and Image.open(io.BytesIO(res.content)).n_frames == 11
+    with queue.engine.connect() as conn:
+        assert conn.exec_driver_sql("SELECT COUNT(*) FROM gifs").scalar_one() == 4
+
+
+def test_prefetch_0_builds_nothing_ahead(db, queue):
+    with TestClient(create_app(Settings(db=db, prefetch=0), [register])) as client:
+        time.sleep(0.8)  # several prefetch intervals
+        assert not any(_gif_keys(queue, range(1, 7)).values())
+        assert _next(client)["id"] == 4  # built when leased, as before
+        time.sleep(0.5)
+        assert [i for i, key in _gif_keys(queue, range(1, 7)).items() if key] == [4]
+
+
+class _Broken:
+    name = "broken-v1"
+
+    def __call__(self, request):
+        raise RuntimeError("this renderer always fails")
+
+
+def test_a_window_that_cannot_be_drawn_does_not_stop_the_prefetcher(db, queue):
+    broken = queue.ensure_run("broken", env_id="Broken-v0")
+    (bad,) = queue.enqueue(broken, random_four_rooms_windows(1, seed=9), [5.0])  # first in line
+    plugins = [register, lambda r: r.register("Broken-v0", _Broken())]
+    with TestClient(create_app(Settings(db=db, prefetch=3), plugins)) as client:
+        gifs = client.app.state.gifs
+        _wait_for(lambda: bad in gifs.failed and all(_gif_keys(queue, [4, 2, 6]).values()))
+        assert "this renderer always fails" in gifs.failed[bad] and _gif_keys(queue, [bad])[bad] is None
+        assert client.app.state.prefetcher._thread.is_alive()
+        res = client.post("/api/next", json={"labeller": "ada"}).json()
+        assert res["window"]["id"] == 4 and res["unshown"] == []  # passed over before it was offered
+        _wait_for(lambda: _gif_keys(queue, [3])[3] is not None)  # and the prefetcher goes on
+
+
+def test_prefetch_is_a_setting_an_environment_variable_and_a_flag(db, monkeypatch):
+    from webui import __main__ as entry
+
+    assert Settings(db=db).prefetch == 16
+    assert entry.parse_args(["--db", str(db), "--prefetch", "0"])["prefetch"] == 0
+    monkeypatch.setenv("WEBUI_PREFETCH", "4")
+    assert Settings(db=db).prefetch == 4
+    with pytest.raises(ValidationError, match="prefetch"):
+        Settings(db=db, prefetch=-1)

@@ -1,7 +1,8 @@
 """Serve the labelling page: ``python -m webui --db runs/rooms/feedback.sqlite [--host 127.0.0.1] [--port 8000]``.
 
 ``--db`` is the queue file, or a database URL (``postgresql+psycopg://user@host:5432/db``) that many trainers
-write; ``--workers N`` serves from N processes, which share one GIF cache in the queue.
+write; ``--workers N`` serves from N processes, which share one GIF cache in the queue; each builds the GIFs
+of the next ``--prefetch`` windows in line (16; 0: none) before they are asked for.
 
 ``--task`` and ``--rubric`` state what good behaviour is and how to score a window for every run served, in
 place of what each run stored (``FeedbackConfig.task``, ``rubric``): for runs that stored none, or to say it
@@ -30,8 +31,7 @@ WEB_EXTRA = (
 
 
 def parse_args(argv: list[str] | None = None, prog: str = "python -m webui") -> dict[str, object]:
-    """The command line as ``Settings`` fields (only those given, so ``WEBUI_*`` variables fill the rest),
-    and ``task`` and ``rubric`` where given."""
+    """The command line as ``Settings`` fields (only those given, so ``WEBUI_*`` variables fill the rest)."""
     p = argparse.ArgumentParser(prog=prog, description=__doc__)
     p.add_argument(
         "--db",
@@ -54,6 +54,12 @@ def parse_args(argv: list[str] | None = None, prog: str = "python -m webui") -> 
         "FUNCTION(registry); repeatable",
     )
     p.add_argument("--frame-ms", type=int, help="GIF milliseconds per step, where the renderer sets none")
+    p.add_argument(
+        "--prefetch",
+        type=int,
+        metavar="N",
+        help="each process builds the GIFs of the next N windows ahead of demand (default 16; 0: none)",
+    )
     p.add_argument(
         "--task",
         help='what the agent should do, shown for every run in place of the run\'s own ("": none); '
@@ -85,7 +91,6 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
         print(f"{prog}: {WEB_EXTRA} ({e})", file=sys.stderr)
         return 2
     log_level = str(args.pop("log_level"))
-    task, rubric = (_stated(args.pop(k, None)) for k in ("task", "rubric"))  # create_app's, not Settings
     if args.get("renderers") and "" not in sys.path:  # a console script: import plug-ins from here too,
         sys.path.insert(0, os.getcwd())  # as `python -m webui` and uvicorn's module:app do
     try:
@@ -98,7 +103,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
 
     try:
         # In this process too: a bad plug-in or database stops here, once.
-        app = create_app(settings, task=task, rubric=rubric)
+        app = create_app(settings)
     except (PluginError, QueueFileError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
@@ -113,14 +118,9 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
         return 0
     app.state.queue.engine.dispose()  # each worker opens its own connections
     app.state.queue.fast_engine.dispose()
-    os.environ[WORKER_SETTINGS] = worker_settings(settings, task, rubric)  # the token stays out of ps
+    os.environ[WORKER_SETTINGS] = worker_settings(settings)  # the token stays out of ps
     uvicorn.run("webui.__main__:worker_app", factory=True, workers=settings.workers, **run)
     return 0
-
-
-def _stated(text: object) -> str | None:
-    """A ``--task`` or ``--rubric`` as shown: None where not given, else without surrounding blanks."""
-    return None if text is None else str(text).strip()
 
 
 def _plain(settings: Any) -> dict[str, Any]:
@@ -130,9 +130,9 @@ def _plain(settings: Any) -> dict[str, Any]:
     return values
 
 
-def worker_settings(settings: Any, task: str | None = None, rubric: str | None = None) -> str:
-    """What ``worker_app`` builds its app from, as JSON: the settings, and the ``--task`` and ``--rubric``."""
-    return json.dumps({"settings": _plain(settings), "task": task, "rubric": rubric})
+def worker_settings(settings: Any) -> str:
+    """What ``worker_app`` builds its app from: the settings, as JSON."""
+    return json.dumps({"settings": _plain(settings)})
 
 
 def worker_app() -> Any:
@@ -146,7 +146,7 @@ def worker_app() -> Any:
             f"worker_app is started by `python -m webui --workers N`, which sets {WORKER_SETTINGS}"
         )
     given = json.loads(raw)
-    return create_app(Settings(**given["settings"]), task=given["task"], rubric=given["rubric"])
+    return create_app(Settings(**given["settings"]))
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -3,7 +3,7 @@ stay thin."""
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request, Response
@@ -12,8 +12,8 @@ from starlette.concurrency import run_in_threadpool
 
 from labeller.render import NoRendererError
 from rp_callback.queue import AlreadyLabelledError, InvalidScoreError, UnknownRunError, UnknownWindowError
-from webui.deps import GifsDep, QueueDep, RunDep, SettingsDep, WriteLockDep, require_token
-from webui.intro import Intros
+from webui.deps import GifsDep, PrefetcherDep, QueueDep, RunDep, SettingsDep, WriteLockDep, require_token
+from webui.intro import Intros, RunIntro
 from webui.labellers import run_diagnostics, run_labellers
 from webui.schemas import (
     DiagnosticsOut,
@@ -33,6 +33,7 @@ from webui.schemas import (
     WindowId,
     WindowOut,
 )
+from webui.settings import Settings
 from webui.stats import page_stats
 
 router = APIRouter(prefix="/api", tags=["labelling"])
@@ -52,6 +53,17 @@ async def get_intros(request: Request) -> Intros:
 
 
 IntrosDep = Annotated[Intros, Depends(get_intros)]
+
+
+def _as_stated(intro: RunIntro, settings: Settings) -> RunIntro:
+    """The run's introduction as the page shows it: the server's ``task`` and ``rubric`` (``--task``,
+    ``--rubric``) in place of the run's own where they are set ("": none); what the run stored stays as it is.
+    """
+    return replace(
+        intro,
+        task=intro.task if settings.task is None else settings.task,
+        rubric=intro.rubric if settings.rubric is None else settings.rubric,
+    )
 
 
 def _unknown(window_id: int) -> HTTPException:
@@ -75,11 +87,13 @@ def next_window(
     settings: SettingsDep,
     run_id: RunDep,
     writes: WriteLockDep,
+    prefetcher: PrefetcherDep,
 ) -> NextOut:
     """Leases the most uncertain waiting window to the labeller (or returns the one they already hold).
 
-    Its GIF is made first: a window that cannot be shown goes back to the pool (nothing stored changes), is
-    listed in ``unshown`` with the reason, and the next one is offered instead.
+    Its GIF is made first (usually it was, ahead of demand: each lease wakes the prefetcher): a window that
+    cannot be shown goes back to the pool (nothing stored changes), is listed in ``unshown`` with the reason,
+    and the next one is offered instead.
     """
     unshown: list[Unshown] = []
     for _ in range(MAX_PASSED_OVER):
@@ -89,6 +103,7 @@ def next_window(
             )
         if window_id is None:
             break
+        prefetcher.wake()  # the line moved up by one
         try:
             view = gifs.view(window_id)
         except NoRendererError as e:
@@ -96,9 +111,9 @@ def next_window(
                 queue.release(window_id, body.labeller)
             unshown.append(Unshown(id=window_id, detail=str(e)))
             continue
-        intro = intros.run(view.run_id)
+        intro = _as_stated(intros.run(view.run_id), settings)
         window = WindowOut(
-            **asdict(view),
+            **asdict(replace(view, task=intro.task or None)),
             gif_url=f"/api/windows/{window_id}/gif",
             rubric=intro.rubric or None,
             examples=len(intro.examples),
@@ -215,10 +230,12 @@ RunId = Annotated[int, FastPath(ge=0, le=2**63 - 1, description="a run id, as a 
 @router.get(
     "/runs/{run_id}", responses={**NOT_FOUND, **MALFORMED}, summary="A run's task, rubric and examples"
 )
-def run_intro(run_id: RunId, queue: QueueDep, intros: IntrosDep, served: RunDep) -> RunOut:
+def run_intro(
+    run_id: RunId, queue: QueueDep, intros: IntrosDep, served: RunDep, settings: SettingsDep
+) -> RunOut:
     """What a labeller is told before scoring the run's windows: what good behaviour is, how to score a
     window, and example windows with the score each deserves."""
-    intro = _served_run(run_id, served, intros)
+    intro = _as_stated(_served_run(run_id, served, intros), settings)
     row = next((r for r in queue.runs() if r.id == run_id), None)
     return RunOut(
         id=run_id,

@@ -1,4 +1,4 @@
-"""The app factory: one FastAPI app over the SQLite queue file the trainer writes."""
+"""The app factory: one FastAPI app over the queue the trainers write (a SQLite file or a database server)."""
 
 from __future__ import annotations
 
@@ -6,24 +6,23 @@ import logging
 import threading
 from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
-from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
+from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from labeller.renderers import RendererPlugin, RendererRegistry, load_entry_points, load_plugin
 from rp_callback import __version__
 from rp_callback.queue import FeedbackQueue, QueueUnavailableError
 from webui.api import router
-from webui.deps import SettingsDep
-from webui.gifs import GifStore, WindowView
-from webui.intro import Intros, RunIntro
+from webui.deps import SettingsDep, served_run
+from webui.gifs import GifStore, Prefetcher
+from webui.intro import Intros
 from webui.settings import Settings
 
 HERE = Path(__file__).parent
@@ -77,34 +76,47 @@ class _TooLarge(Exception):
     pass
 
 
-class StatedGifStore(GifStore):
-    """The GIF store, whose windows show ``task`` (``--task``) in place of their run's own where it is not None
-    ("": no task)."""
+class InFlight:
+    """How many HTTP requests the process is serving (``CountInFlight`` counts them), so background work (the
+    GIF prefetcher) can wait for a moment with none."""
 
-    def __init__(self, *args: Any, task: str | None = None, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.task = task
+    def __init__(self) -> None:
+        self._n = 0
+        self._lock = threading.Lock()
+        self._idle = threading.Event()
+        self._idle.set()
 
-    def view(self, window_id: int) -> WindowView:
-        view = super().view(window_id)
-        return view if self.task is None else replace(view, task=self.task or None)
+    def enter(self) -> None:
+        with self._lock:
+            self._n += 1
+            self._idle.clear()
+
+    def leave(self) -> None:
+        with self._lock:
+            self._n -= 1
+            if self._n == 0:
+                self._idle.set()
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Waits up to ``timeout`` seconds for no request in flight; True if there is none."""
+        return self._idle.wait(timeout)
 
 
-class StatedIntros(Intros):
-    """The run introductions, with ``task`` and ``rubric`` (``--task``, ``--rubric``) in place of each run's own
-    where they are not None ("": none); what the run stored is left as it is."""
+class CountInFlight:
+    """Counts each HTTP request in ``in_flight`` while it is served."""
 
-    def __init__(self, gifs: GifStore, task: str | None = None, rubric: str | None = None) -> None:
-        super().__init__(gifs)
-        self.task, self.rubric = task, rubric
+    def __init__(self, app: ASGIApp, in_flight: InFlight) -> None:
+        self.app, self.in_flight = app, in_flight
 
-    def run(self, run_id: int) -> RunIntro:
-        intro = super().run(run_id)
-        return replace(
-            intro,
-            task=intro.task if self.task is None else self.task,
-            rubric=intro.rubric if self.rubric is None else self.rubric,
-        )
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        self.in_flight.enter()
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.in_flight.leave()
 
 
 def readable_errors(errors: list[dict]) -> tuple[str, list[dict]]:
@@ -150,28 +162,26 @@ def renderer_registry(settings: Settings, renderers: Sequence[RendererPlugin] = 
     return registry
 
 
-def create_app(
-    settings: Settings,
-    renderers: Sequence[RendererPlugin] = (),
-    task: str | None = None,
-    rubric: str | None = None,
-) -> FastAPI:
+def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> FastAPI:
     """The labelling app: page, JSON API (documented at ``/docs``) and static files.
 
     Opens the queue at ``settings.db`` (WAL, busy timeout; created if missing unless ``create_db`` is off), so
     the web server may start before the trainer. ``renderers``: plug-in functions called with the renderer
-    registry, as ``--renderer module:function`` is (``renderer_registry``). ``task`` and ``rubric``
-    (``--task``, ``--rubric``): shown for every run served in place of the run's own, which stays stored as it
-    is; None: each run's own, "": none.
+    registry, as ``--renderer module:function`` is (``renderer_registry``). While the app runs (its lifespan),
+    a thread builds the GIFs of the next ``settings.prefetch`` windows ahead of demand (``Prefetcher``).
     """
     registry = renderer_registry(settings, renderers)
     queue = FeedbackQueue(settings.db, create=settings.create_db)
 
     @asynccontextmanager
-    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        yield
-        queue.engine.dispose()  # close pooled connections, so the WAL is checkpointed on the way out
-        queue.fast_engine.dispose()
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.prefetcher.start()
+        try:
+            yield
+        finally:
+            await run_in_threadpool(app.state.prefetcher.stop)
+            queue.engine.dispose()  # close pooled connections, so the WAL is checkpointed on the way out
+            queue.fast_engine.dispose()
 
     app = FastAPI(
         title="Trajectory feedback labeller",
@@ -183,19 +193,26 @@ def create_app(
     app.state.queue = queue
     app.state.run_ids = {}
     app.state.write_lock = threading.Lock()
-    app.state.gifs = StatedGifStore(
+    app.state.gifs = GifStore(
         queue,
         registry,
         frame_ms=settings.frame_ms,
         last_frame_ms=settings.last_frame_ms,
         memory_items=settings.gif_memory_items,
         write_lock=app.state.write_lock,
-        task=task,
     )
-    app.state.intros = StatedIntros(app.state.gifs, task, rubric)
+    app.state.intros = Intros(app.state.gifs)
+    in_flight = InFlight()
+    app.state.prefetcher = Prefetcher(
+        app.state.gifs,
+        settings.prefetch,
+        scope=lambda: served_run(settings, queue, app.state.run_ids),
+        idle=in_flight.wait_idle,
+    )
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(QueueUnavailableError, _queue_unavailable)
     app.add_middleware(BodyLimit)
+    app.add_middleware(CountInFlight, in_flight=in_flight)
     app.include_router(router)
     app.mount("/static", StaticFiles(directory=HERE / "static"), name="static")
     templates = Jinja2Templates(directory=HERE / "templates")

@@ -1,4 +1,4 @@
-"""FastAPI dependencies: the app's queue, GIF store and settings, the run scope, and the token check.
+"""FastAPI dependencies: the app's queue, GIF store, prefetcher and settings, the run scope, and the token check.
 
 They are ``async`` because they only read the app's state: FastAPI runs a plain ``def`` dependency in its
 thread pool, one hop per dependency per request, which shows up in latency with many labellers at once.
@@ -14,7 +14,7 @@ from fastapi import Depends, Header, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
 from rp_callback.queue import FeedbackQueue
-from webui.gifs import GifStore
+from webui.gifs import GifStore, Prefetcher
 from webui.settings import Settings
 
 NO_RUN = 0  # run ids start at 1: a scope that matches nothing (the named run does not exist yet)
@@ -35,6 +35,11 @@ async def get_gifs(request: Request) -> GifStore:
     return request.app.state.gifs
 
 
+async def get_prefetcher(request: Request) -> Prefetcher:
+    """The app's GIF prefetcher (``webui.gifs.Prefetcher``), woken after each lease."""
+    return request.app.state.prefetcher
+
+
 async def get_write_lock(request: Request) -> threading.Lock:
     """The lock the app's writes to the queue take, one at a time.
 
@@ -48,23 +53,32 @@ SettingsDep = Annotated[Settings, Depends(get_settings)]
 WriteLockDep = Annotated[threading.Lock, Depends(get_write_lock)]
 QueueDep = Annotated[FeedbackQueue, Depends(get_queue)]
 GifsDep = Annotated[GifStore, Depends(get_gifs)]
+PrefetcherDep = Annotated[Prefetcher, Depends(get_prefetcher)]
 
 
 def _run_id(queue: FeedbackQueue, name: str) -> int | None:
     return next((r.id for r in queue.runs() if r.name == name), None)
 
 
-async def run_scope(request: Request, settings: SettingsDep, queue: QueueDep) -> int | None:
-    """The run id the app serves: None for every run, ``NO_RUN`` while ``settings.run`` does not exist yet."""
+def served_run(settings: Settings, queue: FeedbackQueue, known: dict[str, int]) -> int | None:
+    """The run id the app serves: None for every run, ``NO_RUN`` while ``settings.run`` does not exist yet.
+    ``known``: the app's run ids by name, filled in here (a run's id never changes once it exists)."""
     if settings.run is None:
         return None
-    known: dict[str, int] = request.app.state.run_ids  # a run's id never changes once it exists
     if settings.run not in known:
-        run_id = await run_in_threadpool(_run_id, queue, settings.run)
+        run_id = _run_id(queue, settings.run)
         if run_id is None:
             return NO_RUN
         known[settings.run] = run_id
     return known[settings.run]
+
+
+async def run_scope(request: Request, settings: SettingsDep, queue: QueueDep) -> int | None:
+    """The run id the app serves (``served_run``); reads the queue only until the run's id is known."""
+    known: dict[str, int] = request.app.state.run_ids
+    if settings.run is None or settings.run in known:
+        return served_run(settings, queue, known)
+    return await run_in_threadpool(served_run, settings, queue, known)
 
 
 RunDep = Annotated[int | None, Depends(run_scope)]

@@ -2,13 +2,17 @@
 every web worker serves the one GIF built once.
 
 Also what the page shows about a window (``view``), read through the queue's API (``window_meta``,
-``run_config``) like everything else the page reads.
+``run_config``) like everything else the page reads, and the ``Prefetcher`` that builds the GIFs of the
+windows next in line before anyone asks for them.
 """
 
 from __future__ import annotations
 
+import logging
+import random
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -16,6 +20,8 @@ from labeller.render import NoRendererError, RenderRequest, draw_gif, real_state
 from labeller.renderers import Renderer, RendererRegistry
 from rp_callback.capture import ENV
 from rp_callback.queue import FeedbackQueue, UnknownWindowError, WindowMeta
+
+log = logging.getLogger("webui")
 
 
 @dataclass(frozen=True)
@@ -74,12 +80,30 @@ class GifStore:
         self.failed: dict[int, str] = {}
         self._memory: OrderedDict[int, _Built] = OrderedDict()
         self._configs: dict[int, dict[str, Any]] = {}
+        self._keys: set[str] = set()
         self._lock = threading.Lock()
         self._write_lock = write_lock or threading.Lock()
 
     def key(self, renderer: Renderer) -> str:
         """The cache key of GIFs that ``renderer`` builds with this store's playback."""
         return f"{renderer.name}@{self.frame_ms}/{self.last_frame_ms}ms"
+
+    @property
+    def keys(self) -> frozenset[str]:
+        """The cache keys of the GIFs this store has built or found so far (one per renderer it drew with)."""
+        with self._lock:
+            return frozenset(self._keys)
+
+    def prefetch(self, window_id: int) -> bool:
+        """Builds and stores the window's GIF if no process has yet (else reads it), as a first request would,
+        so the request finds it cached; True if the window can be shown. A window that cannot be shown is
+        recorded in ``failed`` with the reason, and one that is gone is passed over: neither raises.
+        """
+        try:
+            self._get(window_id)
+        except (NoRendererError, UnknownWindowError):
+            return False
+        return True
 
     def in_memory(self, window_id: int) -> bytes | None:
         """The GIF if it is in memory, else None; never does I/O (safe on the event loop)."""
@@ -162,6 +186,8 @@ class GifStore:
         kind = meta.render_kind or ENV
         renderer = self.renderers.renderer_for(kind, meta.env_id, meta.has_render_states)
         key = self.key(renderer)
+        with self._lock:
+            self._keys.add(key)
         if meta.gif_key == key:
             cached = self.queue.cached_gif(window_id, key)  # built by this worker or another
             if cached is not None:
@@ -192,3 +218,86 @@ class GifStore:
     def _store(self, window_id: int, key: str, built: _Built) -> None:
         with self._write_lock:
             self.queue.store_gif(window_id, key, built.gif, built.legend, built.context_frames)
+
+
+class Prefetcher:
+    """Builds the GIFs of the windows next in line before they are asked for, in a daemon thread, so that a
+    lease finds its window's GIF cached instead of building it while the labeller waits.
+
+    Each pass reads the next ``count`` windows in lease order (``FeedbackQueue.upcoming``: the windows
+    ``next_window`` would lease, of the run served) that have no GIF cached under a key of this store, and
+    builds each (``GifStore.prefetch``). A pass runs when woken (``wake``: the page wakes it after each lease)
+    and every ``interval`` seconds (windows the trainers enqueued, leases that ran out). It builds only while
+    the process serves no request (``idle``), so requests never wait on it; the write lock it shares with the
+    requests is held only for the cache write, never while building. Several processes may prefetch the same
+    windows: each goes through a pass's windows in an order of its own, reads a window's cache state just
+    before building it, and the first GIF stored for a key is the one kept, so a window built twice at once
+    costs a build and changes nothing. A window that cannot be shown is recorded in the store's ``failed``
+    and left out from then on; an error of the queue is logged and the next pass tries again.
+
+    Args:
+        gifs: the app's GIF store (its queue, renderers and cache).
+        count: how many windows ahead to look (0: the thread is never started).
+        scope: the run id served (None: every run), asked at each pass (the run may appear later).
+        idle: waits up to the given seconds for the process to serve no request; True once it serves none.
+        interval: seconds between passes when nothing wakes it.
+    """
+
+    def __init__(
+        self,
+        gifs: GifStore,
+        count: int,
+        scope: Callable[[], int | None] = lambda: None,
+        idle: Callable[[float], bool] = lambda _seconds: True,
+        interval: float = 0.25,
+    ) -> None:
+        self.gifs, self.count, self.scope, self.idle, self.interval = gifs, count, scope, idle, interval
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._order = random.Random()
+
+    def start(self) -> None:
+        """Starts the thread (not when ``count`` is 0, nor a second one while it runs)."""
+        if self.count > 0 and self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="gif-prefetch", daemon=True)
+            self._thread.start()
+
+    def wake(self) -> None:
+        """Asks for a pass now (the windows next in line have changed); returns at once."""
+        self._wake.set()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Stops the thread after the build in progress, waiting up to ``timeout`` seconds for it."""
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def run_once(self) -> int:
+        """One pass: builds the GIFs of the next ``count`` windows that have none cached; returns how many it
+        made ready."""
+        ids = self.gifs.queue.upcoming(
+            self.count, self.scope(), exclude=list(self.gifs.failed), without_gif_key=self.gifs.keys
+        )
+        self._order.shuffle(ids)
+        ready = 0
+        for window_id in ids:
+            while not self.idle(0.05):
+                if self._stop.is_set():
+                    return ready
+            if self._stop.is_set():
+                return ready
+            ready += self.gifs.prefetch(window_id)
+        return ready
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.clear()  # a wake from here on (a lease during the pass) asks for another pass
+            try:
+                self.run_once()
+            except Exception as e:  # the queue's database away, say: the next pass tries again
+                log.warning("GIF prefetch pass failed (the next one tries again): %s", e)
+            self._wake.wait(self.interval)

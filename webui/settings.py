@@ -57,6 +57,23 @@ class Settings(BaseSettings):
     poll_seconds: float = Field(
         2.0, gt=0, description="page: wait before asking again when nothing is queued"
     )
+    prefetch: int = Field(
+        16,
+        ge=0,
+        le=1000,
+        description="GIFs built ahead of demand: each server process builds those of the next this many "
+        "windows in lease order while it serves no request (0: each is built when first asked for)",
+    )
+    task: str | None = Field(
+        None,
+        description="what the agent should do, shown for every run in place of the run's own, which stays "
+        'stored as it is (None: each run\'s own; "": none)',
+    )
+    rubric: str | None = Field(
+        None,
+        description="how to score a window, shown for every run in place of the run's own "
+        '(None: each run\'s own; "": none)',
+    )
 
     workers: int = Field(
         1,
@@ -64,6 +81,11 @@ class Settings(BaseSettings):
         le=64,
         description="server processes (uvicorn workers); they share the GIF cache in the queue",
     )
+
+    @field_validator("task", "rubric")
+    @classmethod
+    def _stated_without_blanks(cls, value: str | None) -> str | None:
+        return None if value is None else value.strip()
 
     @field_validator("db", mode="before")
     @classmethod

@@ -2,6 +2,7 @@
 
     python -m benchmarks.web_bench [--windows 100] [--clients 16] [--rounds 40] [--max-seconds 30]
     python -m benchmarks.web_bench --runs paced --workers 2 --db postgresql+psycopg://.../bench --out x.json
+    python -m benchmarks.web_bench --runs paced --workers 2 --cold --prefetch 0 --out x.json
 
 1. GIF build: render + encode of a 10-step four-rooms window (goal <= 20 ms), and a first request through the
    GIF store (database read, build, cache write).
@@ -14,7 +15,10 @@
    All are several times faster than a person. Bounded by ``--rounds`` per client and ``--max-seconds``.
 
 ``--workers N`` serves with N processes; ``--db URL`` puts each latency run's queue on that PostgreSQL database
-(emptied first: give it one of its own) instead of a SQLite file; ``--runs`` picks the latency runs.
+(emptied first: give it one of its own) instead of a SQLite file; ``--runs`` picks the latency runs. Each run
+asks for every window's GIF once before its labellers start, so all are built; with ``--cold`` none is, as
+when windows come straight from a trainer, and the server builds each ahead of demand (its prefetcher,
+``--prefetch N``: passed to the server; default the server's) or, with ``--prefetch 0``, when leased.
 
 The load generator shares the machine with the server; ``machine.loadavg`` says how busy it was.
 
@@ -122,13 +126,19 @@ def _free_port() -> int:
 
 
 def start_server(
-    db: str | Path, port: int | None = None, timeout: float = 60.0, workers: int = 1
+    db: str | Path,
+    port: int | None = None,
+    timeout: float = 60.0,
+    workers: int = 1,
+    prefetch: int | None = None,
 ) -> tuple[subprocess.Popen[bytes], str]:
     """Starts ``python -m webui`` on loopback over ``db`` (a file or a database URL) with ``workers``
-    processes, and waits until it answers; returns it and its URL."""
+    processes (and ``--prefetch``, where given), and waits until it answers; returns it and its URL."""
     port = port or _free_port()
     url = f"http://127.0.0.1:{port}"
     command = [sys.executable, "-m", "webui", "--db", str(db), "--port", str(port), "--renderer", RENDERERS]
+    if prefetch is not None:
+        command += ["--prefetch", str(prefetch)]
     server = subprocess.Popen(
         [*command, "--workers", str(workers)],
         stdout=subprocess.DEVNULL,
@@ -223,18 +233,20 @@ def bench_latency(
     think_s: float = 0.0,
     jitter: bool = False,
     workers: int = 1,
+    prefetch: int | None = None,
+    cold: bool = False,
 ) -> dict[str, Any]:
-    """Starts ``python -m webui`` on loopback, warms every GIF, then runs the labellers."""
+    """Starts ``python -m webui`` on loopback, builds every GIF (not when ``cold``), then runs the labellers."""
     queue = empty_queue(db)
     ids = queue.enqueue(
         queue.ensure_run("latency-bench", env_id="FourRooms-v0", label_budget=len(windows)),
         windows,
         list(np.linspace(1, 0, len(windows))),
     )
-    server, url = start_server(db, workers=workers)
+    server, url = start_server(db, workers=workers, prefetch=prefetch)
     try:
         with httpx.Client(base_url=url, timeout=10) as c:
-            for i in ids:  # cached from here on (in the queue; and in memory by the worker that built it)
+            for i in [] if cold else ids:  # cached from here on (in the queue; in memory where built)
                 c.get(f"/api/windows/{i}/gif").raise_for_status()
         processes = [server.pid, *_children(server.pid)]
         cpu0, t0 = sum(map(_cpu_seconds, processes)), time.perf_counter()
@@ -248,6 +260,8 @@ def bench_latency(
     out.update(
         database=queue.dialect,
         workers=workers,
+        prefetch="server default" if prefetch is None else prefetch,
+        gifs_built_first=not cold,
         clients=clients,
         seconds=round(seconds, 2),
         requests=requests,
@@ -266,6 +280,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--max-seconds", type=float, default=30.0, help="limit on each latency run")
     p.add_argument("--workers", type=int, default=1, help="server processes")
     p.add_argument("--db", help="a PostgreSQL database URL for the latency runs' queue (emptied first)")
+    p.add_argument("--prefetch", type=int, metavar="N", help="the server's --prefetch (default: its own)")
+    p.add_argument(
+        "--cold", action="store_true", help="latency runs: no GIF is built before the labellers start"
+    )
     p.add_argument(
         "--runs", nargs="+", choices=("burst", "paced", "paced_jittered"), help="latency runs (all)"
     )
@@ -287,6 +305,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 think_s=think / 1000,
                 jitter=jitter,
                 workers=a.workers,
+                prefetch=a.prefetch,
+                cold=a.cold,
             )
             for k, (name, (rounds, think, jitter)) in enumerate(runs.items())
             if a.runs is None or name in a.runs

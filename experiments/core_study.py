@@ -129,9 +129,11 @@ def _finished(args: Args) -> dict[str, Any] | None:
     if not done.is_file():
         return None
     summary: dict[str, Any] = json.loads(done.read_text())
-    # a run from before layouts existed was on layout 0
+    # A setting added since the run was made is at its default there (a new option starts off, so its default
+    # is what older runs did): a run from before layouts existed was on layout 0.
+    defaults = {f.name: f.default for f in dataclasses.fields(Args) if f.default is not dataclasses.MISSING}
     mine = {**dataclasses.asdict(args), "db": describe(args.db)}  # as four_rooms writes it
-    same = {"layout": 0, **summary["args"]} == json.loads(json.dumps(mine))
+    same = json.loads(json.dumps({**defaults, **summary["args"]})) == json.loads(json.dumps(mine))
     return summary if same else None
 
 

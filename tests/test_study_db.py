@@ -91,3 +91,17 @@ def test_the_offline_study_keeps_its_scored_windows_as_a_dataset(tmp_path):
     assert "observation_space" in data.meta["config"]  # so `python -m rp_callback.dataset fit` can use it
     with pytest.raises(SystemExit, match=r"already holds run\(s\) \['dense-s0'\]"):
         study_offline.main(argv)
+
+
+def test_reuse_takes_a_run_from_before_a_setting_existed_and_not_one_with_another_value(tmp_path):
+    import json
+
+    args = core_study._job_args(("c", 0, {"steps": 2048, "runs": str(tmp_path)}, True))
+    run = tmp_path / args.name
+    run.mkdir()
+    older = {k: v for k, v in dataclasses.asdict(args).items() if k not in ("return_fraction", "layout")}
+    (run / "summary.json").write_text(json.dumps({"args": older, "success": 1.0}))
+    assert core_study._finished(args) == {"args": older, "success": 1.0}  # the new settings at their defaults
+    other = {**older, "return_fraction": 0.25}
+    (run / "summary.json").write_text(json.dumps({"args": other, "success": 1.0}))
+    assert core_study._finished(args) is None  # made with another value: run again

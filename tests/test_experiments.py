@@ -191,6 +191,7 @@ def _study_outputs_ok(out, conditions):
         ("study_gate", ["random-b200", "threshold-0.03"]),
         ("study_scorer", ["noisy-1", "thr-report-mean"]),
         ("study_episode", ["episodes-b100"]),
+        ("study_fewer", ["b100-explore", "panel-return"]),
     ],
 )
 def test_study_quick_runs_write_their_outputs(tmp_path, module, conditions):

@@ -19,6 +19,7 @@
 asks for every window's GIF once before its labellers start, so all are built; with ``--cold`` none is, as
 when windows come straight from a trainer, and the server builds each ahead of demand (its prefetcher,
 ``--prefetch N``: passed to the server; default the server's) or, with ``--prefetch 0``, when leased.
+``gifs_ready_when_leased`` says what share of the scored windows had their GIF stored before their lease.
 
 The load generator shares the machine with the server; ``machine.loadavg`` says how busy it was.
 
@@ -52,6 +53,7 @@ from rp_callback.db import SCHEMA_TABLE, is_url
 from rp_callback.queue import FeedbackQueue
 from rp_callback.window import Window
 from webui.gifs import GifStore
+from webui.settings import Settings
 
 RESULTS = Path(__file__).parent / "results" / "web.json"
 RENDERERS = "experiments.renderers:register"  # the four-rooms renderer, as `make demo` passes it
@@ -224,6 +226,22 @@ def empty_queue(db: str | Path) -> FeedbackQueue:
     return FeedbackQueue(db)
 
 
+def ready_when_leased(queue: FeedbackQueue) -> float:
+    """The share of the labelled windows whose GIF was stored before they were leased (built ahead of demand,
+    or before the run), rather than while their lease waited for it."""
+    lease = Settings.model_fields["lease_seconds"].default  # the server's: leased at lease_expires - lease
+    with queue.engine.connect() as conn:
+        total, ready = conn.execute(
+            text(
+                "SELECT COUNT(*), COALESCE(SUM(CASE WHEN g.created_at < w.lease_expires - :lease THEN 1 "
+                "ELSE 0 END), 0) FROM windows AS w JOIN gifs AS g ON g.window_id = w.id "
+                "WHERE w.status = 'labelled'"
+            ),
+            {"lease": lease},
+        ).one()
+    return round(int(ready) / max(int(total), 1), 3)
+
+
 def bench_latency(
     windows: list[Window],
     db: str | Path,
@@ -256,6 +274,7 @@ def bench_latency(
         server.terminate()
         server.wait(15)
     out: dict[str, Any] = {k: summary(v) for k, v in lat.items() if v}
+    out["gifs_ready_when_leased"] = ready_when_leased(queue)
     requests = sum(len(v) for v in lat.values())
     out.update(
         database=queue.dialect,

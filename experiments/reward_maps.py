@@ -47,6 +47,14 @@ def potential_map(model: RewardModel, env: FourRoomsEnv) -> np.ndarray:
     return out
 
 
+def map_corr(model: RewardModel, env: FourRoomsEnv) -> float:
+    """The correlation of the model's Phi with the true potential (minus the BFS distance) over every free cell:
+    how well the model knows the whole map, whichever windows it was fit on."""
+    phi = potential_map(model, env)
+    ok = ~np.isnan(phi)
+    return float(np.corrcoef(phi[ok], -env.dist[ok].astype(float))[0, 1])
+
+
 def run(a: MapArgs) -> dict[str, Any]:
     torch.set_num_threads(1)
     env = FourRoomsEnv(layout=a.layout)
@@ -62,17 +70,15 @@ def run(a: MapArgs) -> dict[str, Any]:
                 labels.add(w, scorer.score(w))  # type: ignore[arg-type]
             model = RewardModel(env.observation_space, env.action_space, RewardNetConfig(), seed=seed)
             fit = fit_reward_model(model, *labels.batch(), np.random.default_rng(seed))
-            phi = potential_map(model, env)
-            ok = ~np.isnan(truth)
             rows.append(
                 {
                     "windows": n,
                     "seed": seed,
-                    "corr_with_true_potential": float(np.corrcoef(phi[ok], truth[ok])[0, 1]),
+                    "corr_with_true_potential": map_corr(model, env),
                     "val_loss": fit["val_loss"],
                 }
             )
-            maps.setdefault(n, phi)
+            maps.setdefault(n, potential_map(model, env))
     out = Path(a.out)
     summary = {
         "settings": asdict(a),

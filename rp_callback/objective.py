@@ -175,6 +175,8 @@ def _pooled(maps: dict[str, tuple[float, float]], counts: dict[str, int]) -> dic
     together from fit to fit; with it the pooled scale is the average labeller's, and a run with one
     labeller is fit exactly as without calibration.
     """
+    if len(maps) == 1:  # exactly the identity (a weighted mean of one slope may round off it)
+        return {k: (1.0, 0.0) for k in maps}
     n = sum(counts.values())
     a_mean = sum(counts[k] * a for k, (a, _) in maps.items()) / n
     b_mean = sum(counts[k] * b for k, (_, b) in maps.items()) / n

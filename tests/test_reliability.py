@@ -23,7 +23,9 @@ def _db(backend, request, tmp_path, name):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_trainer_survives_sigkill_at_random_moments_and_every_crash_point(tmp_path, backend, request):
-    random_kills = 4 if backend == "sqlite" else 1  # the benchmark's loop does 10 (python -m benchmarks.reliability)
+    random_kills = (
+        4 if backend == "sqlite" else 1
+    )  # the benchmark's loop does 10 (python -m benchmarks.reliability)
     db = None if backend == "sqlite" else _db(backend, request, tmp_path, "")
     r = reliability.kill_trainer(tmp_path / "run", random_kills=random_kills, db=db)
     assert r["kills"] >= random_kills + len(reliability.CRASH_POINTS)

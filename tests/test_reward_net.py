@@ -7,7 +7,7 @@ from gymnasium import spaces
 from experiments.envs import FourRoomsEnv
 from labeller.scorer import SimulatedScorer
 from rp_callback.config import RewardNetConfig, score_to_target
-from rp_callback.reward_net import RewardModel, check_spaces
+from rp_callback.reward_net import STILL_RAW_INIT, RewardModel, check_spaces
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.window import stack_windows
 
@@ -65,7 +65,8 @@ def test_a_still_cost_is_learned_from_a_labeller_who_scores_standing_still_as_ba
     for m in (plain, still):
         fit_reward_model(m, *labels.batch(), np.random.default_rng(0))
     cost = still.still_cost().detach()
-    assert plain.still_cost() is None and bool((cost > 0.01).all())  # bumps cost something
+    start = torch.nn.functional.softplus(torch.tensor(STILL_RAW_INIT))
+    assert plain.still_cost() is None and bool((cost > 1.1 * start).all())  # every member learnt bumps cost
     s = np.array([[28, 1, 11, 27]], dtype=np.float32) / 30
     assert plain.agent_reward(s, np.array([1]), s)[0] == 0.0
     paid = still.agent_reward(s, np.array([1]), s)[0]

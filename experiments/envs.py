@@ -21,6 +21,7 @@ import numpy as np
 from gymnasium import spaces
 
 Truth = Literal["progress", "dijkstra"]
+ObsKind = Literal["vector", "pixels"]
 Cell = tuple[int, int]
 
 SIZE = 30
@@ -32,6 +33,7 @@ MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)], dtype=np.int64)
 ROOM_NAMES = ("top-left", "top-right", "bottom-left", "bottom-right")
 MIN_ROOM = 7  # a generated room is at least this many cells high and wide
 MIN_DISTANCE = 36  # a generated start is at least this many moves from the goal (the report's is 43)
+AGENT_RGB = (220, 50, 40)  # the agent's colour in a frame and a pixel observation
 
 
 @dataclass(frozen=True)
@@ -188,7 +190,10 @@ def bfs_distances(walls: np.ndarray, goal: tuple[int, int]) -> np.ndarray:
 class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
     """A 30x30 four-rooms map with a sparse reward: the report's (``layout=0``) or a generated one.
 
-    Observation: ``(agent_row, agent_col, goal_row, goal_col) / 30``, float32 of shape (4,).
+    Observation (``obs``): ``"vector"``, ``(agent_row, agent_col, goal_row, goal_col) / 30``, float32 of shape
+    (4,); or ``"pixels"``, the map from above as uint8 RGB of shape (30 * pixel_scale, 30 * pixel_scale, 3),
+    the frame ``render`` draws at ``pixel_scale`` pixels a cell (walls grey, goal green, agent red). The
+    default scale 2 gives 60x60, which SB3's ``CnnPolicy`` takes (its Nature CNN needs 36x36 at least).
     Actions: Discrete(4), moves 0 row-1, 1 row+1, 2 col-1, 3 col+1; a move into a wall stays put.
     Reward: 1 on entering the goal (the episode terminates), else 0. After ``max_steps`` steps the episode is
     truncated (gymnasium ``truncated``, not a terminal state).
@@ -211,6 +216,8 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
         cell_pixels: side of one cell in a rendered frame.
         layout: the map, ``four_rooms_layout(layout)``: 0 the report's, n > 0 generated from seed n. Its
             walls, goal and start are ``walls``, ``goal`` and ``start``; ``rooms`` is the ``Layout``.
+        obs: the observation, ``"vector"`` or ``"pixels"`` (above).
+        pixel_scale: pixels a cell in a ``"pixels"`` observation.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
@@ -222,9 +229,15 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
         render_mode: str | None = None,
         cell_pixels: int = 8,
         layout: int = 0,
+        obs: ObsKind = "vector",
+        pixel_scale: int = 2,
     ) -> None:
         if truth not in ("progress", "dijkstra"):
             raise ValueError(f"truth must be 'progress' or 'dijkstra', got {truth!r}")
+        if obs not in ("vector", "pixels"):
+            raise ValueError(f"obs must be 'vector' or 'pixels', got {obs!r}")
+        if isinstance(pixel_scale, bool) or not isinstance(pixel_scale, int | np.integer) or pixel_scale < 1:
+            raise ValueError(f"pixel_scale must be an int >= 1 (pixels a cell), got {pixel_scale!r}")
         self.truth = truth
         self.max_steps = max_steps
         self.render_mode = render_mode
@@ -236,19 +249,39 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
         self.start = self.rooms.start
         self.dist = bfs_distances(self.walls, self.goal)
         self.d_max = int(self.dist.max())
-        self.observation_space = spaces.Box(0.0, 1.0, shape=(4,), dtype=np.float32)
+        self.obs_kind = obs
+        self.pixel_scale = int(pixel_scale)
+        if obs == "pixels":
+            side = SIZE * self.pixel_scale
+            self.observation_space = spaces.Box(0, 255, shape=(side, side, 3), dtype=np.uint8)
+            # The map without the agent, drawn once: a step's picture is a copy with the agent's cell painted.
+            self._background = draw_four_rooms(self.walls, self.goal, None, self.pixel_scale)
+        else:
+            self.observation_space = spaces.Box(0.0, 1.0, shape=(4,), dtype=np.float32)
         self.action_space = spaces.Discrete(4)
         self._pos = self.start
         self._steps = 0
 
     def free_cells(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every free cell, (n, 2) int64 in row order, and the observation an agent there sees, (n, 4) float32."""
+        """Every free cell, (n, 2) int64 in row order, and the observation an agent there sees: (n, 4) float32,
+        or (n, *observation_space.shape) uint8 for ``obs="pixels"``."""
         cells = np.argwhere(~self.walls)
+        if self.obs_kind == "pixels":
+            return cells, np.stack([self._pixels((int(r), int(c))) for r, c in cells])
         obs = np.concatenate([cells, np.tile(self.goal, (len(cells), 1))], axis=1).astype(np.float32) / SIZE
         return cells, obs
 
     def _obs(self) -> np.ndarray:
+        if self.obs_kind == "pixels":
+            return self._pixels(self._pos)
         return np.array([*self._pos, *self.goal], dtype=np.float32) / SIZE
+
+    def _pixels(self, cell: Cell) -> np.ndarray:
+        """The pixel observation of the agent at ``cell``: the map's picture with that cell painted."""
+        img = self._background.copy()
+        k = self.pixel_scale
+        img[cell[0] * k : (cell[0] + 1) * k, cell[1] * k : (cell[1] + 1) * k] = AGENT_RGB
+        return img
 
     def _info(self, progress: float = 0.0) -> dict[str, Any]:
         d = int(self.dist[self._pos])
@@ -290,13 +323,14 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
 
 
 def draw_four_rooms(
-    walls: np.ndarray, goal: tuple[int, int], agent: tuple[int, int], cell_pixels: int = 8
+    walls: np.ndarray, goal: tuple[int, int], agent: tuple[int, int] | None, cell_pixels: int = 8
 ) -> np.ndarray:
-    """An RGB frame of the map: (rows * cell_pixels, cols * cell_pixels, 3) uint8."""
+    """An RGB frame of the map: (rows * cell_pixels, cols * cell_pixels, 3) uint8 (no agent where None)."""
     img = np.full((*walls.shape, 3), 245, dtype=np.uint8)
     img[walls] = (60, 60, 70)
     img[goal] = (40, 170, 60)
-    img[agent] = (220, 50, 40)
+    if agent is not None:
+        img[agent] = AGENT_RGB
     return np.kron(img, np.ones((cell_pixels, cell_pixels, 1), dtype=np.uint8))
 
 
@@ -321,16 +355,22 @@ def register_envs() -> None:
 
 
 def random_walk_windows(
-    n: int, window_len: int = 10, seed: int = 0, truth: Truth = "progress", layout: int = 0
+    n: int,
+    window_len: int = 10,
+    seed: int = 0,
+    truth: Truth = "progress",
+    layout: int = 0,
+    obs: ObsKind = "vector",
 ) -> list[Any]:
     """``n`` windows of uniformly random moves, each from a random free cell of four rooms' ``layout``.
 
     Cut by the same ``WindowBuffer`` a training run uses, with truth and render states: data for tests,
-    benchmarks and offline fits that covers the whole map.
+    benchmarks and offline fits that covers the whole map. ``obs="pixels"``: of the pixel observation
+    (``FourRoomsEnv``'s, its default ``pixel_scale``), the same moves as the vector windows of one seed.
     """
     from rp_callback.window import WindowBuffer
 
-    env = FourRoomsEnv(truth=truth, layout=layout)
+    env = FourRoomsEnv(truth=truth, layout=layout, obs=obs)
     gen = np.random.default_rng(seed)
     free = np.argwhere(~env.walls)
     buf = WindowBuffer(1, window_len)
@@ -338,7 +378,7 @@ def random_walk_windows(
     while len(out) < n:
         env.reset(seed=int(gen.integers(1 << 30)))
         env._pos = tuple(int(v) for v in free[gen.integers(len(free))])  # type: ignore[assignment]
-        obs = env._obs()
+        o = env._obs()
         for _ in range(window_len):
             a = int(gen.integers(4))
             nxt, _, term, trunc, info = env.step(a)
@@ -346,9 +386,9 @@ def random_walk_windows(
             if done:
                 info = dict(info, terminal_observation=nxt)
             out += buf.add(
-                obs[None], np.array([a]), nxt[None], np.array([done]), [info], truth_key="dense_reward"
+                o[None], np.array([a]), nxt[None], np.array([done]), [info], truth_key="dense_reward"
             )
-            obs = nxt
+            o = nxt
             if done:
                 break
     return out[:n]

@@ -27,6 +27,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlmodel import Session, col, select
 
+from rp_callback import codec
 from rp_callback.config import SCORE_HIGH, SCORE_LOW
 from rp_callback.db import connection_lost, database, describe, make_engine
 from rp_callback.faults import crash_point
@@ -152,6 +153,18 @@ def _npy_header(dtype: str, shape: tuple[int, ...]) -> bytes:
     empty = np.zeros(shape, dtype=dtype)
     np.save(buf, empty, allow_pickle=False)
     return buf.getvalue()[: len(buf.getvalue()) - empty.nbytes]
+
+
+def obs_bytes(x: np.ndarray, reference: np.ndarray | None = None) -> bytes:
+    """A window's observations as stored: image windows compressed (``rp_callback.codec``; the next
+    observations against the observations, whose planes they repeat), everything else ``.npy``."""
+    return codec.encode(x, reference) if codec.compressible(x) else to_npy(x)
+
+
+def obs_arrays(obs: bytes, next_obs: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """``obs_bytes``' observations and next observations back to arrays, exactly."""
+    o = codec.decode(obs)
+    return o, codec.decode(next_obs, reference=o)
 
 
 def from_npy(b: bytes) -> np.ndarray:
@@ -391,9 +404,9 @@ class FeedbackQueue:
                     "status": "pending",
                     "created_at": now,
                     "digest": w.digest(),
-                    "obs": to_npy(w.obs),
+                    "obs": obs_bytes(w.obs),
                     "actions": to_npy(w.actions),
-                    "next_obs": to_npy(w.next_obs),
+                    "next_obs": obs_bytes(w.next_obs, reference=w.obs),
                     "mask": to_npy(w.mask),
                     "render_states": None if w.render_states is None else to_npy(w.render_states),
                     "truth": None if w.truth is None else to_npy(w.truth),
@@ -822,12 +835,13 @@ class FeedbackQueue:
         if row is None:
             raise UnknownWindowError(f"no window with id {window_id}")
         states, mask, actions, obs, next_obs, context = row
+        obs, next_obs = obs_arrays(obs, next_obs)
         return ReplayArrays(
             render_states=None if states is None else from_npy(states),
             mask=from_npy(mask),
             actions=from_npy(actions),
-            obs=from_npy(obs),
-            next_obs=from_npy(next_obs),
+            obs=obs,
+            next_obs=next_obs,
             context_states=None if context is None else from_npy(context),
         )
 
@@ -897,10 +911,11 @@ def _copy_windows(conn: Any, rows: list[dict[str, Any]]) -> list[int]:
 
 
 def _row_to_window(row: WindowRow) -> Window:
+    obs, next_obs = obs_arrays(row.obs, row.next_obs)
     return Window(
-        obs=from_npy(row.obs),
+        obs=obs,
         actions=from_npy(row.actions),
-        next_obs=from_npy(row.next_obs),
+        next_obs=next_obs,
         mask=from_npy(row.mask),
         render_states=None if row.render_states is None else from_npy(row.render_states),
         truth=None if row.truth is None else from_npy(row.truth),

@@ -1,6 +1,9 @@
 """The reward predictor: an ensemble of per-step nets whose sum over a window is regressed onto its score.
 
 All members run in one batched forward (weights of shape (K, in, out)), so the ensemble costs about one net.
+Image observations go through a small convolutional trunk per member (``EnsembleCNN``, grouped convolutions
+over the K members) in front of the same MLP head; inside the model an observation is always one flat row,
+(..., obs_dim) with ``obs_dim`` the product of the space's shape, and the CNN reshapes its rows to images.
 """
 
 from __future__ import annotations
@@ -9,14 +12,16 @@ import functools
 import math
 import os
 import tempfile
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from gymnasium import spaces
+from stable_baselines3.common.preprocessing import is_image_space_channels_first
 from torch import nn
+from torch.nn import functional as F  # noqa: N812
 
 from rp_callback.config import RewardNetConfig
 from rp_callback.faults import crash_point
@@ -36,10 +41,71 @@ MIN_DISTINCT = 32
 # still_cost starts near nothing (softplus(-5) = 0.0067 label units a step: 10 still steps, 0.3 score points),
 # so a labeller who never scores standing still as bad leaves the potential as it would be without it.
 STILL_RAW_INIT = -5.0
+# The CNN trunk: output channels of its three conv layers and the width of the feature vector it hands the
+# MLP head. Kernels and strides are Nature CNN's (8/4, 4/2, 3/1) for images of 36x36 and up, else 3/1, 3/2,
+# 3/2 (a 30x30 map keeps a 6x6 grid); images need MIN_IMAGE pixels a side.
+CNN_CHANNELS = (8, 16, 16)
+CNN_FEATURES = 64
+MIN_IMAGE = 9
+# Rows per torch thread in one CNN forward without autograd (a row is a whole image, see EVAL_CHUNK).
+CNN_EVAL_CHUNK = 64
+# The CNN's prior reads the image blurred and pooled to at most this many cells a side (CnnPrior), scaled
+# to this spread over the first labelled observations. A flat four-rooms observation in [-1, 1] moves a
+# tenth of its spread (0.77) in a step; the pooled 60x60 picture a fifth of its own: at a third, one step
+# moves either by about 0.07, so the two priors are alike at the prior's length scale, 1 / prior_gain.
+PRIOR_GRID = 10
+PRIOR_SPREAD = 1 / 3
+
+Trunk = Literal["auto", "mlp", "cnn"]
 
 
-def check_spaces(observation_space: spaces.Space[Any], action_space: spaces.Space[Any]) -> None:
-    """Raises a ValueError that says what to change when the MLP reward model cannot take these spaces."""
+@dataclass(frozen=True)
+class ImageLayout:
+    """Where an image observation's axes are: (C, H, W) channel first, or (H, W, C) channel last.
+
+    SB3's rule (``is_image_space_channels_first``): channel first when the first axis is the smallest.
+    After ``VecTransposeImage`` images are channel first; ``VecFrameStack`` stacks frames on the channel axis.
+    """
+
+    channels: int
+    height: int
+    width: int
+    channels_last: bool
+
+    @property
+    def size(self) -> int:
+        """Entries of one image."""
+        return self.channels * self.height * self.width
+
+
+def image_layout(observation_space: spaces.Space[Any]) -> ImageLayout | None:
+    """The layout of a 3-D Box observation (uint8 or float), None for any other space."""
+    if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 3:
+        return None
+    shape = tuple(int(n) for n in observation_space.shape)
+    if is_image_space_channels_first(observation_space):
+        return ImageLayout(shape[0], shape[1], shape[2], channels_last=False)
+    return ImageLayout(shape[2], shape[0], shape[1], channels_last=True)
+
+
+def resolve_trunk(trunk: str, observation_space: spaces.Space[Any]) -> Literal["mlp", "cnn"]:
+    """The trunk a model of this space gets: ``"auto"`` is the CNN for images and the MLP otherwise."""
+    if trunk not in ("auto", "mlp", "cnn"):
+        raise ValueError(f"trunk must be 'auto', 'mlp' or 'cnn', got {trunk!r}")
+    if trunk == "auto":
+        return "cnn" if image_layout(observation_space) is not None else "mlp"
+    return "cnn" if trunk == "cnn" else "mlp"
+
+
+def check_spaces(
+    observation_space: spaces.Space[Any], action_space: spaces.Space[Any], trunk: Trunk = "auto"
+) -> None:
+    """Raises a ValueError that says what to change when the reward model cannot take these spaces.
+
+    It takes one Box observation, a flat vector (an MLP) or an image of shape (H, W, C) or (C, H, W), uint8
+    or float (the CNN trunk, or with ``trunk="mlp"`` an MLP over the flattened pixels), and Discrete or
+    bounded Box actions.
+    """
     if isinstance(observation_space, spaces.Dict) and {"achieved_goal", "desired_goal"} <= set(
         observation_space.spaces
     ):
@@ -48,17 +114,45 @@ def check_spaces(observation_space: spaces.Space[Any], action_space: spaces.Spac
             "the reward model takes one flat Box observation, and flattening the env would break HER's goal "
             "relabelling; train without HerReplayBuffer on a flat observation, or use the env's own reward"
         )
+    if isinstance(observation_space, (spaces.Dict, spaces.Tuple)) and any(
+        isinstance(sub, spaces.Box) and len(sub.shape) > 1
+        for sub in (
+            observation_space.spaces.values()
+            if isinstance(observation_space, spaces.Dict)
+            else observation_space.spaces
+        )
+    ):
+        raise ValueError(
+            f"{type(observation_space).__name__} observations with images (MultiInputPolicy) are not "
+            "supported: the reward model takes one Box observation, a flat vector or an image; keep the "
+            "image alone (a wrapper returning obs['image'], say) or flatten the rest into a vector"
+        )
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(
             f"the reward model needs a Box observation space, got {type(observation_space).__name__}; "
             "flatten Dict/Tuple observations (gymnasium.wrappers.FlattenObservation) first, for an agent "
             "that does not need the Dict itself"
         )
-    if len(observation_space.shape) != 1:
+    shape = observation_space.shape
+    if len(shape) not in (1, 3):
         raise ValueError(
-            f"the reward model is an MLP over flat observations, got shape {observation_space.shape} "
-            "(image observations?); wrap the env so it returns a 1-D feature vector "
-            "(e.g. gymnasium.wrappers.FlattenObservation, or your own features)"
+            f"the reward model takes flat observations or images of shape (H, W, C) or (C, H, W), got shape "
+            f"{shape}; give a 2-D picture a channel axis (gymnasium.wrappers.ReshapeObservation to (H, W, 1)) "
+            "or wrap the env so it returns a 1-D feature vector (e.g. gymnasium.wrappers.FlattenObservation)"
+        )
+    chosen = resolve_trunk(trunk, observation_space)
+    layout = image_layout(observation_space)
+    if chosen == "cnn" and layout is None:
+        raise ValueError(
+            f"trunk='cnn' needs image observations, of shape (H, W, C) or (C, H, W); got shape {shape}: use "
+            "trunk='mlp' (or 'auto') for a flat observation"
+        )
+    if chosen == "cnn" and layout is not None and min(layout.height, layout.width) < MIN_IMAGE:
+        raise ValueError(
+            f"the CNN trunk needs images of at least {MIN_IMAGE}x{MIN_IMAGE} pixels, got {layout.height}x"
+            f"{layout.width} (shape {shape}, channels {'last' if layout.channels_last else 'first'}); "
+            "give it larger pictures, pass trunk='mlp' for an MLP over the flattened pixels, or wrap the env "
+            "so it returns a 1-D feature vector (e.g. gymnasium.wrappers.FlattenObservation)"
         )
     if not isinstance(action_space, (spaces.Discrete, spaces.Box)):
         raise ValueError(f"the reward model takes Discrete or Box actions, got {type(action_space).__name__}")
@@ -71,8 +165,10 @@ def check_spaces(observation_space: spaces.Space[Any], action_space: spaces.Spac
 class Featurizer(nn.Module):
     """Maps raw observations and actions to the net's inputs.
 
-    Observations with finite Box bounds are scaled to [-1, 1]; others are standardised with statistics fitted
-    on the labelled data (``fit``). Discrete actions become one-hot; Box actions are scaled to [-1, 1].
+    Flat observations with finite Box bounds are scaled to [-1, 1]; others are standardised with statistics
+    fitted on the labelled data (``fit``). Images (``image_layout``), flattened to one row each, are scaled
+    to [0, 1] by their Box bounds where finite (uint8 0..255: ``x / 255``, as SB3 does) and taken as they are
+    elsewhere, never fitted. Discrete actions become one-hot; Box actions are scaled to [-1, 1].
     """
 
     bounded: Tensor
@@ -83,14 +179,24 @@ class Featurizer(nn.Module):
 
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Discrete | spaces.Box) -> None:
         super().__init__()
-        check_spaces(observation_space, action_space)
+        check_spaces(observation_space, action_space, trunk="mlp")
         low = observation_space.low.astype(np.float64)
         high = observation_space.high.astype(np.float64)
-        bounded = bool(np.all(np.isfinite(low) & np.isfinite(high) & (high - low < 1e6)))
-        self.obs_dim = int(observation_space.shape[0])
+        self.image = image_layout(observation_space)
+        if (
+            self.image is not None
+        ):  # (x - low) / (high - low) where finite, per pixel; "bounded": never fitted
+            finite = np.isfinite(low) & np.isfinite(high)
+            bounded = True
+            center = np.where(finite, low, 0.0).reshape(-1)
+            half = np.where(finite, np.maximum(high - low, 1e-6), 1.0).reshape(-1)
+            low = low.reshape(-1)
+        else:
+            bounded = bool(np.all(np.isfinite(low) & np.isfinite(high) & (high - low < 1e6)))
+            center = (high + low) / 2 if bounded else np.zeros_like(low)
+            half = np.maximum((high - low) / 2, 1e-6) if bounded else np.ones_like(low)
+        self.obs_dim = int(low.shape[0])
         self.register_buffer("bounded", torch.tensor(bounded))
-        center = (high + low) / 2 if bounded else np.zeros_like(low)
-        half = np.maximum((high - low) / 2, 1e-6) if bounded else np.ones_like(low)
         self.register_buffer("obs_center", torch.as_tensor(center, dtype=torch.float32))
         self.register_buffer("obs_half", torch.as_tensor(half, dtype=torch.float32))
         if isinstance(action_space, spaces.Discrete):
@@ -111,14 +217,14 @@ class Featurizer(nn.Module):
             )
 
     def fit(self, obs: np.ndarray) -> None:
-        """Fits standardisation statistics on (N, obs_dim) observations; no-op for bounded spaces."""
+        """Fits standardisation statistics on (N, obs_dim) observations; no-op for bounded spaces and images."""
         if bool(self.bounded) or len(obs) < 2:
             return
         self.obs_center.copy_(torch.as_tensor(obs.mean(axis=0), dtype=torch.float32))
         self.obs_half.copy_(torch.as_tensor(np.maximum(obs.std(axis=0), 1e-3), dtype=torch.float32))
 
     def obs(self, obs: Tensor) -> Tensor:
-        """(..., obs_dim) raw -> (..., obs_dim) scaled."""
+        """(..., obs_dim) raw (float, or uint8 images) -> (..., obs_dim) scaled, float32."""
         return (obs - self.obs_center) / self.obs_half
 
     def act(self, actions: Tensor, lead: tuple[int, ...]) -> Tensor:
@@ -244,6 +350,249 @@ class RandomFourierPrior(nn.Module):
         return torch.bmm(z.cos() if z.requires_grad else z.cos_(), self.a).squeeze(-1)
 
 
+def conv_geometry(height: int, width: int) -> tuple[tuple[int, int], ...]:
+    """(kernel, stride) of each conv layer of the CNN trunk for images of this size (see ``CNN_CHANNELS``)."""
+    if min(height, width) >= 36:
+        return ((8, 4), (4, 2), (3, 1))
+    return ((3, 1), (3, 2), (3, 2))
+
+
+def split_images(x: Tensor, image: ImageLayout, form: str, act_dim: int) -> tuple[Tensor, Tensor | None]:
+    """A net input row (``RewardModel.step_inputs``' layout, (..., in)) as channel-first images and actions.
+
+    Returns images (..., C', H, W), the observation's channels (C' = C) or, in the "sas" form, the
+    observation's and the next observation's stacked (C' = 2C), and the scaled actions (..., act_dim), or
+    None in the potential form.
+    """
+    d = image.size
+    if form == "potential":
+        return to_images(x, image), None
+    act = x[..., d : d + act_dim]
+    if form == "free":
+        return to_images(x[..., :d], image), act
+    return torch.cat([to_images(x[..., :d], image), to_images(x[..., d + act_dim :], image)], dim=-3), act
+
+
+def to_images(flat: Tensor, image: ImageLayout) -> Tensor:
+    """Flat observation rows (..., C*H*W) in the space's own layout -> channel-first images (..., C, H, W)."""
+    lead = flat.shape[:-1]
+    if image.channels_last:
+        return flat.reshape(*lead, image.height, image.width, image.channels).movedim(-1, -3)
+    return flat.reshape(*lead, image.channels, image.height, image.width)
+
+
+class EnsembleCNN(nn.Module):
+    """K independent conv nets with scalar output: per member three conv layers and a linear layer to a
+    feature vector, then (with the actions in the free forms) an MLP head like ``EnsembleMLP``'s.
+
+    The linear layer reads the last conv layer's map and, per channel, where in the picture it fires: the
+    map's spatial softmax, its expected (row, column) in [-1, 1] (a keypoint, as in Levine et al.'s deep
+    spatial autoencoders). A score that depends on where something is (an agent a few cells from a goal)
+    is then a smooth function of a few coordinates, learnt from some hundred windows, where the map alone
+    gives every place its own weights (on four rooms from pixels, 200 scored random walks: 0.65 correlation
+    with the truth on new windows against 0.15 without the keypoints, where the vector MLP gets 0.8).
+
+    The members' conv layers run as one grouped convolution each (``groups=K``; an input shared by every
+    member meets all K members' filters in one plain convolution), their linear layers as one batched
+    matmul. Inputs are flat rows in ``RewardModel.step_inputs``' layout, images scaled; ``forward`` takes
+    (K, N, in) or (N, in) (shared by all members) and returns (K, N).
+
+    ``weights`` and ``biases`` hold every layer's, convolutions first, so a fit treats this net as it treats
+    ``EnsembleMLP`` (``rp_callback.trainer``); ``backward`` is autograd's, over the graph a ``forward`` given
+    ``inputs`` kept.
+    """
+
+    rows: Tensor
+    cols: Tensor
+
+    def __init__(
+        self,
+        k: int,
+        image: ImageLayout,
+        form: str,
+        act_dim: int,
+        hidden: tuple[int, ...],
+        generator: torch.Generator,
+    ) -> None:
+        super().__init__()
+        self.k, self.image, self.form, self.act_dim = k, image, form, act_dim
+        self.geometry = conv_geometry(image.height, image.width)
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        c_in = image.channels * (2 if form == "sas" else 1)
+        h, w = image.height, image.width
+        for c_out, (kernel, stride) in zip(CNN_CHANNELS, self.geometry, strict=True):
+            bound = 1.0 / math.sqrt(c_in * kernel * kernel)
+            self.weights.append(
+                nn.Parameter(
+                    (torch.rand(k * c_out, c_in, kernel, kernel, generator=generator) * 2 - 1) * bound
+                )
+            )
+            self.biases.append(nn.Parameter((torch.rand(k * c_out, generator=generator) * 2 - 1) * bound))
+            c_in, h, w = c_out, (h - kernel) // stride + 1, (w - kernel) // stride + 1
+        self.n_conv = len(CNN_CHANNELS)
+        self.register_buffer("rows", torch.linspace(-1.0, 1.0, h))
+        self.register_buffer("cols", torch.linspace(-1.0, 1.0, w))
+        extra = act_dim if form != "potential" else 0
+        dims = [c_in * h * w + 2 * c_in, CNN_FEATURES, CNN_FEATURES + extra, *hidden, 1]
+        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+            if i == 1:  # the actions join the features between the linear layer and the head: no layer
+                continue
+            bound = 1.0 / math.sqrt(a)
+            self.weights.append(nn.Parameter((torch.rand(k, a, b, generator=generator) * 2 - 1) * bound))
+            self.biases.append(nn.Parameter((torch.rand(k, 1, b, generator=generator) * 2 - 1) * bound))
+
+    def forward(
+        self, x: Tensor, inputs: list[Tensor] | None = None, side_by_side: Tensor | None = None
+    ) -> Tensor:
+        """The members' outputs, (K, N); ``inputs``, if given, receives the graph ``backward`` needs (the
+        forward then runs with autograd, whatever the grad mode). ``side_by_side`` is not used (it is
+        ``EnsembleMLP``'s)."""
+        if inputs is None:
+            return self._forward(x)
+        with torch.enable_grad():
+            out = self._forward(x)
+        inputs.append(out)
+        return out.detach().clone()
+
+    def _forward(self, x: Tensor) -> Tensor:
+        k = self.k
+        inplace = not torch.is_grad_enabled()
+        img, act = split_images(x, self.image, self.form, self.act_dim)
+        shared = x.dim() == 2
+        h = (
+            img if shared else img.transpose(0, 1).reshape(img.shape[1], -1, *img.shape[-2:])
+        )  # (N, K*C', H, W)
+        for i, (_, stride) in enumerate(self.geometry):
+            groups = 1 if shared and i == 0 else k  # a shared image meets every member's filters at once
+            h = F.conv2d(h, self.weights[i], self.biases[i], stride=stride, groups=groups)
+            h = h.relu_() if inplace else torch.relu(h)
+        n, c, hh, ww = h.shape
+        p = torch.softmax(h.reshape(n, c, hh * ww), dim=-1).reshape(n, c, hh, ww)
+        keypoints = torch.cat(
+            [p.sum(3) @ self.rows, p.sum(2) @ self.cols], dim=-1
+        )  # (N, K*C) each, side by side
+        # (K, N, each member's last conv map, then its keypoints' rows and columns)
+        h = torch.cat(
+            [h.reshape(n, k, -1), keypoints.reshape(n, 2, k, -1).transpose(1, 2).reshape(n, k, -1)], -1
+        )
+        h = torch.baddbmm(self.biases[self.n_conv], h.transpose(0, 1), self.weights[self.n_conv])
+        h = h.relu_() if inplace else torch.relu(h)
+        if act is not None:
+            h = torch.cat([h, act.expand(k, *act.shape) if shared else act], dim=-1)
+        last = len(self.weights) - 1
+        for i in range(self.n_conv + 1, last + 1):
+            h = torch.baddbmm(self.biases[i], h, self.weights[i])
+            if i < last:
+                h = h.relu_() if inplace else torch.relu(h)
+        return h.squeeze(-1)
+
+    def backward(
+        self,
+        grad: Tensor,
+        inputs: list[Tensor],
+        w_grads: list[Tensor],
+        b_grads: list[Tensor],
+        accumulate: bool = False,
+    ) -> None:
+        """Gradients of ``(grad * forward(x)).sum()`` for the weights and biases, ``EnsembleMLP.backward``'s
+        contract: ``grad`` (K, N) and the ``inputs`` a ``forward`` kept; written (or, with ``accumulate``,
+        added) into ``w_grads`` / ``b_grads``."""
+        params = [*self.weights, *self.biases]
+        grads = torch.autograd.grad(inputs[0], params, grad_outputs=grad)
+        for dst, g in zip([*w_grads, *b_grads], grads, strict=True):
+            if accumulate:
+                dst.add_(g)
+            else:
+                dst.copy_(g)
+
+
+class CnnPrior(nn.Module):
+    """The CNN model's random prior functions: ``RandomFourierPrior`` over the images blurred and pooled.
+
+    Each image (both, stacked, in the "sas" form) is pooled to at most ``PRIOR_GRID`` cells a side after a
+    Gaussian blur a pooled cell wide, so a picture whose content moves a little moves the prior's input a
+    little: the prior is a smooth random function of where things are in the picture, as the MLP's is of a
+    flat observation (a random conv net's features would make it one random value per picture). The pooled
+    picture is centred and scaled once, on the first labelled observations (``fit``), to a spread of
+    ``PRIOR_SPREAD``, and the prior stays the same function from then on. The actions (free forms) join the
+    pooled picture. Fixed, never trained: buffers only.
+    """
+
+    center: Tensor
+    scale: Tensor
+    fitted: Tensor
+    kernel_rows: Tensor
+    kernel_cols: Tensor
+
+    def __init__(
+        self,
+        k: int,
+        image: ImageLayout,
+        form: str,
+        act_dim: int,
+        n_features: int,
+        gain: float,
+        generator: torch.Generator,
+    ) -> None:
+        super().__init__()
+        self.image, self.form, self.act_dim = image, form, act_dim
+        self.grid = (min(PRIOR_GRID, image.height), min(PRIOR_GRID, image.width))
+        # First averaged by whole pixels down to about twice the grid, then blurred, then pooled to the grid.
+        self.factor = (max(1, image.height // (2 * self.grid[0])), max(1, image.width // (2 * self.grid[1])))
+        fine = (image.height // self.factor[0], image.width // self.factor[1])
+        channels = image.channels * (2 if form == "sas" else 1)
+        self.pooled_dim = channels * self.grid[0] * self.grid[1]
+        for name, n, g in (("kernel_rows", fine[0], self.grid[0]), ("kernel_cols", fine[1], self.grid[1])):
+            sigma = n / g  # a pooled cell, in the fine pixels
+            t = torch.arange(-math.ceil(3 * sigma), math.ceil(3 * sigma) + 1, dtype=torch.float32)
+            kernel = torch.exp(-(t**2) / (2 * sigma**2))
+            self.register_buffer(name, kernel / kernel.sum())
+        self.register_buffer("center", torch.zeros(self.pooled_dim))
+        self.register_buffer("scale", torch.ones(()))
+        self.register_buffer("fitted", torch.tensor(False))
+        extra = act_dim if form != "potential" else 0
+        self.rff = RandomFourierPrior(k, self.pooled_dim + extra, n_features, gain, generator)
+
+    def pooled(self, img: Tensor) -> Tensor:
+        """(..., C', H, W) scaled images -> (..., pooled_dim), blurred and pooled (before centring)."""
+        lead, c = img.shape[:-3], img.shape[-3]
+        h = img.reshape(-1, c, *img.shape[-2:])
+        if self.factor != (1, 1):
+            h = F.avg_pool2d(h, self.factor)
+        kr, kc = self.kernel_rows, self.kernel_cols
+        h = F.conv2d(h, kr.view(1, 1, -1, 1).expand(c, 1, -1, 1), padding=(len(kr) // 2, 0), groups=c)
+        h = F.conv2d(h, kc.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, len(kc) // 2), groups=c)
+        return F.adaptive_avg_pool2d(h, self.grid).reshape(*lead, -1)
+
+    def inputs(self, x: Tensor) -> Tensor:
+        """The Fourier features' input for net input rows x, (..., in) -> (..., pooled_dim [+ act_dim])."""
+        img, act = split_images(x, self.image, self.form, self.act_dim)
+        z = (self.pooled(img) - self.center) * self.scale
+        return z if act is None else torch.cat([z, act], dim=-1)
+
+    @torch.no_grad()
+    def fit(self, obs: Tensor) -> None:
+        """Centres and scales the pooled pictures on scaled observations (N, obs_dim), once: later calls do
+        nothing. In the "sas" form both stacked pictures get the observations' centre, and the scale is the
+        pair's."""
+        if bool(self.fitted) or len(obs) < 2:
+            return
+        z = self.pooled(to_images(obs, self.image))
+        center = z.mean(0)
+        pictures = 2 if self.form == "sas" else 1
+        spread = float((z - center).pow(2).sum(-1).mean().mul(pictures).sqrt())
+        if spread <= 0:  # every picture alike: nothing to scale by yet
+            return
+        self.center.copy_(center.repeat(pictures))
+        self.scale.fill_(PRIOR_SPREAD / spread)
+        self.fitted.fill_(True)
+
+    def forward(self, x: Tensor, side_by_side: Tensor | None = None) -> Tensor:
+        """The members' prior values, (K, N), for (N, in) or (K, N, in) rows (``side_by_side``: not used)."""
+        return self.rff(self.inputs(x))
+
+
 class RewardModel(nn.Module):
     """Ensemble reward predictor in one of three per-step forms (see ``RewardNetConfig.form``).
 
@@ -251,6 +600,12 @@ class RewardModel(nn.Module):
     learned per-member offset b_k that absorbs the label scale's constant and is never paid to the agent. In
     the potential form ``r_k = Phi_k(s') - Phi_k(s)``, so a window's sum telescopes and a step that changes
     nothing (a bump into a wall, standing still) earns exactly 0.
+
+    ``trunk``: what reads the observation, ``"mlp"`` (the flat observation is the MLP's input), ``"cnn"``
+    (images: ``EnsembleCNN`` and ``CnnPrior``) or ``"auto"``, the CNN for image spaces and the MLP otherwise.
+    Observations may be given flat, (..., obs_dim), or in the space's shape, (..., *shape): the numpy
+    conveniences and the per-step and per-window forwards flatten images, and uint8 images stay uint8 until
+    they are scaled.
     """
 
     prior_scale: Tensor
@@ -267,9 +622,12 @@ class RewardModel(nn.Module):
         config: RewardNetConfig | None = None,
         seed: int = 0,
         window_len: int = 10,
+        trunk: Trunk = "auto",
     ) -> None:
         super().__init__()
         self.config = config or RewardNetConfig()
+        check_spaces(observation_space, action_space, trunk)
+        self.trunk = resolve_trunk(trunk, observation_space)
         # The prior's per-step scale, so that a window return's prior std is about 0.2 label units whatever
         # the form: f(end) - f(start) for the potential form, a sum of W terms for the others.
         scale = self.config.prior_scale
@@ -282,12 +640,21 @@ class RewardModel(nn.Module):
         do, da = self.feat.obs_dim, self.feat.act_dim
         in_dim = {"potential": do, "free": do + da, "sas": 2 * do + da}[self.config.form]
         gen = torch.Generator().manual_seed(seed)
-        self.net = EnsembleMLP(self.config.ensemble_size, in_dim, self.config.hidden, gen)
+        k = self.config.ensemble_size
+        self.net: EnsembleMLP | EnsembleCNN
+        self.prior: RandomFourierPrior | CnnPrior
         # Randomised prior functions: a fixed, untrained random function per member keeps the members apart
         # where no label has pinned them down, so ensemble variance stays high on unlabelled states.
-        self.prior = RandomFourierPrior(
-            self.config.ensemble_size, in_dim, self.config.prior_features, self.config.prior_gain, gen
-        )
+        if self.trunk == "cnn":
+            assert self.feat.image is not None
+            image, form = self.feat.image, self.config.form
+            self.net = EnsembleCNN(k, image, form, da, self.config.hidden, gen)
+            self.prior = CnnPrior(k, image, form, da, self.config.prior_features, self.config.prior_gain, gen)
+        else:
+            self.net = EnsembleMLP(k, in_dim, self.config.hidden, gen)
+            self.prior = RandomFourierPrior(
+                k, in_dim, self.config.prior_features, self.config.prior_gain, gen
+            )
         self.offset = nn.Parameter(torch.zeros(self.config.ensemble_size))
         # still_cost: per member, softplus(still_raw) is what a step that changes nothing costs (label units)
         self.still_raw = (
@@ -316,10 +683,18 @@ class RewardModel(nn.Module):
         paid once per thread-sized share.
         """
         n = x.shape[-2]
+        if isinstance(self.net, EnsembleCNN):  # an image a row: smaller chunks, nothing laid out side by side
+            chunk = CNN_EVAL_CHUNK * torch.get_num_threads()
+            if n > chunk and not torch.is_grad_enabled():
+                return torch.cat(
+                    [self._f(part) for part in torch.tensor_split(x, -(-n // chunk), dim=-2)], -1
+                )
+            return self._f(x)
         chunk = EVAL_CHUNK * torch.get_num_threads()
         if n > chunk and not torch.is_grad_enabled():
             parts = torch.tensor_split(x, -(-n // chunk), dim=-2)  # balanced: no chunk below half
             # A shared input's side-by-side weights are laid out once, not once per chunk (the same values).
+            assert isinstance(self.prior, RandomFourierPrior)
             wide = (self.net.first_weights(), self.prior.side_by_side()) if x.dim() == 2 else (None, None)
             return torch.cat([self._f(part, wide=wide) for part in parts], dim=-1)
         return self._f(x)
@@ -344,8 +719,15 @@ class RewardModel(nn.Module):
 
         With ``carry`` the first layer of every member and of its prior absorb the change, so each member
         computes the same function of the raw observation as before: a warm-started model keeps what it
-        learned, and the fixed prior stays fixed, however the statistics move as labels arrive.
+        learned, and the fixed prior stays fixed, however the statistics move as labels arrive. Images are
+        never standardised; the CNN's prior centres and scales its input on the first observations it is
+        given (``CnnPrior.fit``) and keeps them.
         """
+        if isinstance(self.prior, CnnPrior):
+            if not bool(self.prior.fitted) and len(obs) >= 2:
+                sample = np.asarray(obs)[:: max(1, len(obs) // 1024)]  # a thousand observations place it
+                self.prior.fit(self.feat.obs(_flat_rows(sample, 1)))
+            return
         feat = self.feat
         old_center, old_half = feat.obs_center.clone(), feat.obs_half.clone()
         feat.fit(obs)
@@ -356,11 +738,20 @@ class RewardModel(nn.Module):
         shift = (feat.obs_center - old_center) / old_half
         do, da = feat.obs_dim, feat.act_dim
         blocks = [slice(0, do)] if self.config.form != "sas" else [slice(0, do), slice(do + da, 2 * do + da)]
+        assert isinstance(self.prior, RandomFourierPrior)
         for w, b in ((self.net.weights[0], self.net.biases[0]), (self.prior.w, self.prior.b)):
             for block in blocks:
                 rows = w[:, block, :]  # (K, obs_dim, out)
                 b += torch.einsum("d,kdo->ko", shift, rows)[:, None, :]
                 w[:, block, :] = rows * ratio[None, :, None]
+
+    def _flat(self, obs: Tensor, inner: int) -> Tensor:
+        """Image observations in the space's shape -> flat rows; ``inner`` axes (step, window) come before
+        the observation after an optional member axis. Flat ones are returned as they are."""
+        shape = tuple(self.observation_space.shape)
+        if tuple(obs.shape[-len(shape) :]) == shape and obs.dim() - len(shape) in (inner, inner + 1):
+            return obs.reshape(*obs.shape[: obs.dim() - len(shape)], -1)
+        return obs
 
     @property
     def trained(self) -> bool:
@@ -373,7 +764,9 @@ class RewardModel(nn.Module):
         return None if self.still_raw is None else nn.functional.softplus(self.still_raw)
 
     def step_rewards(self, obs: Tensor, actions: Tensor, next_obs: Tensor) -> Tensor:
-        """Per-member per-step reward: obs (K?, N, obs_dim) raw -> (K, N)."""
+        """Per-member per-step reward: obs (K?, N, obs_dim) raw -> (K, N); images also (K?, N, *shape)."""
+        if self.feat.image is not None:
+            obs, next_obs = self._flat(obs, 1), self._flat(next_obs, 1)
         if self.config.form == "potential":
             r = self.f_of(next_obs) - self.f_of(obs)
             cost = self.still_cost()
@@ -399,8 +792,10 @@ class RewardModel(nn.Module):
             actions: (B, W, ...) or (K, B, W, ...).
             mask: (B, W) or (K, B, W) bool, real steps first.
         Returns:
-            (K, B).
+            (K, B). Images may also come in the space's shape, (B, W, *shape) or (K, B, W, *shape).
         """
+        if self.feat.image is not None:
+            obs, next_obs = self._flat(obs, 2), self._flat(next_obs, 2)
         lead = obs.shape[:-2]
         w = obs.shape[-2]
         if self.config.form == "potential":
@@ -479,8 +874,8 @@ class RewardModel(nn.Module):
         return r.numpy().astype(np.float32)
 
     def f_of(self, raw: Tensor) -> Tensor:
-        """``f`` of raw observations, (K?, N, obs_dim) -> (K, N); without autograd, the members run once per
-        distinct row of an (N, obs_dim) batch whose rows repeat.
+        """``f`` of raw observations, (K?, N, obs_dim) (images also (K?, N, *shape)) -> (K, N); without
+        autograd, the members run once per distinct row of an (N, obs_dim) batch whose rows repeat.
 
         The members' values are spread back to every row, so the result is the same, bit for bit, as
         evaluating every row (a row's value does not depend on its batch).
@@ -491,6 +886,8 @@ class RewardModel(nn.Module):
     def _f_distinct(self, raw: Tensor) -> tuple[Tensor, Tensor | None]:
         """``f`` of the distinct rows of ``raw`` and the index spreading them back to every row (``f_of``), or
         of every row and None where rows do not repeat enough to pay (or autograd is on)."""
+        if self.feat.image is not None:  # images may come in the space's shape
+            raw = self._flat(raw, 1)
         distinct = None if torch.is_grad_enabled() else _distinct(raw)
         if distinct is None:
             return self.f(self.feat.obs(raw)), None
@@ -532,6 +929,7 @@ class RewardModel(nn.Module):
             "config": asdict(self.config),
             "observation_space": space_to_dict(self.observation_space),
             "action_space": space_to_dict(self.action_space),
+            "trunk": self.trunk,
             "state_dict": self.state_dict(),
             "label_scale": "target = (score - 5.5) / 4.5",
             "calibration": {name: list(ab) for name, ab in self.calibration.items()},
@@ -564,6 +962,7 @@ class RewardModel(nn.Module):
             _space_from_dict(payload["observation_space"]),
             _space_from_dict(payload["action_space"]),
             RewardNetConfig(**cfg),
+            trunk=payload.get("trunk", "mlp"),  # written before image observations were taken: an MLP
         )
         state = payload["state_dict"]
         state.setdefault("phi_std_floor", torch.zeros(()))  # written before the model kept it
@@ -593,7 +992,11 @@ def _distinct(x: Tensor) -> tuple[Tensor, Tensor] | None:
     n = len(x)
     if n < 2 * MIN_DISTINCT or x.dim() != 2:
         return None
-    key = x.double().numpy() @ _projection(x.shape[1])
+    if x.dtype == torch.uint8:  # image rows: a hash of each row's bytes (a projection needs them as doubles)
+        rows = np.ascontiguousarray(x.numpy())
+        key = np.fromiter((hash(row.tobytes()) for row in rows), dtype=np.int64, count=n)
+    else:
+        key = x.double().numpy() @ _projection(x.shape[1])
     _, first_np, inverse_np = np.unique(key, return_index=True, return_inverse=True)
     if not MIN_DISTINCT <= len(first_np) <= n // 2:
         return None
@@ -616,27 +1019,45 @@ def window_endpoints(obs: Tensor, next_obs: Tensor, mask: Tensor) -> tuple[Tenso
     return obs[..., 0, :], torch.gather(next_obs, -2, idx).squeeze(-2)
 
 
+def _flat_rows(obs: np.ndarray, batch_dims: int) -> Tensor:
+    """Observations with ``batch_dims`` leading axes as a tensor of flat rows, (*batch, obs_dim): an
+    observation of more than one axis (an image) is flattened in its own layout and stays uint8 where it is;
+    everything else is float32."""
+    x = np.asarray(obs)
+    if x.ndim <= batch_dims + 1:
+        return torch.as_tensor(np.asarray(x, dtype=np.float32))
+    x = x.reshape(*x.shape[:batch_dims], -1)
+    return torch.as_tensor(x if x.dtype == np.uint8 else x.astype(np.float32, copy=False))
+
+
 def _as_tensors(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
-    return (
-        torch.as_tensor(np.asarray(obs, dtype=np.float32)),
-        torch.as_tensor(np.asarray(actions)),
-        torch.as_tensor(np.asarray(next_obs, dtype=np.float32)),
-    )
+    return _flat_rows(obs, 1), torch.as_tensor(np.asarray(actions)), _flat_rows(next_obs, 1)
 
 
 def _to_tensors(batch: dict[str, np.ndarray]) -> dict[str, Tensor]:
-    o, a, n = _as_tensors(batch["obs"], batch["actions"], batch["next_obs"])
+    """A stacked batch of windows (``stack_windows``) as tensors; observations as flat rows, (B, W, obs_dim)."""
+    o, n = _flat_rows(batch["obs"], 2), _flat_rows(batch["next_obs"], 2)
+    a = torch.as_tensor(np.asarray(batch["actions"]))
     return {"obs": o, "actions": a, "next_obs": n, "mask": torch.as_tensor(batch["mask"])}
 
 
 def space_to_dict(space: spaces.Space[Any]) -> dict[str, Any]:
+    """A space as JSON-able values: Discrete, or a Box by its bounds (an image's uniform bounds once, with
+    its shape, rather than a list per pixel)."""
     if isinstance(space, spaces.Discrete):
         return {"type": "discrete", "n": int(space.n)}
     assert isinstance(space, spaces.Box)
-    return {"type": "box", "low": space.low.tolist(), "high": space.high.tolist(), "dtype": str(space.dtype)}
+    low, high = space.low, space.high
+    if len(space.shape) > 1 and (low == low.flat[0]).all() and (high == high.flat[0]).all():
+        bounds = {"low": low.flat[0].item(), "high": high.flat[0].item(), "shape": list(space.shape)}
+        return {"type": "box", **bounds, "dtype": str(space.dtype)}
+    return {"type": "box", "low": low.tolist(), "high": high.tolist(), "dtype": str(space.dtype)}
 
 
 def _space_from_dict(d: dict[str, Any]) -> Any:
     if d["type"] == "discrete":
         return spaces.Discrete(d["n"])
+    if "shape" in d:
+        dtype = np.dtype(d["dtype"])  # bounds of the space's dtype, so a float32 Box is not "lowered" to it
+        return spaces.Box(dtype.type(d["low"]), dtype.type(d["high"]), shape=tuple(d["shape"]), dtype=dtype)
     return spaces.Box(np.array(d["low"]), np.array(d["high"]), dtype=np.dtype(d["dtype"]))

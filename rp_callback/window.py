@@ -16,10 +16,12 @@ class Window:
     """Up to ``W`` consecutive steps of one sub-env, inside one episode, padded to ``W`` with a mask.
 
     Attributes:
-        obs: (W, *obs_shape) float32, the observation each step started from.
+        obs: (W, *obs_shape) the observation each step started from: float32, or uint8 for image
+            observations (``image_observations``), in the layout the agent sees them (channel first after
+            ``VecTransposeImage``, stacked frames on the channel axis after ``VecFrameStack``).
         actions: (W, *act_shape) the action taken (int64 for discrete spaces, float32 for boxes).
-        next_obs: (W, *obs_shape) float32, the observation each step led to (the real last one at an
-            episode's end, not the reset observation).
+        next_obs: (W, *obs_shape) the observation each step led to (the real last one at an episode's end,
+            not the reset observation), of ``obs``' dtype.
         mask: (W,) bool, True for real steps; padded steps are zeros and never count.
         render_states: (W, k) per-step render state, or None where the env gives none.
         truth: (W,) float64 per-step ground truth, or None where unknown.
@@ -76,6 +78,12 @@ class Window:
         if self.truth is not None:
             parts.append(self.truth[self.mask])
         return all(bool(np.isfinite(p).all()) for p in parts)
+
+
+def image_observations(obs: np.ndarray, batch_dims: int) -> bool:
+    """Whether ``obs`` (``batch_dims`` leading axes, then one observation) holds uint8 images, which windows
+    keep as uint8: an observation of two axes or more (H, W or C, H, W), of dtype uint8."""
+    return obs.dtype == np.uint8 and obs.ndim - batch_dims >= 2
 
 
 def stack_windows(windows: Sequence[Window]) -> dict[str, np.ndarray]:
@@ -272,10 +280,13 @@ class WindowBuffer:
         act = np.array(actions)
         act = act.astype(np.int64) if np.issubdtype(act.dtype, np.integer) else act.astype(np.float32)
         shape = (len(truth), self.n_envs)
+        o, n = np.array(obs), np.array(nxt)
+        if not image_observations(o, 2):  # images stay uint8 (a quarter of the bytes); the rest float32
+            o, n = o.astype(np.float32, copy=False), n.astype(np.float32, copy=False)
         out = {
-            "obs": np.array(obs).astype(np.float32, copy=False),
+            "obs": o,
             "actions": act,
-            "next_obs": np.array(nxt).astype(np.float32, copy=False),
+            "next_obs": n,
             "dones": np.array(dones),
             **_truth_arrays(truth, shape),
         }
@@ -315,7 +326,9 @@ class WindowBuffer:
         states = take("render_states") if "render_states" in a else None
         has_state = (a["has_state"][t_idx, e_idx] | ~mask).all(1)
         flat = (len(n), w, -1)
-        bad = ~np.isfinite(obs.reshape(flat)).all(2) | ~np.isfinite(nxt.reshape(flat)).all(2)
+        bad = np.zeros((len(n), w), dtype=bool)
+        if np.issubdtype(obs.dtype, np.floating):  # uint8 images hold no NaN/inf: not scanned
+            bad |= ~np.isfinite(obs.reshape(flat)).all(2) | ~np.isfinite(nxt.reshape(flat)).all(2)
         if np.issubdtype(act.dtype, np.floating):
             bad |= ~np.isfinite(act.reshape(flat)).all(2)
         finite = ~(bad & mask).any(1) & ~(has_truth & (~np.isfinite(truth) & mask).any(1))

@@ -60,7 +60,7 @@ class NoTruthEnv(PointEnv):
 
 
 class ImageEnv(gym.Env[np.ndarray, np.int64]):
-    """Image observations, which the MLP reward model must refuse."""
+    """Image observations too small for the CNN trunk (8x8), which the reward model must refuse."""
 
     observation_space = spaces.Box(0, 255, shape=(8, 8, 3), dtype=np.uint8)
     action_space = spaces.Discrete(2)

@@ -596,6 +596,39 @@ def fill_section(text: str, name: str, body: str, source: str) -> str:
     return f"{head}{begin}\n{body.strip()}\n{end}{tail}"
 
 
+POSTGRES = ROOT / "docs" / "postgres.md"
+
+
+def web_matrix_table(m: dict[str, Any]) -> str:
+    """The page's p99 latency by database and workers (``web_matrix.json``, ``web_bench --matrix``)."""
+    think = m["think_ms"] / 1000
+    runs = {
+        "paced": f"lockstep ({think:g} s)",
+        "paced_jittered": f"jittered ({think / 2:g}-{1.5 * think:g} s)",
+    }
+    rows = [
+        f"| {c['database']} | {c['setting']} | {runs[c['run']]} | {c['next']['median']:.0f} / {c['next']['p99']:.0f} ms | "
+        f"{c['gif']['p99']:.0f} ms | {c['label']['p99']:.0f} ms | {c['gifs_ready_when_leased']:.2f} | "
+        f"{c['server_cpu_ms_per_request']:.1f} ms |"
+        for c in m["cells"]
+    ]
+    head = (
+        "| database | server | labellers pause | next window p50 / p99 | GIF p99 | label p99 | GIF ready at lease "
+        "| server CPU a request |"
+    )
+    note = (
+        f"{m['cells'][0]['clients']} labellers, {m['machine']['cpus']} cores shared with the load generator, "
+        f"{m['when'][:10]}; goal p99 {m['goals_ms']['next_p99']:.0f} ms."
+    )
+    return "\n".join([head, "|---|---|---|---|---|---|---|---|", *rows, "", note])
+
+
+def render_postgres(text: str) -> str:
+    """``docs/postgres.md``'s text with its latency table filled from ``web_matrix.json``."""
+    table = web_matrix_table(json.loads((RESULTS / "web_matrix.json").read_text()))
+    return fill_section(text, "web-matrix", table, "`python -m benchmarks.report --write`")
+
+
 def render_operations(text: str) -> str:
     """``docs/operations.md``'s text with its reliability table filled from ``reliability.json``."""
     table = reliability_table(json.loads((RESULTS / "reliability.json").read_text()))
@@ -604,12 +637,17 @@ def render_operations(text: str) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--write", action="store_true", help="write docs/performance.md and operations.md's table")
+    p.add_argument(
+        "--write",
+        action="store_true",
+        help="write docs/performance.md and the tables of operations.md and postgres.md",
+    )
     a = p.parse_args(argv)
     if a.write:
         PAGE.write_text(render_page())
         OPERATIONS.write_text(render_operations(OPERATIONS.read_text()))
-        print(f"wrote {PAGE} and the reliability table of {OPERATIONS}")
+        POSTGRES.write_text(render_postgres(POSTGRES.read_text()))
+        print(f"wrote {PAGE}, the reliability table of {OPERATIONS} and the latency table of {POSTGRES}")
         return
     print("\n\n".join(tables().values()))
     print("\n" + reliability_table(json.loads((RESULTS / "reliability.json").read_text())))

@@ -3,6 +3,7 @@
     python -m benchmarks.web_bench [--windows 100] [--clients 16] [--rounds 40] [--max-seconds 30]
     python -m benchmarks.web_bench --runs paced --workers 2 --db postgresql+psycopg://.../bench --out x.json
     python -m benchmarks.web_bench --runs paced --workers 2 --cold --prefetch 0 --out x.json
+    python -m benchmarks.web_bench --matrix --db postgresql+psycopg://.../bench   # -> results/web_matrix.json
 
 1. GIF build: render + encode of a 10-step four-rooms window (goal <= 20 ms), and a first request through the
    GIF store (database read, build, cache write).
@@ -20,6 +21,10 @@ asks for every window's GIF once before its labellers start, so all are built; w
 when windows come straight from a trainer, and the server builds each ahead of demand (its prefetcher,
 ``--prefetch N``: passed to the server; default the server's) or, with ``--prefetch 0``, when leased.
 ``gifs_ready_when_leased`` says what share of the scored windows had their GIF stored before their lease.
+
+``--matrix`` runs the deployment table instead (``benchmarks/results/web_matrix.json``, the table in
+``docs/postgres.md``): the paced and jittered runs on a SQLite file and on ``--db`` (when given), with 1 and 2
+workers, and with 2 workers the lockstep run cold, with the prefetcher and without it.
 
 The load generator shares the machine with the server; ``machine.loadavg`` says how busy it was.
 
@@ -306,8 +311,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument(
         "--runs", nargs="+", choices=("burst", "paced", "paced_jittered"), help="latency runs (all)"
     )
-    p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument("--matrix", action="store_true", help="the deployment table (above), to web_matrix.json")
+    p.add_argument("--out", type=Path, help="where to write the figures (default: results/web.json)")
     a = p.parse_args(argv)
+    if a.matrix:
+        return matrix(a)
+    a.out = a.out or RESULTS
     n = a.clients * a.rounds + a.clients
     with tempfile.TemporaryDirectory() as tmp:
         gif = bench_gif_build(four_rooms_windows(a.windows, seed=0), Path(tmp) / "gif.sqlite")
@@ -350,6 +359,50 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "when": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     return save(a.out, result)
+
+
+# The deployment table's cells (``--matrix``): (name, workers, latency runs, cold, prefetch).
+MATRIX = (
+    ("1 worker", 1, ("paced", "paced_jittered"), False, None),
+    ("2 workers", 2, ("paced", "paced_jittered"), False, None),
+    ("2 workers, cold", 2, ("paced",), True, None),
+    ("2 workers, cold, no prefetch", 2, ("paced",), True, 0),
+)
+
+
+def matrix(a: argparse.Namespace) -> dict[str, Any]:
+    """Each ``MATRIX`` cell on a SQLite file and, with ``--db``, on that server database (emptied first)."""
+    n = a.clients * a.rounds + a.clients
+    runs = {"paced": (a.rounds // 2, a.think_ms, False), "paced_jittered": (a.rounds // 2, a.think_ms, True)}
+    cells: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for database in ["sqlite", *(["postgresql"] if a.db else [])]:
+            for name, workers, kinds, cold, prefetch in MATRIX:
+                for k, kind in enumerate(kinds):
+                    rounds, think, jitter = runs[kind]
+                    where = a.db if database == "postgresql" else Path(tmp) / f"{len(cells)}.sqlite"
+                    r = bench_latency(
+                        four_rooms_windows(n, seed=1 + k),
+                        where,
+                        a.clients,
+                        rounds,
+                        a.max_seconds,
+                        think_s=think / 1000,
+                        jitter=jitter,
+                        workers=workers,
+                        prefetch=prefetch,
+                        cold=cold,
+                    )
+                    cells.append({"database": database, "setting": name, "run": kind, **r})
+                    print(f"{database} {name} {kind}: next p99 {r['next']['p99']:.0f} ms", flush=True)
+    result = {
+        "think_ms": a.think_ms,
+        "cells": cells,
+        "goals_ms": GOALS_MS,
+        "machine": {"cpus": os.cpu_count(), "loadavg_1m_at_end": round(os.getloadavg()[0], 2)},
+        "when": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    return save(a.out or RESULTS.with_name("web_matrix.json"), result)
 
 
 def save(path: Path, result: dict[str, Any]) -> dict[str, Any]:

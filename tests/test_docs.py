@@ -24,6 +24,11 @@ def test_the_operations_page_reliability_table_is_reliability_json_rendered() ->
     assert "**0 lost**" in text
 
 
+def test_the_postgres_page_latency_table_is_web_matrix_json_rendered() -> None:
+    text = report.POSTGRES.read_text()
+    assert report.render_postgres(text) == text, "run `python -m benchmarks.report --write`"
+
+
 def test_a_page_without_its_markers_is_refused_with_the_markers_to_paste() -> None:
     with pytest.raises(SystemExit, match="<!-- x: end -->"):
         report.fill_section("no markers here", "x", "body", "`a command`")

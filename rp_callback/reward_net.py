@@ -1057,7 +1057,7 @@ def space_to_dict(space: spaces.Space[Any]) -> dict[str, Any]:
 def _space_from_dict(d: dict[str, Any]) -> Any:
     if d["type"] == "discrete":
         return spaces.Discrete(d["n"])
+    dtype = np.dtype(d["dtype"])  # bounds in the space's dtype, so gymnasium does not warn of a lowered precision
     if "shape" in d:
-        dtype = np.dtype(d["dtype"])  # bounds of the space's dtype, so a float32 Box is not "lowered" to it
         return spaces.Box(dtype.type(d["low"]), dtype.type(d["high"]), shape=tuple(d["shape"]), dtype=dtype)
-    return spaces.Box(np.array(d["low"]), np.array(d["high"]), dtype=np.dtype(d["dtype"]))
+    return spaces.Box(np.array(d["low"], dtype=dtype), np.array(d["high"], dtype=dtype), dtype=dtype)

@@ -33,7 +33,7 @@ from stable_baselines3.common.logger import configure
 from experiments import four_rooms_rubric as rubric
 from experiments.callbacks import PeriodicEval, make_feedback
 from experiments.cli import parse_args
-from experiments.envs import DenseShaping, FourRoomsEnv, Truth
+from experiments.envs import DenseShaping, FourRoomsEnv, ObsKind, Truth
 from experiments.outputs import write_csv, write_json
 from labeller.people import make_scorer
 from labeller.scorer import SimulatedScorer
@@ -53,6 +53,9 @@ class Args:
     )
     truth: Truth = "progress"  # the per-step truth the scorer sums and the dense baseline adds
     layout: int = 0  # the four-rooms map: 0 the report's, n > 0 generated (tune on 0-9; 100-104 are held out)
+    obs: ObsKind = (
+        "vector"  # "pixels": the 60x60 RGB map from above, PPO's CnnPolicy and the CNN reward model
+    )
     seed: int = 0
     steps: int = 300_000  # environment transitions (all sub-envs together)
     budget: int = 100  # label budget
@@ -135,10 +138,16 @@ FIT_FIGURES = ("rp_val_loss", "rp_train_loss", "rp_truth_corr", "candidate_var_m
 
 
 def evaluate(
-    model: Any, truth: Truth, episodes: int, seed: int, deterministic: bool = False, layout: int = 0
+    model: Any,
+    truth: Truth,
+    episodes: int,
+    seed: int,
+    deterministic: bool = False,
+    layout: int = 0,
+    obs_kind: ObsKind = "vector",
 ) -> dict[str, float]:
     """Runs ``episodes`` episodes in lockstep; success rate, final BFS distance and true return (means)."""
-    envs = [FourRoomsEnv(truth=truth, layout=layout) for _ in range(episodes)]
+    envs = [FourRoomsEnv(truth=truth, layout=layout, obs=obs_kind) for _ in range(episodes)]
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
     alive = np.ones(episodes, dtype=bool)
     success = np.zeros(episodes)
@@ -165,6 +174,8 @@ def run_name(a: Args) -> str:
     """A default run name from the settings that differ between studies."""
     if a.layout:
         return f"layout{a.layout}-{run_name(dataclasses.replace(a, layout=0))}"
+    if a.obs != "vector":
+        return f"{a.obs}-{run_name(dataclasses.replace(a, obs='vector'))}"
     if a.reward_model:
         return f"offline-{a.truth}-s{a.seed}"
     if a.reward != "feedback":
@@ -231,13 +242,13 @@ def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any
     torch.set_num_threads(1)  # studies run one agent per core
 
     # The agent: PPO, or the one a resumed run checkpointed.
-    env_kwargs = {"truth": a.truth, "layout": a.layout}
+    env_kwargs = {"truth": a.truth, "layout": a.layout, "obs": a.obs}
     wrapper = (lambda e: DenseShaping(e, a.dense_scale)) if a.reward == "dense" else None
     env = make_vec_env(
         "FourRooms-v0", n_envs=a.n_envs, seed=a.seed, env_kwargs=env_kwargs, wrapper_class=wrapper
     )
     model = PPO(
-        "MlpPolicy",
+        "CnnPolicy" if a.obs == "pixels" else "MlpPolicy",
         env,
         n_steps=a.n_steps,
         batch_size=a.batch_size,
@@ -264,7 +275,7 @@ def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any
 
     evaluator = PeriodicEval(
         lambda m: {
-            **evaluate(m, a.truth, a.eval_episodes, 10_000 + a.seed, layout=a.layout),
+            **evaluate(m, a.truth, a.eval_episodes, 10_000 + a.seed, layout=a.layout, obs_kind=a.obs),
             "labels": float(labels()),
         },
         a.eval_every,
@@ -287,8 +298,8 @@ def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any
 
     # The final evaluation, on more episodes, and the run directory's files.
     episodes = max(a.eval_episodes, 20)
-    final = evaluate(model, a.truth, episodes, seed=20_000 + a.seed, layout=a.layout)
-    final_det = evaluate(model, a.truth, 1, seed=0, deterministic=True, layout=a.layout)
+    final = evaluate(model, a.truth, episodes, seed=20_000 + a.seed, layout=a.layout, obs_kind=a.obs)
+    final_det = evaluate(model, a.truth, 1, seed=0, deterministic=True, layout=a.layout, obs_kind=a.obs)
     curve = evaluator.curve
     if not curve or curve[-1]["transitions"] < model.num_timesteps:
         curve.append({"transitions": float(model.num_timesteps), **final, "labels": labels()})

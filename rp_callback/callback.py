@@ -26,7 +26,7 @@ from rp_callback.potential_map import potential_grid
 from rp_callback.queue import AlreadyLabelledError, FeedbackQueue, RunExistsError
 from rp_callback.repeats import RepeatPicker, ScorePairs, open_digests
 from rp_callback.replay import shape_replay_buffer
-from rp_callback.reward_net import RewardModel, check_spaces, space_to_dict
+from rp_callback.reward_net import RewardModel, check_spaces, image_layout, space_to_dict
 from rp_callback.scoring import Scorer, score_pending
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.uncertainty import UncertaintyGate
@@ -279,6 +279,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 "explore (the state-novelty bonus) is for on-policy agents (PPO, A2C), whose rollout it is "
                 f"computed over; {type(self.model).__name__} is off-policy: set explore=0"
             )
+        if self.config.explore > 0 and image_layout(self.model.observation_space) is not None:
+            raise ValueError(
+                "explore (the state-novelty bonus) measures how far apart raw observations are, which says "
+                "little about pixels and costs a distance over every pixel pair of the rollout; set explore=0 "
+                "for image observations"
+            )
         self._novelty = NoveltyBonus(self.config.explore, self.config.explore_horizon, self.config.explore_k)
         if self.config.reset_agent and not self.train_reward_model:
             raise ValueError(
@@ -504,7 +510,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
         nxt = new_raw.copy()
         for i in np.asarray(dones).reshape(-1).nonzero()[0].tolist():
             if "terminal_observation" in infos[i]:  # VecNormalize normalised it in place
-                nxt[i] = vn.unnormalize_obs(infos[i]["terminal_observation"])
+                real = vn.unnormalize_obs(infos[i]["terminal_observation"])
+                nxt[i] = np.rint(real) if np.issubdtype(nxt.dtype, np.integer) else real  # uint8 images
         return obs, nxt
 
     def _on_rollout_start(self) -> None:

@@ -54,7 +54,9 @@ def potential_grid(model: RewardModel, windows: Sequence[Window]) -> dict[str, o
     if rows * cols > MAX_CELLS:
         return None
     with torch.no_grad():
-        f = model.f_of(torch.as_tensor(x, dtype=torch.float32))
+        f = model.f_of(
+            torch.as_tensor(x if x.dtype == np.uint8 else x.astype(np.float32))
+        )  # images stay uint8
         phi = (f - model.phi_center[:, None]).mean(0).double().numpy()
     flat = at[:, 0] * cols + at[:, 1]
     total = np.bincount(flat, weights=phi, minlength=rows * cols)

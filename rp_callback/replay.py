@@ -11,6 +11,9 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from rp_callback.config import FeedbackConfig
 from rp_callback.reward_net import RewardModel
 
+# Observations a replay relabelling hands the model at once, in bytes (64 MB: a flat buffer's whole in one go).
+CHUNK_BYTES = 1 << 26
+
 
 def shape_replay_buffer(
     model: OffPolicyAlgorithm,
@@ -60,9 +63,21 @@ def shape_replay_buffer(
     flat = n * rb.n_envs
     # Env-major order, so each env's transitions are consecutive and the model can reuse next_obs[i] = obs[i+1].
     obs, next_obs, actions = (x.swapaxes(0, 1).reshape(flat, -1) for x in (obs, next_obs, actions))
-    # One call: the model evaluates in cache-sized chunks itself (reward_net.EVAL_CHUNK).
-    r_hat = reward_model.agent_reward(
-        obs, actions, next_obs, normalize=config.normalize_reward, optimism=config.optimism
+    # The model evaluates in cache-sized chunks itself (reward_net.EVAL_CHUNK); a buffer of images is also
+    # cut into pieces of about CHUNK_BYTES of observations, so its scaled float copies stay small.
+    step = max(1024, CHUNK_BYTES // max(1, obs[:1].nbytes)) if flat else 1
+    r_hat = np.concatenate(
+        [
+            reward_model.agent_reward(
+                obs[i : i + step],
+                actions[i : i + step],
+                next_obs[i : i + step],
+                normalize=config.normalize_reward,
+                optimism=config.optimism,
+            )
+            for i in range(0, flat, step)
+        ]
+        or [np.zeros(0, dtype=np.float32)]
     )
     r_hat[~np.isfinite(r_hat)] = 0.0
     by_position = r_hat.reshape(rb.n_envs, n).T

@@ -1024,9 +1024,9 @@ def _flat_rows(obs: np.ndarray, batch_dims: int) -> Tensor:
     observation of more than one axis (an image) is flattened in its own layout and stays uint8 where it is;
     everything else is float32."""
     x = np.asarray(obs)
-    if x.ndim <= batch_dims + 1:
-        return torch.as_tensor(np.asarray(x, dtype=np.float32))
-    x = x.reshape(*x.shape[:batch_dims], -1)
+    if x.ndim > batch_dims + 1:
+        x = x.reshape(*x.shape[:batch_dims], -1)
+    # uint8 stays uint8 already flat too (a replay buffer's images): a float copy is 4x the buffer
     return torch.as_tensor(x if x.dtype == np.uint8 else x.astype(np.float32, copy=False))
 
 
@@ -1057,7 +1057,9 @@ def space_to_dict(space: spaces.Space[Any]) -> dict[str, Any]:
 def _space_from_dict(d: dict[str, Any]) -> Any:
     if d["type"] == "discrete":
         return spaces.Discrete(d["n"])
-    dtype = np.dtype(d["dtype"])  # bounds in the space's dtype, so gymnasium does not warn of a lowered precision
+    dtype = np.dtype(
+        d["dtype"]
+    )  # bounds in the space's dtype, so gymnasium does not warn of a lowered precision
     if "shape" in d:
         return spaces.Box(dtype.type(d["low"]), dtype.type(d["high"]), shape=tuple(d["shape"]), dtype=dtype)
     return spaces.Box(np.array(d["low"], dtype=dtype), np.array(d["high"], dtype=dtype), dtype=dtype)

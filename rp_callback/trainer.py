@@ -52,7 +52,9 @@ def fit_reward_model(
     if n == 0:
         raise ValueError("fit_reward_model needs at least one scored window")
     if cfg.reinit:
-        fresh = RewardModel(model.observation_space, model.action_space, cfg, seed=int(rng.integers(2**31)))
+        fresh = RewardModel(
+            model.observation_space, model.action_space, cfg, seed=int(rng.integers(2**31)), trunk=model.trunk
+        )
         fresh.prior_scale.copy_(model.prior_scale)
         model.load_state_dict(fresh.state_dict())
     if held_out is None:

@@ -353,3 +353,49 @@ def test_a_queued_image_window_is_stored_compressed_and_comes_back_exactly(tmp_p
     q.label(ids[0], 7.0, "a")
     ((_, back),) = q.labelled(run)
     assert back.digest() == windows[0].digest()  # what the trainer fits on is the window it queued
+
+
+def test_a_reinitialised_fit_keeps_the_models_trunk():
+    batch, targets = _batch(12)
+    mlp = _model(space=SMALL.observation_space, reinit=True)
+    flat = RewardModel(SMALL.observation_space, SMALL.action_space, mlp.config, seed=0, trunk="mlp")
+    fit_reward_model(flat, batch, targets, np.random.default_rng(0))  # a fresh model of its own trunk
+    assert flat.trunk == "mlp" and flat.trained
+
+
+def test_dqn_on_pixels_relabels_its_replay_buffer_and_explore_is_refused(tmp_path):
+    from stable_baselines3 import DQN
+
+    from rp_callback import TrajectoryFeedbackCallback
+
+    env = make_vec_env("FourRooms-v0", n_envs=1, seed=0, env_kwargs={"obs": "pixels"})
+    model = DQN(
+        "CnnPolicy",
+        env,
+        buffer_size=600,
+        learning_starts=100,
+        batch_size=16,
+        seed=0,
+        policy_kwargs={"features_extractor_kwargs": {"features_dim": 32}},
+    )
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SCORER,
+        label_budget=8,
+        initial_fraction=1.0,
+        budget_horizon=0.3,
+        retrain_every=4,
+        background_fit=False,
+        **TINY,
+    )
+    model.learn(400, callback=fb)
+    assert fb.reward_model.trunk == "cnn" and fb.reward_model.trained
+    stored = model.replay_buffer.rewards[: model.replay_buffer.pos]
+    assert np.abs(stored).max() > 0  # the sparse env pays 0 off the goal: the learned reward was added
+    with pytest.raises(ValueError, match="explore"):
+        PPO("CnnPolicy", env, n_steps=16, batch_size=16).learn(
+            16,
+            callback=TrajectoryFeedbackCallback(
+                db=tmp_path / "e.sqlite", explore=0.1, checkpoint_path=tmp_path / "e.pt"
+            ),
+        )

@@ -511,7 +511,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         for i in np.asarray(dones).reshape(-1).nonzero()[0].tolist():
             if "terminal_observation" in infos[i]:  # VecNormalize normalised it in place
                 real = vn.unnormalize_obs(infos[i]["terminal_observation"])
-                nxt[i] = np.rint(real) if np.issubdtype(nxt.dtype, np.integer) else real  # uint8 images
+                nxt[i] = (
+                    np.rint(np.asarray(real)) if np.issubdtype(nxt.dtype, np.integer) else real
+                )  # uint8 images
         return obs, nxt
 
     def _on_rollout_start(self) -> None:

@@ -254,7 +254,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
 
     # --- SB3 hooks -----------------------------------------------------------------------------------------
     def _init_callback(self) -> None:
-        check_spaces(self.model.observation_space, self.model.action_space)
+        check_spaces(self.model.observation_space, self.model.action_space, self.config.net.trunk)
         n_envs = self.training_env.num_envs
         if self.reward_model is not None:
             self._check_model_spaces(self.reward_model)

@@ -10,6 +10,7 @@ StepForm = Literal["potential", "free", "sas"]
 GateMode = Literal["budget", "threshold"]
 LossName = Literal["mse", "student_t"]
 Calibration = Literal["none", "affine"]
+Trunk = Literal["auto", "mlp", "cnn"]
 
 SCORE_LOW = 1.0
 SCORE_HIGH = 10.0
@@ -28,6 +29,8 @@ class RewardNetConfig:
         "potential"  # per-step reward: "potential" Phi(s')-Phi(s), "free" r(s,a), "sas" r(s,a,s')
     )
     ensemble_size: int = 5  # members, each fit on its own bootstrap resample
+    trunk: Trunk = "auto"  # what reads the observation: "auto" a CNN for images (H, W, C or C, H, W), else
+    # the MLP; "mlp" the MLP also over flattened pixels; "cnn" refuses anything but images
     hidden: tuple[int, ...] = (64, 64)  # widths of each member's hidden layers (ReLU)
     prior_scale: float | None = None  # std of each member's random prior function f; None: 0.2 for the
     # potential form (a window return is f(end) - f(start)), 0.2 / window_len for "free"/"sas" (a sum of W f's)
@@ -83,6 +86,8 @@ class RewardNetConfig:
                 f"still_cost is for form='potential'; the {self.form!r} form's per-step net can already learn "
                 "what a step that changes nothing is worth"
             )
+        if self.trunk not in ("auto", "mlp", "cnn"):
+            raise ValueError(f"trunk must be 'auto', 'mlp' or 'cnn', got {self.trunk!r}")
         if self.ensemble_size < 1:
             raise ValueError(f"ensemble_size must be >= 1, got {self.ensemble_size}")
         if not 0.0 <= self.val_fraction < 1.0:

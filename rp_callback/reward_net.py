@@ -23,7 +23,7 @@ from stable_baselines3.common.preprocessing import is_image_space_channels_first
 from torch import nn
 from torch.nn import functional as F  # noqa: N812
 
-from rp_callback.config import RewardNetConfig
+from rp_callback.config import RewardNetConfig, Trunk
 from rp_callback.faults import crash_point
 
 Tensor = torch.Tensor
@@ -55,8 +55,6 @@ CNN_EVAL_CHUNK = 64
 # moves either by about 0.07, so the two priors are alike at the prior's length scale, 1 / prior_gain.
 PRIOR_GRID = 10
 PRIOR_SPREAD = 1 / 3
-
-Trunk = Literal["auto", "mlp", "cnn"]
 
 
 @dataclass(frozen=True)
@@ -622,10 +620,11 @@ class RewardModel(nn.Module):
         config: RewardNetConfig | None = None,
         seed: int = 0,
         window_len: int = 10,
-        trunk: Trunk = "auto",
+        trunk: Trunk | None = None,
     ) -> None:
         super().__init__()
         self.config = config or RewardNetConfig()
+        trunk = self.config.trunk if trunk is None else trunk
         check_spaces(observation_space, action_space, trunk)
         self.trunk = resolve_trunk(trunk, observation_space)
         # The prior's per-step scale, so that a window return's prior std is about 0.2 label units whatever

@@ -399,3 +399,13 @@ def test_dqn_on_pixels_relabels_its_replay_buffer_and_explore_is_refused(tmp_pat
                 db=tmp_path / "e.sqlite", explore=0.1, checkpoint_path=tmp_path / "e.pt"
             ),
         )
+
+
+def test_the_trunk_is_a_config_field_the_callback_takes(tmp_path):
+    assert RewardNetConfig().trunk == "auto"
+    with pytest.raises(ValueError, match="trunk"):
+        RewardNetConfig(trunk="resnet")  # type: ignore[arg-type]
+    model = RewardModel(SMALL.observation_space, SMALL.action_space, RewardNetConfig(trunk="mlp", **TINY))
+    assert model.trunk == "mlp"  # the config's, where no trunk= is given
+    model.save(tmp_path / "rp.pt")
+    assert RewardModel.load(tmp_path / "rp.pt").trunk == "mlp"

@@ -197,7 +197,7 @@ def test_a_noisy_scorers_retest_difference_is_what_its_noise_implies_and_the_dis
     discrete = SimulatedScorer("discrete", -10, 10)
     scores = [discrete.score(w) for w in windows] * 2
     a = ScorePairs.of(keys, ["d"] * 600, scores).test_retest()
-    assert (a.mean_abs_diff, a.correlation) == (0.0, 1.0)
+    assert a.mean_abs_diff == 0.0 and a.correlation == pytest.approx(1.0, abs=1e-12)  # 1 up to rounding
 
 
 def test_a_panel_may_give_a_repeat_to_another_person(tmp_path):

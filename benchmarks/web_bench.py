@@ -294,6 +294,16 @@ def bench_latency(
     return out
 
 
+def latency_runs(a: argparse.Namespace) -> dict[str, tuple[int, float, bool]]:
+    """Each latency run's (rounds per client, pause in ms, jittered): burst no pause; paced every client
+    pauses ``think_ms`` (lockstep); jittered 0.5-1.5 x ``think_ms``."""
+    return {
+        "burst": (a.rounds, 0.0, False),
+        "paced": (a.rounds // 2, a.think_ms, False),
+        "paced_jittered": (a.rounds // 2, a.think_ms, True),
+    }
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Runs both benchmarks, prints them and writes ``benchmarks/results/web.json``."""
     p = argparse.ArgumentParser(prog="python -m benchmarks.web_bench", description=__doc__)
@@ -320,9 +330,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     n = a.clients * a.rounds + a.clients
     with tempfile.TemporaryDirectory() as tmp:
         gif = bench_gif_build(four_rooms_windows(a.windows, seed=0), Path(tmp) / "gif.sqlite")
-        # burst: no pause; paced: every client pauses think_ms (lockstep); jittered: 0.5-1.5 x think_ms
-        runs = {"burst": (a.rounds, 0.0, False), "paced": (a.rounds // 2, a.think_ms, False)}
-        runs["paced_jittered"] = (a.rounds // 2, a.think_ms, True)
+        runs = latency_runs(a)
         latency = {
             name: bench_latency(
                 four_rooms_windows(n, seed=1 + k),
@@ -373,7 +381,7 @@ MATRIX = (
 def matrix(a: argparse.Namespace) -> dict[str, Any]:
     """Each ``MATRIX`` cell on a SQLite file and, with ``--db``, on that server database (emptied first)."""
     n = a.clients * a.rounds + a.clients
-    runs = {"paced": (a.rounds // 2, a.think_ms, False), "paced_jittered": (a.rounds // 2, a.think_ms, True)}
+    runs = latency_runs(a)
     cells: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for database in ["sqlite", *(["postgresql"] if a.db else [])]:

@@ -304,10 +304,24 @@ def test_the_codec_takes_any_array_and_reads_npy():
         codec.decode(b"junk")
 
 
-# --- PPO with a CNN policy ----------------------------------------------------------------------------------
-def test_ppo_with_a_cnn_policy_learns_with_the_callback_on_pixel_four_rooms(tmp_path):
+def _feedback(tmp_path, label_budget):
+    """A callback that scores every window it is allowed to and fits a tiny model every 4 labels, in-process."""
     from rp_callback import TrajectoryFeedbackCallback
 
+    return TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SCORER,
+        label_budget=label_budget,
+        initial_fraction=1.0,
+        budget_horizon=0.3,
+        retrain_every=4,
+        background_fit=False,
+        **TINY,
+    )
+
+
+# --- PPO with a CNN policy ----------------------------------------------------------------------------------
+def test_ppo_with_a_cnn_policy_learns_with_the_callback_on_pixel_four_rooms(tmp_path):
     env = make_vec_env("FourRooms-v0", n_envs=2, seed=0, env_kwargs={"obs": "pixels"})  # 60x60x3
     model = PPO(
         "CnnPolicy",
@@ -318,16 +332,7 @@ def test_ppo_with_a_cnn_policy_learns_with_the_callback_on_pixel_four_rooms(tmp_
         seed=0,
         policy_kwargs={"features_extractor_kwargs": {"features_dim": 32}},
     )
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite",
-        scorer=SCORER,
-        label_budget=12,
-        initial_fraction=1.0,
-        budget_horizon=0.3,
-        retrain_every=4,
-        background_fit=False,
-        **TINY,
-    )
+    fb = _feedback(tmp_path, label_budget=12)
     model.learn(384, callback=fb)
     assert fb.reward_model.trunk == "cnn" and fb.reward_model.trained
     assert fb.figures["fits"] >= 1 and 0 < len(fb.labels) <= 12
@@ -378,16 +383,7 @@ def test_dqn_on_pixels_relabels_its_replay_buffer_and_explore_is_refused(tmp_pat
         seed=0,
         policy_kwargs={"features_extractor_kwargs": {"features_dim": 32}},
     )
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite",
-        scorer=SCORER,
-        label_budget=8,
-        initial_fraction=1.0,
-        budget_horizon=0.3,
-        retrain_every=4,
-        background_fit=False,
-        **TINY,
-    )
+    fb = _feedback(tmp_path, label_budget=8)
     model.learn(400, callback=fb)
     assert fb.reward_model.trunk == "cnn" and fb.reward_model.trained
     stored = model.replay_buffer.rewards[: model.replay_buffer.pos]

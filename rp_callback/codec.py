@@ -15,8 +15,11 @@ and the deflated distinct planes.
 
 from __future__ import annotations
 
+import functools
 import io
 import json
+import math
+import re
 import struct
 import zlib
 from typing import Any
@@ -87,7 +90,7 @@ def decode(b: bytes, reference: np.ndarray | None = None) -> np.ndarray:
     if not b.startswith(MAGIC):
         if not b.startswith(NPY_MAGIC):
             raise ValueError("not an encoded array: neither this codec's bytes nor .npy")
-        return np.load(io.BytesIO(b), allow_pickle=False)
+        return read_npy(b)
     (n_head,) = struct.unpack_from("<I", b, len(MAGIC))
     start = len(MAGIC) + 4
     header: dict[str, Any] = json.loads(b[start : start + n_head])
@@ -140,3 +143,55 @@ def _planes(x: np.ndarray, channels_last: bool | None = None) -> tuple[np.ndarra
     if len(step) == 3:
         return x.reshape(n * step[0], step[1] * step[2]), False
     return x.reshape(n, int(np.prod(step, dtype=np.int64))), False
+
+
+# np.save's header of a plain array: a dict literal, padded with spaces to a 64-byte boundary and a newline
+_NPY_HEADER = re.compile(
+    rb"\{'descr': '([^']+)', 'fortran_order': (True|False), 'shape': \(([0-9, ]*)\), \} *\n?"
+)
+
+
+def read_npy(b: bytes) -> np.ndarray:
+    """``.npy`` bytes back to an array, as ``np.load(..., allow_pickle=False)`` reads them (a writable copy;
+    object arrays refused), without ``np.load``'s ``ast.literal_eval`` of the header for plain arrays.
+
+    The queue reads windows in the web server's threads at once, and on CPython 3.11 before 3.11.8 two threads
+    parsing Python at the same moment can make one of them fail with a spurious ``SystemError`` ("AST
+    constructor recursion depth mismatch", CPython issue 106905). The header of a plain array (one dtype
+    string, C or Fortran order, a shape) is read here directly, once per distinct header; any other
+    (structured dtypes) goes to ``np.load``.
+    """
+    if not b.startswith(NPY_MAGIC) or len(b) < 10:
+        raise ValueError("not .npy bytes: the magic string is missing")
+    major = b[6]
+    start = 10 if major == 1 else 12
+    if major not in (1, 2, 3) or len(b) < start:
+        return np.load(io.BytesIO(b), allow_pickle=False)
+    (n_head,) = struct.unpack_from("<H" if major == 1 else "<I", b, 8)
+    parsed = _npy_header(b[start : start + n_head])
+    if parsed is None:
+        return np.load(io.BytesIO(b), allow_pickle=False)
+    dtype, fortran, shape = parsed
+    count = math.prod(shape)
+    data = memoryview(b)[start + n_head :]
+    if len(data) < count * dtype.itemsize:
+        raise ValueError(f"EOF: reading array data, expected {count * dtype.itemsize} bytes got {len(data)}")
+    flat = np.frombuffer(data, dtype=dtype, count=count).copy()
+    return flat.reshape(shape[::-1]).transpose() if fortran else flat.reshape(shape)
+
+
+@functools.lru_cache(maxsize=256)
+def _npy_header(head: bytes) -> tuple[np.dtype, bool, tuple[int, ...]] | None:
+    """A plain array's (dtype, fortran order, shape) from its ``.npy`` header; None for any other header."""
+    m = _NPY_HEADER.fullmatch(head)
+    if m is None:
+        return None
+    dims = [d.strip() for d in m.group(3).decode().split(",")]
+    if any(d and not d.isdigit() for d in dims):
+        return None
+    dtype = np.dtype(m.group(1).decode())
+    if dtype.hasobject:
+        raise ValueError("Object arrays cannot be loaded when allow_pickle=False")
+    if dtype.fields is not None or dtype.subdtype is not None:
+        return None
+    return dtype, m.group(2) == b"True", tuple(int(d) for d in dims if d)

@@ -168,8 +168,9 @@ def obs_arrays(obs: bytes, next_obs: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 
 def from_npy(b: bytes) -> np.ndarray:
-    """``.npy`` bytes back to an array; object arrays are refused (never unpickled)."""
-    return np.load(io.BytesIO(b), allow_pickle=False)
+    """``.npy`` bytes back to an array; object arrays are refused (never unpickled). Read by
+    ``codec.read_npy``, which parses no Python, so the web server's threads may read at once."""
+    return codec.read_npy(b)
 
 
 def validate_score(score: Any) -> float:

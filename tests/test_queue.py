@@ -70,6 +70,54 @@ def test_npy_bytes_are_what_np_save_writes():
         assert to_npy(a) == buf.getvalue() and np.array_equal(from_npy(to_npy(a)), a), a.dtype
 
 
+def test_npy_is_read_as_np_load_reads_it_without_parsing_python(monkeypatch):
+    """The web server reads windows in several threads at once; on CPython 3.11 before 3.11.8 two threads
+    parsing Python at once can fail one with a spurious SystemError, so plain arrays are read without
+    ``np.load``'s ``ast.literal_eval`` of the header (every dtype, order and ``.npy`` version np.save writes)."""
+    import ast
+    import io
+
+    rng = np.random.default_rng(2)
+    arrays = [
+        rng.normal(size=(10, 4)).astype(np.float32),
+        np.float64(3.5),  # 0-d
+        np.arange(7, dtype=np.int16),
+        np.arange(10) < 3,
+        rng.integers(0, 255, size=(2, 8, 8, 3), dtype=np.uint8),
+        rng.normal(size=(2, 3, 4)).astype(">f8"),
+        np.zeros((0, 5)),
+        np.asfortranarray(rng.normal(size=(3, 4, 2))),  # np.save keeps Fortran order
+        np.array(["ab", "c"]),
+        np.array([1, 2], dtype="datetime64[s]"),
+    ]
+    written = []
+    for a in arrays:
+        buf = io.BytesIO()
+        np.save(buf, a, allow_pickle=False)
+        written.append(buf.getvalue())
+    written.append(to_npy(arrays[0]))
+    written.append(  # a version 2.0 header (np.save writes it for headers over 65535 bytes)
+        written[0][:6] + b"\x02\x00" + len(written[0][10:128]).to_bytes(4, "little") + written[0][10:]
+    )
+    expected = [np.load(io.BytesIO(b), allow_pickle=False) for b in written]
+
+    def no_parsing(*args, **kwargs):
+        raise AssertionError("ast.parse called")
+
+    monkeypatch.setattr(ast, "parse", no_parsing)
+    for b, want in zip(written, expected, strict=True):
+        got = from_npy(b)
+        assert got.dtype == want.dtype and got.shape == want.shape and np.array_equal(got, want), want
+        assert got.flags.writeable and got.flags.f_contiguous == want.flags.f_contiguous
+    with pytest.raises(ValueError, match="EOF"):
+        from_npy(written[0][:-4])  # truncated, as np.load refuses it
+    with pytest.raises(ValueError, match="magic"):
+        from_npy(b"junk")
+    monkeypatch.undo()
+    record = np.zeros(2, dtype=[("a", "<i4"), ("b", "<f8")])  # structured: np.load reads the header
+    assert np.array_equal(from_npy(to_npy(record)), record)
+
+
 def test_npy_never_unpickles():
     with pytest.raises(ValueError):
         from_npy(to_npy(np.array([{"a": 1}], dtype=object)))

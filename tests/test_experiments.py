@@ -330,3 +330,31 @@ def test_callback_profile_split_alternates_and_the_report_reads_it():
     assert "| whole run | 10.000 | 11.000 | +1.000 |" in table
     figures = report.split_figures(sp)
     assert figures["split_beyond"] == 0.0 and figures["split_train"] == 1.0
+
+
+def test_the_cadence_benchmark_times_a_run_and_its_fits_and_ratios_each_round_to_plain(tmp_path, monkeypatch):
+    """A child's run (here in this process) reports its seconds, phases and every fit; the parent puts each
+    round's variant against that round's plain run."""
+    from benchmarks import cadence
+
+    out = tmp_path / "one.json"
+    cadence.child("callback", 4096, 4, 0, out)
+    one = json.loads(out.read_text())
+    assert one["learn_s"] > 0 and one["labels"] == 4 and one["fits"]
+    assert all(f["epochs"] >= 1 and f["seconds"] > 0 and f["join_wait_s"] >= 0 for f in one["fits"])
+    assert one["fits"][-1]["labels"] == 4 and "per step: record the step" in one["phases"]
+
+    seconds = {"plain": [10.0, 20.0], "callback": [20.0, 25.0]}
+    calls = []
+
+    def fake(variant, steps, budget, seed, tmp, i):
+        calls.append(variant)
+        s = seconds[variant][i]
+        fits = [{"labels": 4.0, "epochs": 11.0, "seconds": 0.1, "n_train": 4.0, "join_wait_s": 0.0}]
+        return {"process_s": s, "learn_s": s / 2, "phases": {}, "fits": fits if variant != "plain" else []}
+
+    monkeypatch.setattr(cadence, "run_one", fake)
+    r = cadence.measure(["plain", "callback"], 2, 4096, 4, 0)
+    assert calls == ["plain", "callback", "callback", "plain"]
+    assert r["ratios"]["callback"]["process_s"]["rounds"] == [0.5, 0.8]
+    assert "| callback | 0.65 (0.50-0.80)" in cadence.format_report(r)

@@ -1,16 +1,17 @@
 """What learning costs at the cadence users run: whole PPO four-rooms runs, 300K transitions, 200 labels.
 
-    python -m benchmarks.cadence                     # 5 rounds of plain PPO and PPO + callback (about 40 min)
+    python -m benchmarks.cadence                     # 5 rounds: plain PPO, + callback, + retrain_growth (45 min)
     python -m benchmarks.cadence --rounds 1 --steps 20000 --budget 14 --out /tmp/c.json   # smoke run
-    python -m benchmarks.cadence --variants plain,callback,inline   # other variants (VARIANTS)
+    python -m benchmarks.cadence --variants plain,frozen --out benchmarks/results/cadence_frozen.json
+    python -m benchmarks.cadence --threads 0         # torch's own thread count, as a script that never sets it
 
 Every run is a fresh process, as a user's is: interpreter start, imports, env and agent construction, the
 fit worker's start and the whole ``learn`` are charged to it. The variants run in turn, each round starting
 one variant further along, and a variant's ratio in a round is plain PPO's seconds over its own in that round
 (of the whole process, start-up included, and of ``learn`` alone); the median and range over rounds are
 reported. The setting is the studies': PPO with 8 sub-envs, ``n_steps=256``, ``batch_size=256``, one torch
-thread, the noise-free discrete scorer, the library's defaults otherwise (on 2+ cores the fits run in the
-fit worker). Each callback run also reports where its time went (``benchmarks.callback_profile``'s phases)
+thread (``--threads``), the noise-free discrete scorer, the library's defaults otherwise (on 2+ cores the
+fits run in the fit worker). Each callback run also reports where its time went (``benchmarks.callback_profile``'s phases)
 and every fit it made: labels, epochs, the fit's own seconds and how long the trainer waited for it.
 Writes ``benchmarks/results/cadence.json``.
 """
@@ -36,11 +37,16 @@ VARIANTS: dict[str, dict[str, Any] | None] = {
     "callback": {},  # the library's defaults
     "inline": {"background_fit": False},  # every fit in the trainer's process
     "growth": {"retrain_growth": 0.2},  # a refit once the label set has grown by a fifth as well
+    "overlap": {"fit_overlap": 1},  # each fit joined a rollout later, so it has two rollouts to finish in
+    # a frozen reward model (fit beforehand on 200 scored random-walk windows, loaded from its file as a user
+    # would) with the gate queueing windows that nobody scores
+    "frozen": {"train_reward_model": True, "retrain_every": 10**9},
 }
+FROZEN_FILE = "frozen-rp.pt"  # in the benchmark's directory, written once before the rounds
 FIT_KEYS = ("seconds", "epochs", "n_train")  # of each fit's figures (fit_reward_model's)
 
 
-def child(variant: str, steps: int, budget: int, seed: int, out: Path) -> None:
+def child(variant: str, steps: int, budget: int, seed: int, out: Path, threads: int = 1) -> None:
     """One run in this process (``--one``): writes its seconds, phases and fits to ``out``."""
     t_import = time.perf_counter()
     import torch
@@ -53,9 +59,12 @@ def child(variant: str, steps: int, budget: int, seed: int, out: Path) -> None:
     from rp_callback import TrajectoryFeedbackCallback
     from rp_callback.fit_worker import FitWorker
 
-    torch.set_num_threads(1)  # the studies' setting: one agent per core
+    if threads:
+        torch.set_num_threads(threads)  # 1: the studies' setting, one agent per core (0: torch's own choice)
     imports_s = time.perf_counter() - t_import
     kwargs = VARIANTS[variant]
+    if variant == "frozen":
+        kwargs = {**kwargs, "reward_model": out.parent.parent / FROZEN_FILE}
     t0 = time.perf_counter()
     algo = PPO(
         "MlpPolicy", make_vec_env("FourRooms-v0", n_envs=8, seed=seed), n_steps=256, batch_size=256, seed=seed
@@ -65,7 +74,7 @@ def child(variant: str, steps: int, budget: int, seed: int, out: Path) -> None:
     if kwargs is not None:
         cb = TrajectoryFeedbackCallback(
             db=out.with_suffix(".sqlite"),
-            scorer=SimulatedScorer("discrete", -10, 10),
+            scorer=None if variant == "frozen" else SimulatedScorer("discrete", -10, 10),
             label_budget=budget,
             run_name=variant,
             seed=seed,
@@ -103,16 +112,31 @@ def child(variant: str, steps: int, budget: int, seed: int, out: Path) -> None:
         "phases": {phase: phases[phase] for _, _, phase in PHASES if phase in phases},  # in PHASES' order
         "fits": fits,
         "labels": len(cb.labels) if cb is not None else 0,
+        "torch_threads": torch.get_num_threads(),
         "success": float(np.mean(algo.ep_success_buffer)) if algo.ep_success_buffer else float("nan"),
     }
     out.write_text(json.dumps(summary))
 
 
-def run_one(variant: str, steps: int, budget: int, seed: int, tmp: Path, i: int) -> dict[str, Any]:
+def write_frozen_model(path: Path) -> None:
+    """The frozen variant's reward model: ``core_bench``'s, fit on 200 scored random-walk windows."""
+    from benchmarks.core_bench import labelled, model
+    from rp_callback.trainer import fit_reward_model
+
+    frozen = model()
+    fit_reward_model(frozen, *labelled(200).batch(), np.random.default_rng(0))
+    frozen.save(path)
+
+
+def run_one(
+    variant: str, steps: int, budget: int, seed: int, tmp: Path, i: int, threads: int = 1
+) -> dict[str, Any]:
     """A variant's run in a fresh interpreter; its summary with ``process_s``, the process's wall seconds."""
-    out = tmp / f"{variant}-{i}.json"
+    run_dir = tmp / f"{variant}-{i}"  # a run's own directory: its queue, and the rp.pt it checkpoints
+    run_dir.mkdir()
+    out = run_dir / "run.json"
     cmd = [sys.executable, "-m", "benchmarks.cadence", "--one", variant, "--steps", str(steps)]
-    cmd += ["--budget", str(budget), "--seed", str(seed), "--out", str(out)]
+    cmd += ["--budget", str(budget), "--seed", str(seed), "--threads", str(threads), "--out", str(out)]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, stdin=subprocess.DEVNULL)
     r: dict[str, Any] = json.loads(out.read_text())
@@ -120,14 +144,18 @@ def run_one(variant: str, steps: int, budget: int, seed: int, tmp: Path, i: int)
     return r
 
 
-def measure(variants: list[str], rounds: int, steps: int, budget: int, seed: int) -> dict[str, Any]:
+def measure(
+    variants: list[str], rounds: int, steps: int, budget: int, seed: int, threads: int = 1
+) -> dict[str, Any]:
     """Every variant once per round, in turn (each round starts one further along); ratios to plain."""
     from benchmarks.core_bench import alternate
 
     with tempfile.TemporaryDirectory() as d:
+        if "frozen" in variants:
+            write_frozen_model(Path(d) / FROZEN_FILE)
 
         def run(variant: str, i: int) -> dict[str, Any]:
-            got = run_one(variant, steps, budget, seed, Path(d), i)
+            got = run_one(variant, steps, budget, seed, Path(d), i, threads)
             print(
                 f"round {i + 1}/{rounds} {variant}: {got['process_s']:.1f} s (learn {got['learn_s']:.1f} s)"
             )
@@ -139,6 +167,7 @@ def measure(variants: list[str], rounds: int, steps: int, budget: int, seed: int
         "label_budget": budget,
         "rounds": rounds,
         "cpu_count": os.cpu_count(),
+        "threads": threads,
         "runs": runs,
         "ratios": {},
     }
@@ -210,18 +239,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any] | None:
     p.add_argument("--steps", type=int, default=300_000)
     p.add_argument("--budget", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--variants", default="plain,callback", help=f"comma-separated, of {', '.join(VARIANTS)}")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of each run (0: torch's own choice)")
+    p.add_argument(
+        "--variants", default="plain,callback,growth", help=f"comma-separated, of {', '.join(VARIANTS)}"
+    )
     p.add_argument("--one", choices=list(VARIANTS), help=argparse.SUPPRESS)  # a child's run
     p.add_argument("--out", default="benchmarks/results/cadence.json")
     a = p.parse_args(argv)
     if a.one:
-        child(a.one, a.steps, a.budget, a.seed, Path(a.out))
+        child(a.one, a.steps, a.budget, a.seed, Path(a.out), a.threads)
         return None
     variants = a.variants.split(",")
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown or "plain" not in variants:
         p.error(f"--variants: plain and any of {', '.join(VARIANTS)} (got {a.variants})")
-    result = measure(variants, a.rounds, a.steps, a.budget, a.seed)
+    result = measure(variants, a.rounds, a.steps, a.budget, a.seed, a.threads)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))

@@ -543,9 +543,56 @@ def reliability_table(r: dict[str, Any]) -> str:
     return "\n".join(["| check | result |", "|---|---|"] + [f"| {a} | {b} |" for a, b in rows])
 
 
+# Whole runs at the studies' cadence (``benchmarks.cadence``): the retraining variants, and the frozen model.
+CADENCE = ("cadence.json", "cadence_frozen.json")
+CADENCE_TITLES = {
+    "callback": "retraining, the library's defaults",
+    "growth": "retraining, `retrain_growth=0.2`",
+    "inline": "retraining, every fit inline",
+    "overlap": "retraining, `fit_overlap=1`",
+    "frozen": "frozen RP + gate",
+}
+
+
+def cadence_table(results: list[dict[str, Any]]) -> str:
+    """Each variant's whole-run ratio to plain PPO (``benchmarks.cadence``'s files, ``CADENCE``)."""
+    rows = []
+    for r in results:
+        plain = statistics.median(p["process_s"] for p in r["runs"]["plain"])
+        for v, row in r["ratios"].items():
+            a, b = row["process_s"], row["learn_s"]
+            rows.append(
+                f"| {CADENCE_TITLES.get(v, v)} | {_r(a['median'])} ({a['range'][0]:.2f}-{a['range'][1]:.2f}) "
+                f"| {_r(b['median'])} ({b['range'][0]:.2f}-{b['range'][1]:.2f}) | {r['rounds']} | {plain:.0f} s |"
+            )
+    head = "| variant | whole process over plain's (median, range) | `learn()` alone | rounds | plain PPO's process |"
+    return "\n".join([head, "|---|---|---|---|---|", *rows])
+
+
+def cadence_fits_table(r: dict[str, Any], variant: str = "callback") -> str:
+    """Every fit of a run, in order (medians over rounds): labels, epochs, the fit's seconds, the wait."""
+    from benchmarks.cadence import fit_rows
+
+    rows = [
+        f"| {i + 1} | {f['labels']:.0f} | {f['epochs']:.0f} | {f['seconds']:.2f} | {f['join_wait_s']:.2f} |"
+        for i, f in enumerate(fit_rows(r["runs"][variant]))
+    ]
+    head = "| fit | labels | epochs | the fit's seconds | the trainer waited (s) |"
+    return "\n".join([head, "|---|---|---|---|---|", *rows])
+
+
+def cadence_results() -> list[dict[str, Any]]:
+    """The committed ``benchmarks.cadence`` outputs (``CADENCE``) that exist."""
+    return [json.loads((RESULTS / f).read_text()) for f in CADENCE if (RESULTS / f).is_file()]
+
+
 def tables() -> dict[str, str]:
     c = json.loads((RESULTS / "core.json").read_text())
     out = {"table_core": core_table(c)}
+    cadence = cadence_results()
+    if cadence:
+        out["table_cadence"] = cadence_table(cadence)
+        out["table_cadence_fits"] = cadence_fits_table(cadence[0])
     # The before/after pair was measured minutes apart; core.json itself may come from a later run.
     before, after = RESULTS / "core_before.json", RESULTS / "core_after.json"
     if before.is_file():

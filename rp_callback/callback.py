@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import time
@@ -20,7 +21,7 @@ from rp_callback.checkpoint import load_env_rewards, load_terminal_next
 from rp_callback.config import FeedbackConfig
 from rp_callback.examples import LabelExample
 from rp_callback.explore import NoveltyBonus
-from rp_callback.fit_worker import FitWorker
+from rp_callback.fit_worker import FitWorker, Result, fit_job
 from rp_callback.labellers import fit_figures, logger_figures, record_fit_figures
 from rp_callback.potential_map import potential_grid
 from rp_callback.queue import AlreadyLabelledError, FeedbackQueue, RunExistsError
@@ -203,6 +204,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.background_fit = False  # config.background_fit, once a fit process is up
         self._worker: FitWorker | None = None  # background_fit: the child process that fits
         self._fit: dict[str, np.ndarray] | None = None  # the labelled batch of the fit in progress
+        self._held_fit: Result | None = None  # fit_overlap: a fit done inline, held until its join
+        self._rollouts = 0  # on-policy: rollouts shaped so far
+        self._fit_started = 0  # ... how many had been when the fit in progress started (fit_overlap)
         self._reset_pending = False  # reset_agent, on-policy: re-initialise at the next rollout's start
         self._fit_figures: dict[str, float] = {}
         # On-policy: the rollout buffer whose returns are computed after shaping, and the step count at which
@@ -286,6 +290,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 "for image observations"
             )
         self._novelty = NoveltyBonus(self.config.explore, self.config.explore_horizon, self.config.explore_k)
+        if self.config.fit_overlap and self.off_policy:
+            raise ValueError(
+                "fit_overlap counts rollouts of an on-policy agent (PPO, A2C); "
+                f"{type(self.model).__name__} is off-policy: set fit_overlap=0"
+            )
         if self.config.reset_agent and not self.train_reward_model:
             raise ValueError(
                 "reset_agent re-initialises the agent once the reward model it is learning is finished; a "
@@ -450,9 +459,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
             del rb.compute_returns_and_advantage
 
     def _before_returns(self, recompute: bool) -> None:
-        """On-policy, once a rollout is complete: joins a background fit, then shapes the rollout (once)."""
-        if self._fit is not None:
+        """On-policy, once a rollout is complete: joins a background fit (``fit_overlap`` rollouts after the
+        one it started after), then shapes the rollout (once)."""
+        if self._fit is not None and self._rollouts - self._fit_started >= self.config.fit_overlap:
             self._finish_fit()  # before shaping: the rollout is shaped by the same model as without a thread
+        self._rollouts += 1
         self._shaped_at = self.num_timesteps
         self._shape_rollout(recompute)
 
@@ -719,8 +730,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
         """The figures of a background fit joined since the last sync, and of a fit started now if one is due
         (inline: its figures; in the fit process: none until it is joined)."""
         figures, self._fit_figures = self._fit_figures, {}
-        if self._refit_due():
-            figures.update(self._start_fit() if self.background_fit else self.update_reward_model())
+        if self._fit is None and self._refit_due():  # fit_overlap: one fit at a time
+            if self.background_fit or self.config.fit_overlap:
+                figures.update(self._start_fit())
+            else:
+                figures.update(self.update_reward_model())
         return figures
 
     def _run_figures(self) -> dict[str, float]:
@@ -924,27 +938,40 @@ class TrajectoryFeedbackCallback(BaseCallback):
     def _start_fit(self) -> dict[str, float]:
         """``background_fit``: the worker process fits a copy of the model on every label so far.
 
-        Returns the figures of an inline fit when the worker is not ready yet, else nothing (yet).
+        Returns the figures of an inline fit when the worker is not ready yet, else nothing (yet). With
+        ``fit_overlap``, a fit the worker cannot take is done here on a copy and held until its join, so the
+        model changes at the same rollout either way.
         """
         assert self.reward_model is not None
         batch, targets = self.labels.batch()
-        if self._worker is None:  # sync() called outside learn(): _init_callback did not start it
+        if self._worker is None and self.background_fit:  # sync() outside learn(): _init_callback did not
             self._worker = FitWorker.shared()
-        # The generator goes with the fit and its state comes back at the join; nothing draws from it in
-        # between (the next gate runs after the join), so the run is the inline run, bit for bit.
+        # Without fit_overlap the generator goes with the fit and its state comes back at the join; nothing
+        # draws from it in between (the next gate runs after the join), so the run is the inline run, bit for
+        # bit. With it, the gates in between draw from the run's generator, so the fit gets one of its own.
+        overlap = self.config.fit_overlap > 0
+        rng = np.random.default_rng(self.rng.integers(2**63)) if overlap else self.rng
         held_out, labellers = self.labels.held_out(), self.labels.labellers()
-        if not self._worker.submit(self.reward_model, batch, targets, self.rng, held_out, labellers):
-            return self.update_reward_model()  # the child is still starting: fit here
+        job = (self.reward_model, batch, targets, rng, held_out, labellers)
+        if self._worker is None or not self._worker.submit(*job):  # inline, or the child is still starting
+            if not overlap:
+                return self.update_reward_model()
+            self._held_fit = fit_job((copy.deepcopy(self.reward_model), *job[1:]))
         self._labels_at_fit = len(self.labels)
-        self._fit = batch
+        self._fit, self._fit_started = batch, self._rollouts
         return {}
 
     def _finish_fit(self) -> None:
         """Waits for the worker's fit (usually long done), swaps the new model in and does what follows a fit."""
-        assert self._fit is not None and self._worker is not None
+        assert self._fit is not None
         batch, self._fit = self._fit, None
-        model, figures, rng = self._worker.result()
-        self.rng.bit_generator.state = rng.bit_generator.state  # in place: the gate holds this generator
+        if self._held_fit is not None:
+            (model, figures, _), self._held_fit = self._held_fit, None
+        else:
+            assert self._worker is not None
+            model, figures, rng = self._worker.result()
+            if not self.config.fit_overlap:  # the fit drew from the run's generator: its state comes back
+                self.rng.bit_generator.state = rng.bit_generator.state  # in place: the gate holds it
         self.reward_model = model
         self._fit_figures = self._after_fit(figures, batch)
 

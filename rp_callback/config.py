@@ -126,6 +126,11 @@ class FeedbackConfig:
     background_fit: bool | None = None  # fit in a child process while the agent trains, joined before the
     # next rollout is shaped: the inline run bit for bit. None: on for on-policy agents (PPO, A2C) with 2+
     # CPU cores; off-policy agents would join at their next step, so it cannot pay there
+    fit_overlap: int = 0  # on-policy: rollouts a fit may run on past the next one before it is joined (0:
+    # joined before the next rollout is shaped; 1: before the one after, so a fit in the child process has a
+    # second rollout to finish in). Its model then shapes from that rollout on, the same rollout whether it
+    # was fit in the child or inline, so the run is the same either way; each fit draws from a generator of
+    # its own, seeded from the run's. No fit starts while another is in flight
     reset_agent: bool = False  # once the budget is spent and every label is in and fitted, re-initialise the
     # agent's networks and optimisers once (off-policy: keeping its re-shaped replay buffer; on-policy: from the
     # next rollout), so it learns from the finished reward rather than carrying what it learned, or a policy
@@ -199,6 +204,8 @@ class FeedbackConfig:
             )
         if self.retrain_every < 1:
             raise ValueError(f"retrain_every must be >= 1, got {self.retrain_every}")
+        if self.fit_overlap < 0:
+            raise ValueError(f"fit_overlap must be >= 0 (rollouts), got {self.fit_overlap}")
 
     def with_overrides(self, **overrides: Any) -> FeedbackConfig:
         """A copy with some fields changed; keys of ``RewardNetConfig`` go to ``net``."""

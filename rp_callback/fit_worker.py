@@ -129,7 +129,7 @@ class FitWorker:
             why = f"the fit process ended (exit code {self._proc.poll()})"
         warnings.warn(f"background fit failed, fitting in this process instead: {why}", stacklevel=2)
         self.close()
-        return _fit(pickle.loads(job))
+        return fit_job(pickle.loads(job))
 
     def close(self) -> None:
         """Closes the child's input; it exits on its own (nothing here waits for its interpreter to end)."""
@@ -139,7 +139,8 @@ class FitWorker:
                 self._proc.stdin.close()
 
 
-def _fit(job: Job) -> Result:
+def fit_job(job: Job) -> Result:
+    """Fits a job's model in this process: the model (fitted in place), its figures and the generator."""
     model, batch, targets, rng, held_out, labellers = job
     figures = fit_reward_model(model, batch, targets, rng, held_out=held_out, labellers=labellers)
     return model, figures, rng
@@ -174,7 +175,7 @@ def main(argv: list[str]) -> None:
             return
         reply: tuple[Any, ...]
         try:
-            reply = ("ok", *_fit(job))
+            reply = ("ok", *fit_job(job))
         except Exception:
             reply = ("error", traceback.format_exc())
         _send(out, pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL))

@@ -378,6 +378,41 @@ def test_background_fit_is_the_inline_run_bit_for_bit(tmp_path):
     assert "rp_val_loss" in bg.figures and RewardModel.load(tmp_path / "bg" / "rp.pt").trained
 
 
+def test_fit_overlap_joins_each_fit_a_rollout_later_the_same_run_in_the_child_or_inline(
+    tmp_path, monkeypatch
+):
+    """fit_overlap=1: a fit started after rollout k shapes from rollout k + 2 on, never k + 1; done in the
+    child process or inline (held until then), the run is the same bit for bit; no fit starts while one is
+    in flight. Off-policy agents are refused the option."""
+    from rp_callback.fit_worker import FitWorker
+
+    joins = []
+    finish = TrajectoryFeedbackCallback._finish_fit
+
+    def record(self):
+        joins.append((self.num_timesteps, self._rollouts - self._fit_started))
+        finish(self)
+
+    monkeypatch.setattr(TrajectoryFeedbackCallback, "_finish_fit", record)
+    assert FitWorker.shared().wait_ready(120), "the fit process did not start"
+    runs = {}
+    for name, background in (("inline", False), ("child", True)):
+        joins.clear()
+        runs[name] = _ppo_run(tmp_path / name / "q.sqlite", background_fit=background, fit_overlap=1)
+        during = [lag for step, lag in joins if step < 4096]  # training's end joins whatever is in flight
+        assert len(during) >= 2 and set(during) == {1}, joins
+    (inline_model, inline), (bg_model, bg) = runs["inline"], runs["child"]
+    assert bg.figures["fits"] == inline.figures["fits"] >= 2 and bg._fit is None
+    for k, v in inline.reward_model.state_dict().items():
+        assert torch.equal(v, bg.reward_model.state_dict()[k]), k
+    for k, v in inline_model.policy.state_dict().items():
+        assert torch.equal(v, bg_model.policy.state_dict()[k]), k
+    with pytest.raises(ValueError, match="fit_overlap"):
+        SAC("MlpPolicy", make_vec_env(lambda: PointEnv(), n_envs=1), seed=0).learn(
+            10, callback=sac_feedback(tmp_path / "sac" / "q.sqlite", fit_overlap=1)
+        )
+
+
 def _labelled_batch(n):
     scorer, labels = SimulatedScorer("discrete", -10, 10), LabelSet()
     for w in random_four_rooms_windows(n):

@@ -347,7 +347,7 @@ def test_the_cadence_benchmark_times_a_run_and_its_fits_and_ratios_each_round_to
     seconds = {"plain": [10.0, 20.0], "callback": [20.0, 25.0]}
     calls = []
 
-    def fake(variant, steps, budget, seed, tmp, i):
+    def fake(variant, steps, budget, seed, tmp, i, threads=1):
         calls.append(variant)
         s = seconds[variant][i]
         fits = [{"labels": 4.0, "epochs": 11.0, "seconds": 0.1, "n_train": 4.0, "join_wait_s": 0.0}]

@@ -537,8 +537,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         if not self.off_policy and self._shaped_at != self.num_timesteps:  # SB3 did not call the hook
             self._before_returns(recompute=True)
-        if self._fit is not None:  # off-policy: the fit started at the last sync
-            self._finish_fit()
+        if self._fit is not None and self.off_policy:  # the fit started at the last sync (on-policy agents
+            self._finish_fit()  # join theirs before shaping a rollout)
         if self.train_reward_model and self.num_timesteps - self._last_sync >= self.sync_every:
             self.sync()
 

@@ -389,8 +389,8 @@ def test_fit_overlap_joins_each_fit_a_rollout_later_the_same_run_in_the_child_or
     joins = []
     finish = TrajectoryFeedbackCallback._finish_fit
 
-    def record(self):
-        joins.append((self.num_timesteps, self._rollouts - self._fit_started))
+    def record(self):  # where: before the rollout's shaping (never after it, at its end)
+        joins.append((self.num_timesteps, self._rollouts - self._fit_started, self._shaped_at))
         finish(self)
 
     monkeypatch.setattr(TrajectoryFeedbackCallback, "_finish_fit", record)
@@ -399,8 +399,8 @@ def test_fit_overlap_joins_each_fit_a_rollout_later_the_same_run_in_the_child_or
     for name, background in (("inline", False), ("child", True)):
         joins.clear()
         runs[name] = _ppo_run(tmp_path / name / "q.sqlite", background_fit=background, fit_overlap=1)
-        during = [lag for step, lag in joins if step < 4096]  # training's end joins whatever is in flight
-        assert len(during) >= 2 and set(during) == {1}, joins
+        during = [(lag, shaped < step) for step, lag, shaped in joins if step < 4096]  # the end joins any
+        assert len(during) >= 2 and set(during) == {(1, True)}, joins  # ... fit still in flight
     (inline_model, inline), (bg_model, bg) = runs["inline"], runs["child"]
     assert bg.figures["fits"] == inline.figures["fits"] >= 2 and bg._fit is None
     for k, v in inline.reward_model.state_dict().items():

@@ -441,7 +441,8 @@ TRAINER = textwrap.dedent(
     env = make_vec_env("FourRooms-v0", n_envs=2, seed=int(sys.argv[2]))
     fb = TrajectoryFeedbackCallback(db=sys.argv[1], scorer=None, truth_key=None, label_budget=30,
                                     run_name="shared", resume=True, budget_horizon=0.2,
-                                    checkpoint_path=sys.argv[1] + sys.argv[2] + ".pt")
+                                    checkpoint_path=sys.argv[1] + sys.argv[2] + ".pt",
+                                    background_fit=False)  # no labels, no fits: no fit process to start
     PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0).learn(3072, callback=CallbackList([fb, Together()]))
     print("asked", fb.figures["windows_queued"])
     """

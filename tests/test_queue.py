@@ -241,7 +241,7 @@ def test_processes_opening_a_fresh_file_at_once_all_get_the_schema(tmp_path, bac
         "from rp_callback.queue import FeedbackQueue\n"
         "pathlib.Path(sys.argv[2]).touch()\n"
         "go = pathlib.Path(sys.argv[3])\n"
-        "while not go.exists(): pass\n"
+        "while not go.exists(): time.sleep(0.001)\n"  # not a spin: on 2 cores it starves the others' imports
         "FeedbackQueue(sys.argv[1]).ensure_run('r', env_id='FourRooms-v0', label_budget=1)\n"
     )
     n = 6 if backend == "sqlite" else 4  # a server round: one fresh database

@@ -1,9 +1,10 @@
 """What learning costs at the cadence users run: whole PPO four-rooms runs, 300K transitions, 200 labels.
 
-    python -m benchmarks.cadence                     # 5 rounds: plain PPO, + callback, + retrain_growth (45 min)
+    python -m benchmarks.cadence                     # 5 rounds of DEFAULT's variants (about 85 minutes)
     python -m benchmarks.cadence --rounds 1 --steps 20000 --budget 14 --out /tmp/c.json   # smoke run
-    python -m benchmarks.cadence --variants plain,frozen --out benchmarks/results/cadence_frozen.json
-    python -m benchmarks.cadence --threads 0         # torch's own thread count, as a script that never sets it
+    python -m benchmarks.cadence --variants plain,callback --out /tmp/c.json     # some of them
+    python -m benchmarks.cadence --threads 0 --out /tmp/c.json  # torch's own thread count (a script that never
+                                                                # sets it)
 
 Every run is a fresh process, as a user's is: interpreter start, imports, env and agent construction, the
 fit worker's start and the whole ``learn`` are charged to it. The variants run in turn, each round starting
@@ -42,6 +43,7 @@ VARIANTS: dict[str, dict[str, Any] | None] = {
     # would) with the gate queueing windows that nobody scores
     "frozen": {"train_reward_model": True, "retrain_every": 10**9},
 }
+DEFAULT = "plain,callback,growth,overlap,frozen"  # what benchmarks/results/cadence.json holds
 FROZEN_FILE = "frozen-rp.pt"  # in the benchmark's directory, written once before the rounds
 FIT_KEYS = ("seconds", "epochs", "n_train")  # of each fit's figures (fit_reward_model's)
 

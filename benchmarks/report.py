@@ -71,15 +71,17 @@ def core_table(c: dict[str, Any]) -> str:
     ppo, rp, q = c["ppo_overhead"], c["rp"], c["queue"]
     rows = [
         (
-            "PPO four rooms (8 envs), + callback with a frozen RP and the gate on, steps/s ratio (range over rounds)",
+            "scaled-down runs (61K transitions, one process; whole runs are in the cadence table above): PPO "
+            "four rooms (8 envs), + callback with a frozen RP and the gate on, steps/s ratio (range over rounds)",
             _ratio(ppo, "frozen_gating"),
-            ">= 0.95",
+            "",
         ),
         (
-            f"PPO four rooms, + callback retraining at the default cadence ({ppo['label_budget']} labels over 61K "
-            "transitions, the rate of 200 over 300K), fitting in the child process (the default with 2+ cores)",
+            f"PPO four rooms, + callback retraining, {ppo['label_budget']} labels over 61K transitions (the rate "
+            "of 200 over 300K, but a fifth of a real run's fits, on smaller label sets), fitting in the child "
+            "process (the default with 2+ cores)",
             _ratio(ppo, "retraining_background"),
-            ">= 0.90",
+            "",
         ),
         ("the same, fitting inline (`background_fit=False`)", _ratio(ppo, "retraining"), ""),
     ]
@@ -544,7 +546,7 @@ def reliability_table(r: dict[str, Any]) -> str:
 
 
 # Whole runs at the studies' cadence (``benchmarks.cadence``): the retraining variants, and the frozen model.
-CADENCE = ("cadence.json", "cadence_frozen.json")
+CADENCE = ("cadence.json",)
 CADENCE_TITLES = {
     "callback": "retraining, the library's defaults",
     "growth": "retraining, `retrain_growth=0.2`",
@@ -566,7 +568,9 @@ def cadence_table(results: list[dict[str, Any]]) -> str:
                 f"| {_r(b['median'])} ({b['range'][0]:.2f}-{b['range'][1]:.2f}) | {r['rounds']} | {plain:.0f} s |"
             )
     head = "| variant | whole process over plain's (median, range) | `learn()` alone | rounds | plain PPO's process |"
-    return "\n".join([head, "|---|---|---|---|---|", *rows])
+    dropped = [f"{v}: {why}" for r in results for v, why in r.get("dropped", {}).items()]
+    notes = ["", "Left out of this file: " + "; ".join(dropped)] if dropped else []
+    return "\n".join([head, "|---|---|---|---|---|", *rows, *notes])
 
 
 def cadence_fits_table(r: dict[str, Any], variant: str = "callback") -> str:
@@ -579,6 +583,40 @@ def cadence_fits_table(r: dict[str, Any], variant: str = "callback") -> str:
     ]
     head = "| fit | labels | epochs | the fit's seconds | the trainer waited (s) |"
     return "\n".join([head, "|---|---|---|---|---|", *rows])
+
+
+def cadence_values(r: dict[str, Any]) -> dict[str, Any]:
+    """The cadence benchmark's figures the performance page's prose cites (``cadence.json``)."""
+    from benchmarks.cadence import fit_rows
+
+    def med(variant: str, fn: Any) -> float:
+        return float(statistics.median(fn(x) for x in r["runs"][variant]))
+
+    out: dict[str, Any] = {
+        "cadence_rounds": r["rounds"],
+        "cadence_plain_s": med("plain", lambda x: x["process_s"]),
+        "cadence_plain_start_s": med("plain", lambda x: x["process_s"] - x["learn_s"]),
+    }
+    for v, row in r["ratios"].items():
+        a, b = row["process_s"], row["learn_s"]
+        out[f"cadence_{v}"] = f"{_r(a['median'])} ({a['range'][0]:.2f}-{a['range'][1]:.2f})"
+        out[f"cadence_{v}_learn"] = _r(b["median"])
+        goal = 0.95 if v == "frozen" else 0.90
+        out[f"cadence_{v}_verdict"] = _verdict(float(f"{_r(a['median'])}"), goal)
+        out[f"cadence_{v}_start_s"] = med(v, lambda x: x["process_s"] - x["learn_s"])
+        out[f"cadence_{v}_own_s"] = med(v, lambda x: x["callback_own_s"])
+        out[f"cadence_{v}_own_share"] = out[f"cadence_{v}_own_s"] / med("plain", lambda x: x["learn_s"])
+        if r["runs"][v][0]["fits"]:
+            fits = fit_rows(r["runs"][v])
+            out[f"cadence_{v}_fits"] = len(fits)
+            out[f"cadence_{v}_fit_s"] = med(v, lambda x: sum(f["seconds"] for f in x["fits"]))
+            out[f"cadence_{v}_wait_s"] = med(v, lambda x: sum(f["join_wait_s"] for f in x["fits"]))
+            out[f"cadence_{v}_fit2_s"] = fits[1]["seconds"]
+            out[f"cadence_{v}_fit_max_s"] = max(f["seconds"] for f in fits)
+            out[f"cadence_{v}_epochs"] = (
+                f"{min(f['epochs'] for f in fits):.0f}-{max(f['epochs'] for f in fits):.0f}"
+            )
+    return out
 
 
 def cadence_results() -> list[dict[str, Any]]:
@@ -619,6 +657,7 @@ def page_values() -> dict[str, Any]:
         **cost_values(c, prof, tables()),
         **web_values(json.loads((RESULTS / "web.json").read_text())),
         **hopper_render_values(json.loads((RESULTS / "hopper_render.json").read_text())),
+        **cadence_values(json.loads((RESULTS / "cadence.json").read_text())),
     }
 
 

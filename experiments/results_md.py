@@ -193,7 +193,8 @@ def glance(root: Path = ROOT) -> str:
     sparse, dense = core["sparse"], core["dense-progress"]
     reset = _load(root, "results/hopper_1m_agentreset/results.json")["summary"]
     hopper_sparse = _load(root, "results/hopper_1m_sparse/results.json")["summary"]["sparse"]
-    ppo = _load(root, "benchmarks/results/core.json")["ppo_overhead"]
+    cadence = _load(root, "benchmarks/results/cadence.json")
+    cad = cadence["ratios"]
     kills = _load(root, "benchmarks/results/reliability.json")
     trainer, server = kills["trainer_kills"], kills["server_kills"]
     hopper = ", ".join(
@@ -223,10 +224,10 @@ def glance(root: Path = ROOT) -> str:
   return ({seeds} seeds each); the sparse reward alone {hopper_sparse["fraction_of_dense"]:.2f}.
   `results/hopper_1m_agentreset/results.json` from `{HOPPER_RESET}` per budget B and seed S, merged with
   `--merge`; `results/hopper_1m_sparse/results.json` from `{HOPPER_SPARSE}`.
-- **Cost.** PPO's steps/s with the callback over plain PPO's: {_r(ppo["ratio_frozen_gating"])} with a
-  frozen reward model and the gate, {_r(ppo["ratio_retraining_background"])} retraining in the child
-  process (medians of {ppo["rounds"]} rounds). `benchmarks/results/core.json` from
-  `python -m benchmarks.core_bench`.
+- **Cost.** Whole PPO runs of 300K transitions with 200 labels, each a fresh process, in steps/s over
+  plain PPO's: {_r(cad["callback"]["process_s"]["median"])} retraining,
+  {_r(cad["frozen"]["process_s"]["median"])} with a frozen reward model and the gate (medians of
+  {cadence["rounds"]} rounds). `benchmarks/results/cadence.json` from `python -m benchmarks.cadence`.
 - **Crash safety.** {trainer["kills"]} SIGKILLs of the trainer: {trainer["labels_lost"]} of
   {trainer["labels_submitted"]} labels lost; {server["kills"]} of the web server mid-burst:
   {server["labels_lost"]} of {server["labels_posted"]} lost. `benchmarks/results/reliability.json` from

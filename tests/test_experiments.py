@@ -255,7 +255,8 @@ def test_benchmark_report_renders_the_committed_outputs(capsys):
 
     report.main([])
     out = capsys.readouterr().out
-    assert "| PPO four rooms (8 envs)" in out and "| run time beside plain PPO |" in out
+    assert "PPO four rooms (8 envs)" in out and "| run time beside plain PPO |" in out
+    assert "| retraining, the library's defaults |" in out  # the whole runs (cadence.json)
 
 
 def test_scratch_tradeoff_times_both_stopping_rules_and_the_report_reads_it():

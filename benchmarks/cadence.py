@@ -242,9 +242,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any] | None:
     p.add_argument("--budget", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads of each run (0: torch's own choice)")
-    p.add_argument(
-        "--variants", default="plain,callback,growth", help=f"comma-separated, of {', '.join(VARIANTS)}"
-    )
+    p.add_argument("--variants", default=DEFAULT, help=f"comma-separated, of {', '.join(VARIANTS)}")
     p.add_argument("--one", choices=list(VARIANTS), help=argparse.SUPPRESS)  # a child's run
     p.add_argument("--out", default="benchmarks/results/cadence.json")
     a = p.parse_args(argv)

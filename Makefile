@@ -14,13 +14,13 @@ PYTEST_ARGS ?=
 
 venv: $(VENV)/.installed
 
-# The library with every extra: web (the page), mujoco and classic-control (drawing those envs), studies (what experiments/ and benchmarks/
-# add: figures, progress bars; they run from this checkout and are not installed), dev (tests, lint).
+# The library with every extra: web (the page), mujoco and classic-control (drawing those envs), atari (ALE games), studies (what
+# experiments/ and benchmarks/ add: figures, progress bars; they run from this checkout and are not installed), dev (tests, lint).
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
-	$(PY) -m pip install -q -e ".[web,dev,mujoco,classic-control,studies]"
+	$(PY) -m pip install -q -e ".[web,dev,mujoco,classic-control,atari,studies]"
 	touch $@
 
 # Four-rooms PPO with the callback. SCORER=human (default) also serves the labelling page;

@@ -1,5 +1,5 @@
-"""Windows with no state to restore: the frames the trainer recorded, or else a plot of the observations, so
-that no window is ever unscoreable."""
+"""Windows with no state to restore: the frames the trainer recorded, the observations themselves where they are
+images, or else a plot of the observations, so that no window is ever unscoreable."""
 
 from __future__ import annotations
 
@@ -60,6 +60,58 @@ class Frames:
             frames=rgb,
             context_frames=n_context,
         )
+
+
+class ObservationFrames:
+    """Image observations (an Atari game through SB3's wrappers, a camera) are themselves the picture: the
+    window replayed from its own observations, enlarged.
+
+    Each observation is (H, W, C) or (C, H, W), told apart as SB3 does (the smallest dimension is the
+    channels), uint8 or float in [0, 1]. Its picture is the newest frame of a stack (``VecFrameStack`` puts
+    it last): RGB when the channels are a multiple of 3 (the last three), grey otherwise (the last one), so
+    a stack of exactly 3 grey frames is drawn as one colour picture.
+
+    The first frame is the observation the window starts from (faded, like the steps before a window), then
+    one frame per step: the observation it led to.
+
+    Args:
+        min_side: each frame is enlarged by a whole factor until its shorter side is at least this many pixels.
+    """
+
+    def __init__(self, min_side: int = 320) -> None:
+        self.min_side = min_side
+        self.name = f"observation-frames-{min_side}-v1"
+
+    def __call__(self, request: RenderRequest) -> Rendered:
+        obs, nxt = np.asarray(request.obs), np.asarray(request.next_obs)
+        if not len(obs):
+            raise ValueError("a window with no real steps has nothing to show")
+        frames = observation_pictures(np.concatenate([obs[:1], nxt]))
+        scale = max(1, -(-self.min_side // min(frames.shape[1:3])))
+        if scale > 1:
+            frames = frames.repeat(scale, axis=1).repeat(scale, axis=2)
+        return Rendered(
+            legend="The agent's own observations, enlarged (the newest frame of each stacked observation): "
+            "the faded first frame is where the window starts.",
+            frames=frames,
+            context_frames=1,
+        )
+
+
+def observation_pictures(obs: np.ndarray) -> np.ndarray:
+    """(n, H, W, C) or (n, C, H, W) image observations -> (n, H, W, 3) uint8 RGB: the newest frame of each."""
+    if obs.ndim != 4:
+        raise ValueError(f"image observations are (n, H, W, C) or (n, C, H, W), got shape {obs.shape}")
+    if int(np.argmin(obs.shape[1:])) == 0:  # channels first, as VecTransposeImage makes them
+        obs = obs.transpose(0, 2, 3, 1)
+    channels = obs.shape[-1]
+    picture = obs[..., -3:] if channels % 3 == 0 else obs[..., -1:].repeat(3, axis=-1)
+    if picture.dtype != np.uint8:
+        values = np.nan_to_num(np.asarray(picture, dtype=np.float64))
+        if values.max(initial=0.0) <= 1.0:  # a float image in [0, 1]
+            values = values * 255.0
+        picture = np.clip(np.rint(values), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(picture)
 
 
 class ObservationPlot:

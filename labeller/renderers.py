@@ -15,7 +15,8 @@ imports it), or, from an installed package, an entry point in the group ``trajec
 The registry picks a window's renderer by what its render states are (``rp_callback.capture``), never by their
 shape: the env's own ``info["render_state"]`` goes to the renderer registered for the env id; recorded MuJoCo
 and classic-control states to ``labeller.replay.GymReplay``; recorded frames to ``labeller.fallback.Frames``;
-a window with no render states to ``labeller.fallback.ObservationPlot``.
+a window with no render states to ``labeller.fallback.ObservationFrames`` where its observations are images, and
+to ``labeller.fallback.ObservationPlot`` otherwise.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from collections.abc import Callable, Sequence
 from importlib.metadata import entry_points
 from typing import Any
 
-from labeller.fallback import Frames, ObservationPlot
+from labeller.fallback import Frames, ObservationFrames, ObservationPlot
 from labeller.render import Clip, NoRendererError, Rendered, Renderer, RenderRequest
 from labeller.replay import GymReplay
 from rp_callback.capture import CLASSIC, FRAMES, MUJOCO
@@ -58,6 +59,8 @@ class RendererRegistry:
         replay: draws recorded MuJoCo and classic-control states (default ``GymReplay()``).
         frames: draws recorded frames (default ``Frames()``).
         fallback: draws a window with no render states (default ``ObservationPlot()``).
+        images: draws a window with no render states whose observations are images (default
+            ``ObservationFrames()``).
     """
 
     def __init__(
@@ -65,11 +68,13 @@ class RendererRegistry:
         replay: Renderer | None = None,
         frames: Renderer | None = None,
         fallback: Renderer | None = None,
+        images: Renderer | None = None,
     ) -> None:
         self._by_env: dict[str, Renderer] = {}
         replay = replay or GymReplay()
         self._by_kind: dict[str, Renderer] = {MUJOCO: replay, CLASSIC: replay, FRAMES: frames or Frames()}
         self.fallback: Renderer = fallback or ObservationPlot()
+        self.images: Renderer = images or ObservationFrames()
 
     def register(self, env_id: str, renderer: Renderer) -> None:
         """Draws windows of ``env_id`` whose render states are the env's own ``info["render_state"]`` with
@@ -88,15 +93,16 @@ class RendererRegistry:
         """The env ids with a registered renderer."""
         return sorted(self._by_env)
 
-    def renderer_for(self, kind: str, env_id: str, has_states: bool) -> Renderer:
-        """The renderer for a window whose render states are of ``kind`` (none: ``has_states`` False).
+    def renderer_for(self, kind: str, env_id: str, has_states: bool, image_obs: bool = False) -> Renderer:
+        """The renderer for a window whose render states are of ``kind`` (none: ``has_states`` False);
+        ``image_obs``: the window's observations are images (shown themselves when there are no states).
 
         Raises:
             NoRendererError: the env's own render states, and no renderer registered for ``env_id``; the
                 message names the missing renderer and how to add one.
         """
         if not has_states:
-            return self.fallback
+            return self.images if image_obs else self.fallback
         if kind in self._by_kind:
             return self._by_kind[kind]
         key = env_id.rsplit(":", 1)[-1]

@@ -196,13 +196,20 @@ def register_corridor(registry: RendererRegistry) -> None:
     registry.register("BrowserCorridor-v0", CorridorRenderer())
 
 
-TASKS = {"corridor": "walk to the right end", "cartpole": "keep the pole up", "pendulum": "balance"}
+TASKS = {
+    "corridor": "walk to the right end",
+    "cartpole": "keep the pole up",
+    "pendulum": "balance",
+    "breakout": "break bricks",
+}
 
 
 @pytest.fixture
 def trained(tmp_path):
-    """Three short runs in one queue, with the callback alone: the test's own env and two gymnasium envs the
-    project does not ship (classic control, MuJoCo)."""
+    """Four short runs in one queue, with the callback alone: the test's own env, two gymnasium envs the
+    project does not ship (classic control, MuJoCo), and an Atari game through SB3's wrappers (CnnPolicy)."""
+    from experiments.atari import make_env
+
     if "BrowserCorridor-v0" not in gym.registry:
         gym.register("BrowserCorridor-v0", entry_point=Corridor)
     db = tmp_path / "feedback.sqlite"
@@ -210,13 +217,16 @@ def trained(tmp_path):
         ("corridor", "BrowserCorridor-v0", {}),
         ("cartpole", "CartPole-v1", {"context_steps": 2}),
         ("pendulum", "InvertedPendulum-v5", {}),
+        ("breakout", "BreakoutNoFrameskip-v4", {}),
     ):
         cb = TrajectoryFeedbackCallback(
             db=db, scorer=None, window_len=6, label_budget=2, gate="threshold", threshold=-1.0,
             ensemble_size=2, run_name=run, task=TASKS[run], **extra,
         )  # fmt: skip
-        env = make_vec_env(env_id, n_envs=1, seed=0)
-        PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0).learn(128, callback=cb)
+        atari = run == "breakout"
+        env = make_env(env_id, n_envs=1, seed=0) if atari else make_vec_env(env_id, n_envs=1, seed=0)
+        policy = "CnnPolicy" if atari else "MlpPolicy"
+        PPO(policy, env, n_steps=64, batch_size=64, n_epochs=1, seed=0).learn(128, callback=cb)
     queue = FeedbackQueue(db, create=False)
     for (
         run
@@ -233,7 +243,7 @@ def test_windows_of_a_users_env_and_of_zero_code_envs_are_labelled_in_the_browse
 
     url, queue = trained
     total = sum(queue.counts(r.id)["pending"] for r in queue.runs())
-    assert total == 6
+    assert total == 8
     seen: dict[str, set[int]] = {}
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
@@ -272,6 +282,7 @@ def test_windows_of_a_users_env_and_of_zero_code_envs_are_labelled_in_the_browse
                     "corridor": "red: the walker",
                     "cartpole": "CartPole-v1",
                     "pendulum": "InvertedPendulum-v5",
+                    "breakout": "own observations",
                 }[run] in legend
                 if run == "pendulum":
                     page.wait_for_timeout(300)
@@ -280,7 +291,12 @@ def test_windows_of_a_users_env_and_of_zero_code_envs_are_labelled_in_the_browse
             page.wait_for_function("() => document.getElementById('stat-labelled').textContent !== '-'")
         finally:
             browser.close()
-    assert {run: len(ids) for run, ids in seen.items()} == {"corridor": 2, "cartpole": 2, "pendulum": 2}
+    assert {run: len(ids) for run, ids in seen.items()} == {
+        "corridor": 2,
+        "cartpole": 2,
+        "pendulum": 2,
+        "breakout": 2,
+    }
     with queue.engine.connect() as conn:
         labels = conn.exec_driver_sql("SELECT window_id, score, labeller FROM labels").all()
     assert sorted(w for w, _, _ in labels) == sorted(i for ids in seen.values() for i in ids)

@@ -210,6 +210,53 @@ def test_the_observation_plot_draws_any_window_with_one_frame_a_step():
     assert Image.open(io.BytesIO(gif)).n_frames == 7
 
 
+@pytest.mark.parametrize(
+    "shape, order",
+    [((4, 12, 14), "first"), ((12, 14, 4), "last"), ((12, 14, 3), "last"), ((6, 12, 14), "first")],
+)
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_image_observations_are_shown_as_their_newest_frame_with_the_windows_start_first(shape, order, dtype):
+    from labeller.fallback import ObservationFrames
+
+    rng = np.random.default_rng(0)
+    n = 5
+    obs = rng.integers(0, 256, size=(n, *shape)).astype(np.uint8)
+    nxt = rng.integers(0, 256, size=(n, *shape)).astype(np.uint8)
+    channels = shape[0] if order == "first" else shape[-1]
+
+    def newest(o: np.ndarray) -> np.ndarray:  # what a person should see: (H, W, 3) of the newest frame
+        hwc = o.transpose(1, 2, 0) if order == "first" else o
+        return hwc[..., -3:] if channels % 3 == 0 else hwc[..., -1:].repeat(3, axis=-1)
+
+    given = (obs, nxt) if dtype == np.uint8 else (obs / np.float32(255), nxt / np.float32(255))
+    request = RenderRequest(None, np.ones(n, dtype=bool), "", obs=given[0], next_obs=given[1])
+    rendered = ObservationFrames(min_side=36)(request)
+    frames = np.asarray(rendered.frames)
+    assert frames.shape == (n + 1, 36, 42, 3) and frames.dtype == np.uint8  # enlarged 3x, whole pixels
+    assert rendered.context_frames == 1 and "observations" in rendered.legend
+    expected = [newest(o) for o in [obs[0], *nxt]]  # the start, then what each step led to
+    for frame, want in zip(frames, expected, strict=True):
+        assert np.array_equal(frame[::3, ::3], want)
+    gif = rendered.to_gif(300, 1200)
+    assert Image.open(io.BytesIO(gif)).n_frames == n + 1
+
+
+def test_windows_without_render_states_go_to_the_observation_frames_when_they_are_images():
+    from webui.gifs import image_space
+
+    registry = RendererRegistry()
+    assert registry.renderer_for(ENV, "Breakout-v4", False, image_obs=True).name.startswith(
+        "observation-frames"
+    )
+    assert registry.renderer_for(ENV, "Breakout-v4", False).name.startswith("observation-plot")
+    assert registry.renderer_for(MUJOCO, "Hopper-v5", True, image_obs=True).name.startswith("gym-replay")
+    box = {"type": "box", "low": 0, "high": 255, "dtype": "uint8"}
+    assert image_space({**box, "shape": [4, 84, 84]}) and not image_space({**box, "shape": [84, 84]})
+    assert image_space({**box, "low": np.zeros((2, 3, 3)).tolist()})
+    assert not image_space({"type": "box", "low": [0.0, 0.0], "high": [1.0, 1.0], "dtype": "float32"})
+    assert not image_space({"type": "discrete", "n": 3}) and not image_space(None) and not image_space({})
+
+
 def test_the_readme_renderer_snippet_draws_every_step_and_names_the_entry_point_group():
     import re
     from pathlib import Path

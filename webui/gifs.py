@@ -16,6 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from labeller.render import NoRendererError, RenderRequest, draw_gif, real_states
 from labeller.renderers import Renderer, RendererRegistry
 from rp_callback.capture import ENV
@@ -184,7 +186,8 @@ class GifStore:
 
     def _cached_or_built(self, window_id: int, meta: WindowMeta) -> _Built:
         kind = meta.render_kind or ENV
-        renderer = self.renderers.renderer_for(kind, meta.env_id, meta.has_render_states)
+        image_obs = image_space(self._config(meta.run_id).get("observation_space"))
+        renderer = self.renderers.renderer_for(kind, meta.env_id, meta.has_render_states, image_obs)
         key = self.key(renderer)
         with self._lock:
             self._keys.add(key)
@@ -218,6 +221,14 @@ class GifStore:
     def _store(self, window_id: int, key: str, built: _Built) -> None:
         with self._write_lock:
             self.queue.store_gif(window_id, key, built.gif, built.legend, built.context_frames)
+
+
+def image_space(space: dict[str, Any] | None) -> bool:
+    """Whether a run's recorded observation space (``rp_callback.reward_net.space_to_dict``) is an image: a
+    3-D Box."""
+    if not space or space.get("type") != "box":
+        return False
+    return len(space.get("shape") or ()) == 3 or np.ndim(space.get("low", 0)) == 3
 
 
 class Prefetcher:

@@ -619,6 +619,41 @@ def cadence_values(r: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+ENV_NAMES = {"four_rooms_pixels": "pixel four rooms (60x60 RGB)", "breakout": "Breakout (4 x 84x84 grey)"}
+
+
+def image_table(r: dict[str, Any]) -> str:
+    """The callback's cost with image observations (``benchmarks.image_bench``, ``image.json``)."""
+    rows = [
+        "| env, PPO `CnnPolicy` | plain PPO, steps/s | frozen RP + gate / plain | retraining / plain "
+        "| a queued window, stored (raw) |",
+        "|---|---|---|---|---|",
+    ]
+    for d in r["envs"]:
+        size = f"{d['window_stored_bytes'] / 1024:.1f} KB ({d['window_raw_bytes'] / 1024:.0f} KB)"
+        rows.append(
+            f"| {ENV_NAMES.get(d['env'], d['env'])} | {d['steps_per_s']['plain']:.0f} | {_ratio(d, 'frozen')} "
+            f"| {_ratio(d, 'retraining')} | {size} |"
+        )
+    return "\n".join(rows)
+
+
+def image_values(r: dict[str, Any]) -> dict[str, Any]:
+    """The image benchmark's figures the performance page's prose cites (``image.json``)."""
+    out: dict[str, Any] = {
+        "image_rounds": r["envs"][0]["rounds"],
+        "image_steps": r["envs"][0]["steps_per_run"],
+    }
+    out["image_budget"] = r["envs"][0]["label_budget"]
+    for d in r["envs"]:
+        for v in ("frozen", "retraining"):
+            out[f"image_{d['env']}_{v}"] = _r(d[f"ratio_{v}"])
+            out[f"image_{d['env']}_{v}_verdict"] = _verdict(
+                float(_r(d[f"ratio_{v}"])), d["goal"][f"ratio_{v}"]
+            )
+    return out
+
+
 def cadence_results() -> list[dict[str, Any]]:
     """The committed ``benchmarks.cadence`` outputs (``CADENCE``) that exist."""
     return [json.loads((RESULTS / f).read_text()) for f in CADENCE if (RESULTS / f).is_file()]
@@ -627,6 +662,9 @@ def cadence_results() -> list[dict[str, Any]]:
 def tables() -> dict[str, str]:
     c = json.loads((RESULTS / "core.json").read_text())
     out = {"table_core": core_table(c)}
+    image = RESULTS / "image.json"
+    if image.is_file():
+        out["table_image"] = image_table(json.loads(image.read_text()))
     cadence = cadence_results()
     if cadence:
         out["table_cadence"] = cadence_table(cadence)
@@ -658,6 +696,7 @@ def page_values() -> dict[str, Any]:
         **web_values(json.loads((RESULTS / "web.json").read_text())),
         **hopper_render_values(json.loads((RESULTS / "hopper_render.json").read_text())),
         **cadence_values(json.loads((RESULTS / "cadence.json").read_text())),
+        **image_values(json.loads((RESULTS / "image.json").read_text())),
     }
 
 

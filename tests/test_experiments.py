@@ -359,3 +359,27 @@ def test_the_cadence_benchmark_times_a_run_and_its_fits_and_ratios_each_round_to
     assert calls == ["plain", "callback", "callback", "plain"]
     assert r["ratios"]["callback"]["process_s"]["rounds"] == [0.5, 0.8]
     assert "| callback | 0.65 (0.50-0.80)" in cadence.format_report(r)
+
+
+def test_the_image_benchmark_times_plain_frozen_and_retraining_cnn_runs_and_sizes_their_windows(
+    tmp_path, monkeypatch
+):
+    """One tiny round on pixel four rooms (one env, short rollouts): every variant timed against plain, the
+    retraining run's queued windows sized as stored and raw, and the table drawn from the figures."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from benchmarks import image_bench
+    from benchmarks.report import image_table, image_values
+
+    def tiny(seed):
+        return make_vec_env("FourRooms-v0", n_envs=1, seed=seed, env_kwargs={"obs": "pixels"})
+
+    monkeypatch.setitem(
+        image_bench.ENVS, "tiny", (tiny, (-10.0, 10.0), {"n_steps": 64, "batch_size": 64, "n_epochs": 1})
+    )
+    d = image_bench.overhead("tiny", 192, 1, tmp_path)
+    assert set(d["rates"]) == {"plain", "frozen", "retraining"} and d["ratio_frozen"] > 0
+    assert d["label_budget"] == 10 and d["windows_measured"] > 0
+    assert 0 < d["window_stored_bytes"] < d["window_raw_bytes"] == 2 * 10 * 3 * 60 * 60
+    r = {"envs": [d]}
+    assert "| tiny | " in image_table(r) and image_values(r)["image_tiny_retraining"]

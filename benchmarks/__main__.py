@@ -11,7 +11,15 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks import callback_profile, core_bench, hopper_render, reliability, report, web_bench
+from benchmarks import (
+    callback_profile,
+    core_bench,
+    hopper_render,
+    image_bench,
+    reliability,
+    report,
+    web_bench,
+)
 
 
 def main(argv: list[str]) -> None:
@@ -22,6 +30,8 @@ def main(argv: list[str]) -> None:
     core_bench.main((["--quick"] if quick else []) + out("core.json"))
     print("\n## Where the callback's time goes inside a PPO run")
     callback_profile.main((["--quick"] if quick else []) + out("callback_profile.json"))
+    print("\n## Agents that see pixels: the callback with PPO's CnnPolicy")
+    image_bench.main((["--quick"] if quick else []) + out("image.json"))
     print("\n## Web: GIF build and labelling latency")
     web_bench.main(
         (["--windows", "10", "--rounds", "5", "--max-seconds", "5"] if quick else []) + out("web.json")

@@ -199,34 +199,17 @@ def fit_rows(runs: list[dict[str, Any]]) -> list[dict[str, float]]:
 
 
 def format_report(r: dict[str, Any]) -> str:
+    """The performance page's tables of these runs (``benchmarks.report``), and where each variant's time went."""
+    from benchmarks.report import cadence_fits_table, cadence_table
+
     lines = [
         f"{r['steps']} transitions, {r['label_budget']} labels, {r['rounds']} rounds, each run a fresh process",
-        "| variant | ratio, whole process (median, range) | ratio, learn() alone | seconds (median) |",
-        "|---|---|---|---|",
+        cadence_table([r]),
     ]
-    plain = np.median([p["process_s"] for p in r["runs"]["plain"]])
-    lines.append(f"| plain | 1 | 1 | {plain:.0f} |")
-    for v, row in r["ratios"].items():
-        a, b = row["process_s"], row["learn_s"]
-        secs = np.median([x["process_s"] for x in r["runs"][v]])
-        lines.append(
-            f"| {v} | {a['median']:.2f} ({a['range'][0]:.2f}-{a['range'][1]:.2f}) "
-            f"| {b['median']:.2f} ({b['range'][0]:.2f}-{b['range'][1]:.2f}) | {secs:.0f} |"
-        )
     for v in r["ratios"]:
-        rows = fit_rows(r["runs"][v])
-        if not rows:
+        if not fit_rows(r["runs"][v]):
             continue
-        lines += [
-            "",
-            f"{v}: its fits (medians over rounds)",
-            "| fit | labels | epochs | fit s | trainer waited s |",
-        ]
-        lines.append("|---|---|---|---|---|")
-        for i, f in enumerate(rows):
-            lines.append(
-                f"| {i + 1} | {f['labels']:.0f} | {f['epochs']:.0f} | {f['seconds']:.2f} | {f.get('join_wait_s', 0.0):.2f} |"
-            )
+        lines += ["", f"{v}: its fits (medians over rounds)", cadence_fits_table(r, v)]
         phases = {
             k: np.median([x["phases"].get(k, 0.0) for x in r["runs"][v]]) for k in r["runs"][v][0]["phases"]
         }

@@ -2,7 +2,8 @@
 frozen CNN reward model and the gate, and against the callback fitting its CNN reward model from scores.
 
     python -m benchmarks.image_bench                       # pixel four rooms and Breakout, 3 rounds
-    python -m benchmarks.image_bench --envs breakout --rounds 5 --steps 8192
+    python -m benchmarks.image_bench --envs breakout --steps 8192 --variants plain,retraining,overlap \
+        --out benchmarks/results/image_overlap.json          # a fit may run on over 3 rollouts
     python -m benchmarks.image_bench --quick               # smoke run (one short round; not written)
 
 A scaled-down run, said plainly: ``--steps`` transitions a run (default 4,096, 8 envs) with the label budget
@@ -44,7 +45,8 @@ from rp_callback.fit_worker import FitWorker
 from rp_callback.queue import FeedbackQueue
 
 RESULTS = Path(__file__).parent / "results" / "image.json"
-GOALS = {"ratio_frozen": 0.9, "ratio_retraining": 0.9}
+GOALS = {"ratio_frozen": 0.9, "ratio_retraining": 0.9, "ratio_overlap": 0.9}
+VARIANTS = ("plain", "frozen", "retraining", "overlap")  # overlap: retraining with fit_overlap=--fit-overlap
 
 
 def four_rooms_pixels(seed: int) -> VecEnv:
@@ -74,8 +76,16 @@ def window_bytes(db: Path) -> dict[str, float]:
     return {"windows": len(rows), "stored_bytes": float(np.mean(stored)), "raw_bytes": float(np.mean(raw))}
 
 
-def overhead(name: str, steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
-    """Plain PPO with CnnPolicy against the callback frozen and retraining, on one env, alternating."""
+def overhead(
+    name: str,
+    steps: int,
+    rounds: int,
+    tmp: Path,
+    variants: tuple[str, ...] = ("plain", "frozen", "retraining"),
+    fit_overlap: int = 3,
+) -> dict[str, Any]:
+    """Plain PPO with CnnPolicy against the callback frozen and retraining (``overlap``: with
+    ``fit_overlap``), on one env, alternating."""
     make, (low, high), ppo = ENVS[name]
     probe = make(0)
     space = probe.observation_space  # as the policy sees it: channels first (SB3's VecTransposeImage)
@@ -112,7 +122,7 @@ def overhead(name: str, steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
         env.close()
         return rate
 
-    rates = alternate({v: (lambda i, v=v: learn(v, i)) for v in ("plain", "frozen", "retraining")}, rounds)
+    rates = alternate({v: (lambda i, v=v: learn(v, i)) for v in variants}, rounds)
     sizes = [window_bytes(db) for db in dbs]
     stored = float(np.mean([s["stored_bytes"] for s in sizes]))
     raw = float(np.mean([s["raw_bytes"] for s in sizes]))
@@ -125,7 +135,8 @@ def overhead(name: str, steps: int, rounds: int, tmp: Path) -> dict[str, Any]:
         "window_stored_bytes": stored,
         "window_raw_bytes": raw,
         "windows_measured": int(sum(s["windows"] for s in sizes)),
-        "goal": GOALS,
+        "fit_overlap": fit_overlap if "overlap" in variants else 0,
+        "goal": {k: v for k, v in GOALS.items() if k.removeprefix("ratio_") in variants},
     }
 
 
@@ -134,6 +145,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--envs", default="four_rooms_pixels,breakout", help=f"comma-separated, of {sorted(ENVS)}")
     p.add_argument("--steps", type=int, default=4096)
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--variants", default="plain,frozen,retraining", help=f"comma-separated, of {VARIANTS}")
+    p.add_argument("--fit-overlap", type=int, default=3, help="the overlap variant's fit_overlap")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=str(RESULTS))
     a = p.parse_args(argv)
@@ -141,6 +154,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     unknown = sorted(set(names) - set(ENVS))
     if unknown:
         p.error(f"unknown --envs {unknown}: choose from {sorted(ENVS)}")
+    variants = tuple(v for v in a.variants.split(",") if v)
+    if variants[:1] != ("plain",) or not set(variants) <= set(VARIANTS):
+        p.error(f"--variants starts with plain and names some of {VARIANTS}, got {a.variants!r}")
     torch.set_num_threads(1)
     FitWorker.shared().wait_ready(60)  # started once per process, before the rounds
     steps, rounds = (1024, 1) if a.quick else (a.steps, a.rounds)
@@ -148,12 +164,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         results = {
             "machine": _machine(),
             "scaled_down": True,
-            "envs": [overhead(n, steps, rounds, Path(d)) for n in names],
+            "envs": [overhead(n, steps, rounds, Path(d), variants, a.fit_overlap) for n in names],
         }
     out = Path(tempfile.mkdtemp()) / "image.json" if a.quick else Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
-    print(image_table(results))
+    print(image_table([results]))
     print(f"written: {out}")
     return results
 

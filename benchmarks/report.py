@@ -620,37 +620,53 @@ def cadence_values(r: dict[str, Any]) -> dict[str, Any]:
 
 
 ENV_NAMES = {"four_rooms_pixels": "pixel four rooms (60x60 RGB)", "breakout": "Breakout (4 x 84x84 grey)"}
+IMAGE = ("image.json", "image_overlap.json")  # benchmarks.image_bench: its default run, and fit_overlap's
 
 
-def image_table(r: dict[str, Any]) -> str:
-    """The callback's cost with image observations (``benchmarks.image_bench``, ``image.json``)."""
+def image_table(results: list[dict[str, Any]]) -> str:
+    """The callback's cost with image observations (``benchmarks.image_bench``'s files, ``IMAGE``)."""
     rows = [
-        "| env, PPO `CnnPolicy` | plain PPO, steps/s | frozen RP + gate / plain | retraining / plain "
-        "| a queued window, stored (raw) |",
-        "|---|---|---|---|---|",
+        "| env, PPO `CnnPolicy` | transitions a run | plain PPO, steps/s | frozen RP + gate / plain "
+        "| retraining / plain | retraining, `fit_overlap` / plain | a queued window, stored (raw) |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for d in r["envs"]:
-        size = f"{d['window_stored_bytes'] / 1024:.1f} KB ({d['window_raw_bytes'] / 1024:.0f} KB)"
-        rows.append(
-            f"| {ENV_NAMES.get(d['env'], d['env'])} | {d['steps_per_s']['plain']:.0f} | {_ratio(d, 'frozen')} "
-            f"| {_ratio(d, 'retraining')} | {size} |"
-        )
+    for r in results:
+        for d in r["envs"]:
+            size = f"{d['window_stored_bytes'] / 1024:.1f} KB ({d['window_raw_bytes'] / 1024:.0f} KB)"
+            cells = [_ratio(d, v) if f"ratio_{v}" in d else "-" for v in ("frozen", "retraining", "overlap")]
+            if cells[2] != "-":
+                cells[2] = f"`{d['fit_overlap']}`: {cells[2]}"
+            rows.append(
+                f"| {ENV_NAMES.get(d['env'], d['env'])} | {d['steps_per_run']:,} | {d['steps_per_s']['plain']:.0f} "
+                f"| {' | '.join(cells)} | {size} |"
+            )
     return "\n".join(rows)
 
 
-def image_values(r: dict[str, Any]) -> dict[str, Any]:
-    """The image benchmark's figures the performance page's prose cites (``image.json``)."""
-    out: dict[str, Any] = {
-        "image_rounds": r["envs"][0]["rounds"],
-        "image_steps": r["envs"][0]["steps_per_run"],
-    }
-    out["image_budget"] = r["envs"][0]["label_budget"]
-    for d in r["envs"]:
-        for v in ("frozen", "retraining"):
-            out[f"image_{d['env']}_{v}"] = _r(d[f"ratio_{v}"])
-            out[f"image_{d['env']}_{v}_verdict"] = _verdict(
-                float(_r(d[f"ratio_{v}"])), d["goal"][f"ratio_{v}"]
-            )
+def image_values(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """The image benchmark's figures the performance page's prose cites (``IMAGE``'s files): per file
+    ``image`` / ``image_overlap``, per env and variant, the ratio and its verdict."""
+    out: dict[str, Any] = {}
+    for name, r in zip(IMAGE, results, strict=False):
+        prefix = name.removesuffix(".json")
+        first = r["envs"][0]
+        out.update({f"{prefix}_rounds": first["rounds"], f"{prefix}_steps": first["steps_per_run"]})
+        out[f"{prefix}_budget"] = first["label_budget"]
+        for d in r["envs"]:
+            for goal, value in d["goal"].items():
+                v = goal.removeprefix("ratio_")
+                out[f"{prefix}_{d['env']}_{v}"] = _r(d[goal])
+                out[f"{prefix}_{d['env']}_{v}_verdict"] = _verdict(float(_r(d[goal])), value)
+    return out
+
+
+def image_results() -> list[dict[str, Any]]:
+    """The committed ``benchmarks.image_bench`` outputs, in ``IMAGE``'s order, up to the first missing."""
+    out = []
+    for f in IMAGE:
+        if not (RESULTS / f).is_file():
+            break
+        out.append(json.loads((RESULTS / f).read_text()))
     return out
 
 
@@ -662,9 +678,9 @@ def cadence_results() -> list[dict[str, Any]]:
 def tables() -> dict[str, str]:
     c = json.loads((RESULTS / "core.json").read_text())
     out = {"table_core": core_table(c)}
-    image = RESULTS / "image.json"
-    if image.is_file():
-        out["table_image"] = image_table(json.loads(image.read_text()))
+    image = image_results()
+    if image:
+        out["table_image"] = image_table(image)
     cadence = cadence_results()
     if cadence:
         out["table_cadence"] = cadence_table(cadence)
@@ -696,7 +712,7 @@ def page_values() -> dict[str, Any]:
         **web_values(json.loads((RESULTS / "web.json").read_text())),
         **hopper_render_values(json.loads((RESULTS / "hopper_render.json").read_text())),
         **cadence_values(json.loads((RESULTS / "cadence.json").read_text())),
-        **image_values(json.loads((RESULTS / "image.json").read_text())),
+        **image_values(image_results()),
     }
 
 

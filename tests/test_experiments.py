@@ -358,7 +358,7 @@ def test_the_cadence_benchmark_times_a_run_and_its_fits_and_ratios_each_round_to
     r = cadence.measure(["plain", "callback"], 2, 4096, 4, 0)
     assert calls == ["plain", "callback", "callback", "plain"]
     assert r["ratios"]["callback"]["process_s"]["rounds"] == [0.5, 0.8]
-    assert "| callback | 0.65 (0.50-0.80)" in cadence.format_report(r)
+    assert "| retraining, the library's defaults | 0.650 (0.50-0.80)" in cadence.format_report(r)
 
 
 def test_the_image_benchmark_times_plain_frozen_and_retraining_cnn_runs_and_sizes_their_windows(
@@ -377,9 +377,9 @@ def test_the_image_benchmark_times_plain_frozen_and_retraining_cnn_runs_and_size
     monkeypatch.setitem(
         image_bench.ENVS, "tiny", (tiny, (-10.0, 10.0), {"n_steps": 64, "batch_size": 64, "n_epochs": 1})
     )
-    d = image_bench.overhead("tiny", 192, 1, tmp_path)
-    assert set(d["rates"]) == {"plain", "frozen", "retraining"} and d["ratio_frozen"] > 0
+    d = image_bench.overhead("tiny", 192, 1, tmp_path, ("plain", "frozen", "retraining", "overlap"), 1)
+    assert set(d["rates"]) == {"plain", "frozen", "retraining", "overlap"} and d["ratio_frozen"] > 0
     assert d["label_budget"] == 10 and d["windows_measured"] > 0
     assert 0 < d["window_stored_bytes"] < d["window_raw_bytes"] == 2 * 10 * 3 * 60 * 60
-    r = {"envs": [d]}
-    assert "| tiny | " in image_table(r) and image_values(r)["image_tiny_retraining"]
+    assert "| tiny | 192 | " in image_table([{"envs": [d]}]) and "`1`: " in image_table([{"envs": [d]}])
+    assert image_values([{"envs": [d]}])["image_tiny_overlap_verdict"] in ("met", "missed")

@@ -9,6 +9,8 @@ BUDGET ?= 100
 SEED ?= 0
 PORT ?= 8000
 PYTEST_ARGS ?=
+# The suite runs on this many worker processes (pytest-xdist; each its own PostgreSQL cluster); 0: in one process.
+TEST_WORKERS ?= 2
 
 .PHONY: demo test lint bench docs venv clean
 
@@ -29,7 +31,7 @@ demo: venv
 	$(PY) -m experiments.demo --scorer $(SCORER) $(if $(STEPS),--steps $(STEPS)) --budget $(BUDGET) --seed $(SEED) --port $(PORT)
 
 test: venv
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) $(PYTEST_ARGS)
 
 lint: venv
 	$(PY) -m ruff check rp_callback labeller webui experiments benchmarks tools tests

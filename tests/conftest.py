@@ -14,6 +14,14 @@ import experiments  # noqa: F401  (registers FourRooms-v0)
 
 torch.set_num_threads(1)
 
+# The longest tests (minutes each) start first, so that with the suite split over workers (``make test``
+# runs ``pytest -n 2``) none of them begins last and runs on alone while the other worker idles.
+FIRST = ("test_reliability.py",)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    items.sort(key=lambda item: item.path.name not in FIRST)  # stable: the order is kept otherwise
+
 
 class PointEnv(gym.Env[np.ndarray, np.ndarray]):
     """A 1-D point pushed by a continuous action; sparse reward 0, truth -|x|; truncated after ``horizon``.

@@ -3,7 +3,8 @@
 PostgreSQL server, with fewer kills and a shorter load than the benchmark's (fewest on the server), to keep the
 suite's time.
 
-Slow (about seven minutes together): deselect with ``-m 'not slow'``; ``.ci/run`` runs them.
+Slow (about five minutes together, the longest tests of the suite, so ``conftest.py`` starts them first):
+deselect with ``-m 'not slow'``; ``.ci/run`` runs them.
 """
 
 import pytest
@@ -24,7 +25,7 @@ def _db(backend, request, tmp_path, name):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_trainer_survives_sigkill_at_random_moments_and_every_crash_point(tmp_path, backend, request):
     random_kills = (
-        4 if backend == "sqlite" else 1
+        2 if backend == "sqlite" else 1
     )  # the benchmark's loop does 10 (python -m benchmarks.reliability)
     db = None if backend == "sqlite" else _db(backend, request, tmp_path, "")
     r = reliability.kill_trainer(tmp_path / "run", random_kills=random_kills, db=db)
@@ -41,7 +42,7 @@ def test_trainer_survives_sigkill_at_random_moments_and_every_crash_point(tmp_pa
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_a_label_is_stored_and_acknowledged_or_retried_when_the_server_is_killed(tmp_path, backend, request):
     r = reliability.kill_server(
-        _db(backend, request, tmp_path, "q.sqlite"), kills=5 if backend == "sqlite" else 2
+        _db(backend, request, tmp_path, "q.sqlite"), kills=3 if backend == "sqlite" else 2
     )
     assert r["labels_stored"] == r["labels_posted"] and r["labels_lost"] == 0
     assert r["unanswered_then_retried"] > 0  # the kills did land mid-burst

@@ -84,6 +84,9 @@ class Args:
     still_cost: bool = False  # potential form: learn a cost for steps that change nothing (wall bumps)
     explore: float = 0.0  # a novelty bonus, learned-reward units per step, fading over explore_horizon
     explore_horizon: float = 0.5  # share of the run over which the novelty bonus falls to 0
+    fit_overlap: int = (
+        0  # rollouts a fit may run on in the child process before it is joined (library default)
+    )
     patience: int = 10  # the reward-model fit's early stop: epochs without improvement (library default)
     min_rel_improvement: float = 0.0  # ... and the share an epoch must improve by (library default)
     dense_scale: float = 0.1  # dense baseline: r_env + dense_scale * truth
@@ -188,7 +191,7 @@ FEEDBACK_FIELDS = (
     "window_len", "ensemble_size", "form", "gate", "threshold", "uniform_fraction", "budget_horizon",
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
     "calibration", "loss", "rank_weight", "still_cost", "optimism_floor",
-    "weigh_labellers", "reset_agent", "explore", "explore_horizon", "return_fraction",
+    "weigh_labellers", "reset_agent", "explore", "explore_horizon", "return_fraction", "fit_overlap",
 )  # fmt: skip
 
 

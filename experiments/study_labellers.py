@@ -59,6 +59,8 @@ CONDITIONS.update(
         },
         # a fresh PPO agent once the budget is spent and fitted, on the finished reward
         "discrete-early-reset": {**EARLY, "reset_agent": True},
+        # each fit joined a rollout later (fit_overlap=1): does learning keep its spread? (the cost issue)
+        "discrete-early-overlap": {**EARLY, "fit_overlap": 1},
         "noisy-1-early-reset": {**EARLY, **LABELLERS["noisy-1"], "reset_agent": True},
     }
 )

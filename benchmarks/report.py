@@ -546,7 +546,7 @@ def reliability_table(r: dict[str, Any]) -> str:
 
 
 # Whole runs at the studies' cadence (``benchmarks.cadence``): the retraining variants, and the frozen model.
-CADENCE = ("cadence.json",)
+CADENCE = ("cadence.json", "cadence_overlap.json")  # the default variants; fit_overlap=1, a run of its own
 CADENCE_TITLES = {
     "callback": "retraining, the library's defaults",
     "growth": "retraining, `retrain_growth=0.2`",
@@ -670,6 +670,25 @@ def image_results() -> list[dict[str, Any]]:
     return out
 
 
+def overlap_learning_values() -> dict[str, Any]:
+    """Four rooms at 200 labels with ``fit_overlap=1`` beside the defaults on the same seeds, as the studies
+    wrote them (``results/overlap_early``, ``results/labellers_early``)."""
+
+    def of(study: str, condition: str) -> dict[str, Any]:
+        row = json.loads((ROOT / "results" / study / "results.json").read_text())["aggregate"][condition]
+        return {
+            "success": row["success_mean"],
+            "range": f"{row['success_min']:.2f}-{row['success_max']:.2f}",
+            "solved": f"{row['solved_seeds']}/{row['seeds']}",
+        }
+
+    overlap, default = of("overlap_early", "discrete-early-overlap"), of("labellers_early", "discrete-early")
+    return {
+        **{f"overlap_learn_{k}": v for k, v in overlap.items()},
+        **{f"default_learn_{k}": v for k, v in default.items()},
+    }
+
+
 def cadence_results() -> list[dict[str, Any]]:
     """The committed ``benchmarks.cadence`` outputs (``CADENCE``) that exist."""
     return [json.loads((RESULTS / f).read_text()) for f in CADENCE if (RESULTS / f).is_file()]
@@ -712,7 +731,12 @@ def page_values() -> dict[str, Any]:
         **web_values(json.loads((RESULTS / "web.json").read_text())),
         **hopper_render_values(json.loads((RESULTS / "hopper_render.json").read_text())),
         **cadence_values(json.loads((RESULTS / "cadence.json").read_text())),
+        **{  # fit_overlap's own run: its figures as cadence_o_*
+            k.replace("cadence_", "cadence_o_", 1): v
+            for k, v in cadence_values(json.loads((RESULTS / "cadence_overlap.json").read_text())).items()
+        },
         **image_values(image_results()),
+        **overlap_learning_values(),
     }
 
 

@@ -88,7 +88,7 @@ def test_trainer_uses_labels_scored_over_http(tmp_path, backend, request):
                 stdout=logs["trainer"],
                 stderr=subprocess.STDOUT,
             )
-            deadline = time.monotonic() + 55
+            deadline = time.monotonic() + 180  # a hang guard: ~30 s alone, more beside another worker
             while trainer.poll() is None:
                 assert time.monotonic() < deadline, "the trainer took too long"
                 window = client.post("/api/next", json={"labeller": "script"}).json()["window"]
@@ -164,7 +164,7 @@ def test_demo_stops_both_processes_on_ctrl_c_and_keeps_the_run(tmp_path):
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10) as client:
             _wait_until_up(client, demo)
-            deadline = time.monotonic() + 40
+            deadline = time.monotonic() + 120  # a hang guard, with room for another test worker beside it
             while (window := client.post("/api/next", json={"labeller": "me"}).json()["window"]) is None:
                 assert time.monotonic() < deadline, "the trainer queued no window"
                 time.sleep(0.2)

@@ -154,10 +154,12 @@ def test_skip_sets_the_window_aside(client, queue):
 
 
 def test_expired_lease_returns_the_window_to_the_pool(db, queue):
-    client = _client(db, lease_seconds=0.3)
+    # long enough that a loaded CI machine answers the second request inside it
+    client = _client(db, lease_seconds=2.0)
+    leased = time.monotonic()
     first = _next(client, "ada")["id"]
     assert _next(client, "bo")["id"] != first  # the lease holds
-    time.sleep(0.45)
+    time.sleep(max(0.0, leased + 2.2 - time.monotonic()))
     assert _next(client, "cy")["id"] == first  # expired: the highest priority window again
 
 
@@ -420,9 +422,10 @@ def test_upcoming_is_the_lease_order_less_the_windows_whose_gif_is_cached(queue)
     assert queue.upcoming(3, without_gif_key="bars@300/1200ms") == [4, 6]  # of the next 3, those uncached
     assert queue.upcoming(3, without_gif_key={"other", "bars@300/1200ms"}) == [4, 6]
     assert queue.upcoming(3, without_gif_key="other") == [4, 2, 6]  # cached under another key: rebuilt
-    assert queue.next_window("ada", lease_seconds=0.2) == 4
+    leased = time.monotonic()
+    assert queue.next_window("ada", lease_seconds=1.5) == 4
     assert queue.upcoming(2) == [2, 6]  # leased: not next in line ...
-    time.sleep(0.3)
+    time.sleep(max(0.0, leased + 1.7 - time.monotonic()))
     assert queue.upcoming(2) == [4, 2]  # ... until its lease runs out
     other = queue.ensure_run("other")
     queue.enqueue(other, random_four_rooms_windows(1, seed=4), [5.0])

@@ -30,7 +30,7 @@ import numpy as np
 
 from experiments.cli import parse_args
 from experiments.four_rooms import Args, main
-from experiments.outputs import nanmean, per_condition, plot_curves, write_csv, write_json
+from experiments.outputs import machine, nanmean, per_condition, plot_curves, write_csv, write_json
 from rp_callback.db import describe
 
 # condition name -> overrides of four_rooms.Args. Feedback conditions pin optimism to the value they were
@@ -220,6 +220,7 @@ def run(
         rows = [_one(j) for j in jobs]
     results: dict[str, Any] = {
         "settings": {**dataclasses.asdict(a), "db": describe(a.db)},  # a URL's password is never written
+        "machine": machine(),  # a seed's run is the same run on this CPU and these versions only
         "ppo": _ppo_settings(common),
         "runs": rows,
         "aggregate": aggregate(rows + _pooled_over_layouts(rows)),

@@ -34,7 +34,7 @@ from experiments import four_rooms_rubric as rubric
 from experiments.callbacks import PeriodicEval, make_feedback
 from experiments.cli import parse_args
 from experiments.envs import DenseShaping, FourRoomsEnv, ObsKind, Truth
-from experiments.outputs import write_csv, write_json
+from experiments.outputs import machine, write_csv, write_json
 from labeller.people import make_scorer
 from labeller.scorer import SimulatedScorer
 from rp_callback import TrajectoryFeedbackCallback, Window
@@ -312,6 +312,7 @@ def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any
         progress.replace(out / "metrics.csv")
     summary = {
         "args": {**dataclasses.asdict(a), "db": describe(a.db)},  # a URL's password is never written
+        "machine": machine(),
         "layout": a.layout,
         "success": final["success"],
         "final_distance": final["final_distance"],

@@ -68,7 +68,7 @@ from experiments.callbacks import PeriodicEval, make_feedback
 from experiments.cli import parse_args
 from experiments.core_study import refuse_runs_the_queue_holds
 from experiments.hopper_env import MILESTONE, WINDOW_LEN, RewardMode, SparseHopperEnv, score_range
-from experiments.outputs import per_condition, plot_curves, write_csv, write_json
+from experiments.outputs import machine, per_condition, plot_curves, write_csv, write_json
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback, Window
 from rp_callback.callback import COUNTERS
@@ -329,7 +329,9 @@ def write_outputs(
         settings = {k: v for k, v in dataclasses.asdict(args).items() if k != "extra"}
     if settings.get("db"):
         settings = {**settings, "db": describe(settings["db"])}  # a URL's password is never written
-    write_json(out / "results.json", {"args": settings, "summary": summary, "runs": runs})
+    write_json(
+        out / "results.json", {"args": settings, "machine": machine(), "summary": summary, "runs": runs}
+    )
     rows = [
         {"condition": r["condition"], "seed": r["seed"], **row, "step": int(row["step"])}
         for r in runs

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import csv
 import json
+import platform
+import subprocess
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -21,6 +23,36 @@ def write_json(path: Path, obj: Any) -> None:
     """``obj`` as indented JSON at ``path`` (its folder is made if missing)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(obj, indent=2))
+
+
+def machine() -> dict[str, str]:
+    """What a run's numbers depend on beyond its seed: the CPU, the library versions and the commit.
+
+    A seed gives the same run on one machine; another CPU (its vector units pick other kernels) or torch build
+    rounds a few sums differently, and after some thousand updates that is another sample of the seed's
+    distribution, not the same run. A study's results say where they were made.
+    """
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5, check=False
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return {
+        "cpu": cpu,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "commit": commit or "unknown",
+    }
 
 
 def write_csv(

@@ -7,6 +7,7 @@ from typing import Literal
 
 import numpy as np
 import pytest
+import torch
 
 from experiments import core_study, four_rooms
 from experiments.cli import parse_args
@@ -181,6 +182,9 @@ def _study_outputs_ok(out, conditions):
     for name in ("results.csv", "curves.png", "table.md"):
         assert (out / name).stat().st_size > 0, name
     assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    # where the numbers were made: a seed's run is the same run on this CPU and these versions only
+    assert set(results["machine"]) == {"cpu", "python", "torch", "numpy", "commit"}
+    assert results["machine"]["cpu"] and results["machine"]["torch"] == torch.__version__
     return results
 
 

@@ -30,8 +30,9 @@ $(VENV)/.installed: pyproject.toml
 demo: venv
 	$(PY) -m experiments.demo --scorer $(SCORER) $(if $(STEPS),--steps $(STEPS)) --budget $(BUDGET) --seed $(SEED) --port $(PORT)
 
+# The 20 slowest tests are listed at the end, so a CI log says where the suite's time goes.
 test: venv
-	$(PY) -m pytest -q -n $(TEST_WORKERS) $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --durations=20 $(PYTEST_ARGS)
 
 lint: venv
 	$(PY) -m ruff check rp_callback labeller webui experiments benchmarks tools tests

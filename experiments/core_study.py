@@ -87,6 +87,7 @@ DEFAULT = [
 CSV_COLUMNS = (
     "condition", "layout", "seed", "success", "deterministic_success", "labels_used", "windows_queued",
     "final_distance", "transitions", "seconds", "rp_val_loss", "rp_truth_corr", "rp_map_corr",
+    "rp_peak_distance",
 )  # fmt: skip
 
 
@@ -161,8 +162,8 @@ def _one(job: Job) -> dict[str, Any]:
     earlier = _finished(args) if reuse else None
     summary = earlier if earlier is not None else main(args)
     rp = Path(args.runs) / args.name / "rp.pt"
-    if "rp_map_corr" not in summary and args.form == "potential" and rp.is_file():
-        summary = {**summary, "rp_map_corr": _map_corr(rp, args.layout)}
+    if "rp_peak_distance" not in summary and args.form == "potential" and rp.is_file():
+        summary = {**summary, **_map_figures(rp, args.layout)}
     return {
         "condition": f"{name}/layout-{args.layout}" if args.layout else name,
         "layout": args.layout,
@@ -171,13 +172,15 @@ def _one(job: Job) -> dict[str, Any]:
     }
 
 
-def _map_corr(rp: Path, layout: int) -> float:
-    """The final potential's correlation with the true one over the whole map (``reward_maps.map_corr``)."""
+def _map_figures(rp: Path, layout: int) -> dict[str, float]:
+    """The final potential over the whole map: its correlation with the true one (``reward_maps.map_corr``)
+    and how far from the goal it peaks (``reward_maps.peak_distance``)."""
     from experiments.envs import FourRoomsEnv
-    from experiments.reward_maps import map_corr
+    from experiments.reward_maps import map_corr, peak_distance
     from rp_callback import RewardModel
 
-    return map_corr(RewardModel.load(rp), FourRoomsEnv(layout=layout))
+    model, env = RewardModel.load(rp), FourRoomsEnv(layout=layout)
+    return {"rp_map_corr": map_corr(model, env), "rp_peak_distance": float(peak_distance(model, env))}
 
 
 def run(
@@ -294,25 +297,31 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
             "rp_val_loss_mean": nanmean([r.get("rp_val_loss", np.nan) for r in rs]),
             "rp_truth_corr_mean": nanmean([r.get("rp_truth_corr", np.nan) for r in rs]),
             "rp_map_corr_mean": nanmean([r.get("rp_map_corr", np.nan) for r in rs]),
+            "rp_peak_distance_mean": nanmean([r.get("rp_peak_distance", np.nan) for r in rs]),
         }
 
     return per_condition(rows, figures)
 
 
 def format_table(agg: dict[str, dict[str, float]]) -> str:
-    """A markdown table of the aggregate; the whole-map column where a potential-form run measured it."""
+    """A markdown table of the aggregate; the whole-map columns where a potential-form run measured them (the
+    correlation with the true potential, and how far from the goal Phi peaks)."""
     mapped = any(np.isfinite(g.get("rp_map_corr_mean", np.nan)) for g in agg.values())
     lines = [
         "| condition | seeds | success mean (min-max) | solved seeds | labels | final distance | RP val loss "
-        "| RP-truth corr |" + (" RP-map corr |" if mapped else ""),
-        "|---|---|---|---|---|---|---|---|" + ("---|" if mapped else ""),
+        "| RP-truth corr |" + (" RP-map corr | Phi peak's distance |" if mapped else ""),
+        "|---|---|---|---|---|---|---|---|" + ("---|---|" if mapped else ""),
     ]
     for name, g in agg.items():
         lines.append(
             f"| {name} | {g['seeds']:.0f} | {g['success_mean']:.2f} ({g['success_min']:.2f}-{g['success_max']:.2f}) | "
             f"{g['solved_seeds']:.0f}/{g['seeds']:.0f} | {g['labels_mean']:.0f} | {g['final_distance_mean']:.1f} | "
             f"{_fmt(g.get('rp_val_loss_mean'), '.4f')} | {_fmt(g.get('rp_truth_corr_mean'), '.2f')} |"
-            + (f" {_fmt(g.get('rp_map_corr_mean'), '.2f')} |" if mapped else "")
+            + (
+                f" {_fmt(g.get('rp_map_corr_mean'), '.2f')} | {_fmt(g.get('rp_peak_distance_mean'), '.1f')} |"
+                if mapped
+                else ""
+            )
         )
     return "\n".join(lines)
 

@@ -176,6 +176,21 @@ def test_reward_maps_quick_writes_a_figure_and_summary(tmp_path):
     assert -1.0 <= summary["mean_corr"]["10"] <= 1.0
 
 
+def test_peak_distance_is_how_far_from_the_goal_phi_is_highest(monkeypatch):
+    from experiments import reward_maps
+    from experiments.envs import FourRoomsEnv
+
+    env = FourRoomsEnv()
+    truth = np.where(env.walls, np.nan, -env.dist.astype(float))
+    monkeypatch.setattr(reward_maps, "potential_map", lambda model, env: truth)
+    assert reward_maps.peak_distance(None, env) == 0  # the true potential peaks at the goal
+    ridge = truth.copy()
+    ridge[env.dist == 3] = 1.0  # a ridge three steps short of it, higher than the goal
+    assert reward_maps.peak_distance(None, env) == 0
+    monkeypatch.setattr(reward_maps, "potential_map", lambda model, env: ridge)
+    assert reward_maps.peak_distance(None, env) == 3
+
+
 def _study_outputs_ok(out, conditions):
     results = json.loads((out / "results.json").read_text())
     assert set(results["aggregate"]) == set(conditions)

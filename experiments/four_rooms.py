@@ -87,6 +87,7 @@ class Args:
     fit_overlap: int = (
         0  # rollouts a fit may run on in the child process before it is joined (library default)
     )
+    potential_discount: bool = False  # pay gamma * Phi(s') - Phi(s), Phi from its top, 0 after the goal
     patience: int = 10  # the reward-model fit's early stop: epochs without improvement (library default)
     min_rel_improvement: float = 0.0  # ... and the share an epoch must improve by (library default)
     dense_scale: float = 0.1  # dense baseline: r_env + dense_scale * truth
@@ -192,6 +193,7 @@ FEEDBACK_FIELDS = (
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
     "calibration", "loss", "rank_weight", "still_cost", "optimism_floor",
     "weigh_labellers", "reset_agent", "explore", "explore_horizon", "return_fraction", "fit_overlap",
+    "potential_discount",
 )  # fmt: skip
 
 

@@ -61,6 +61,9 @@ CONDITIONS.update(
         "discrete-early-reset": {**EARLY, "reset_agent": True},
         # each fit joined a rollout later (fit_overlap=1): does learning keep its spread? (the cost issue)
         "discrete-early-overlap": {**EARLY, "fit_overlap": 1},
+        # gamma * Phi(s') - Phi(s), Phi from its top and 0 once the goal ends the episode: a peak of Phi short
+        # of the goal can no longer hold the agent (FeedbackConfig.potential_discount)
+        "discrete-early-discount": {**EARLY, "potential_discount": True},
         "noisy-1-early-reset": {**EARLY, **LABELLERS["noisy-1"], "reset_agent": True},
     }
 )

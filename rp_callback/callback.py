@@ -57,22 +57,27 @@ TerminalNext = dict[int, tuple[np.ndarray, np.ndarray]]  # replay slot -> (dones
 
 
 class RolloutRecord:
-    """The (obs, action, next_obs) of each step of an on-policy rollout, indexed like SB3's rollout buffer."""
+    """The (obs, action, next_obs, terminated) of each step of an on-policy rollout, indexed like SB3's
+    rollout buffer (terminated: the step ended its episode, a time limit's truncation not counted)."""
 
     def __init__(self, size: int) -> None:
         self.size = size
         self.arrays: list[np.ndarray] = []
 
-    def record(self, pos: int, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
+    def record(
+        self, pos: int, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, terminated: np.ndarray
+    ) -> None:
         if not self.arrays:
-            self.arrays = [np.zeros((self.size, *x.shape), dtype=x.dtype) for x in (obs, actions, next_obs)]
-        o, a, x = self.arrays
-        o[pos], a[pos], x[pos] = obs, actions, next_obs
+            self.arrays = [
+                np.zeros((self.size, *x.shape), dtype=x.dtype) for x in (obs, actions, next_obs, terminated)
+            ]
+        o, a, x, t = self.arrays
+        o[pos], a[pos], x[pos], t[pos] = obs, actions, next_obs, terminated
 
-    def get(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def get(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The first ``n`` steps, flattened env by env to (n_envs * n, ...): each env's steps consecutive."""
-        o, a, x = (arr[:n].swapaxes(0, 1).reshape(-1, *arr.shape[2:]) for arr in self.arrays)
-        return o, a, x
+        o, a, x, t = (arr[:n].swapaxes(0, 1).reshape(-1, *arr.shape[2:]) for arr in self.arrays)
+        return o, a, x, t
 
 
 class TrajectoryFeedbackCallback(BaseCallback):
@@ -204,6 +209,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self.background_fit = False  # config.background_fit, once a fit process is up
         self._worker: FitWorker | None = None  # background_fit: the child process that fits
         self._fit: dict[str, np.ndarray] | None = None  # the labelled batch of the fit in progress
+        self._phi_top = 0.0  # potential_discount: the highest paid Phi on labelled states, set after each fit
         self._held_fit: Result | None = None  # fit_overlap: a fit done inline, held until its join
         self._rollouts = 0  # on-policy: rollouts shaped so far
         self._fit_started = 0  # ... how many had been when the fit in progress started (fit_overlap)
@@ -290,6 +296,16 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 "for image observations"
             )
         self._novelty = NoveltyBonus(self.config.explore, self.config.explore_horizon, self.config.explore_k)
+        if self.config.potential_discount and (
+            self.off_policy or not self.train_reward_model or self.reward_model.config.form != "potential"
+        ):
+            raise ValueError(
+                "potential_discount pays gamma * Phi(s') - Phi(s) over an on-policy rollout, with Phi measured from "
+                "its top on the labels this run fits: it needs a potential-form model (form='potential'), an "
+                "on-policy agent (PPO, A2C) and a reward model being trained; set potential_discount=False "
+                f"(here: {type(self.model).__name__}, form={self.reward_model.config.form!r}, "
+                f"train_reward_model={self.train_reward_model})"
+            )
         if self.config.fit_overlap and self.off_policy:
             raise ValueError(
                 "fit_overlap counts rollouts of an on-policy agent (PPO, A2C); "
@@ -489,7 +505,13 @@ class TrajectoryFeedbackCallback(BaseCallback):
         else:
             # Kept until rollout end, where the whole rollout is shaped in one batch (see _shape_rollout).
             assert next_obs is not None
-            self._rollout.record(self.model.rollout_buffer.pos, obs, actions, next_obs)  # type: ignore[attr-defined]
+            ended = np.array(
+                [
+                    bool(d) and not info.get("TimeLimit.truncated", False)
+                    for d, info in zip(dones, infos, strict=True)
+                ]
+            )
+            self._rollout.record(self.model.rollout_buffer.pos, obs, actions, next_obs, ended)  # type: ignore[attr-defined]
         if self.train_reward_model:
             assert next_obs is not None
             self._collect(obs, actions, next_obs, dones, infos)
@@ -566,11 +588,23 @@ class TrajectoryFeedbackCallback(BaseCallback):
         self._worker = None  # the process's worker stays up for later runs
 
     # --- shaping the learner's reward ----------------------------------------------------------------------
-    def _shaped(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
-        """``reward_scale * r_hat`` for a batch of transitions, non-finite values zeroed (and counted)."""
+    def _shaped(
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, terminated: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``reward_scale * r_hat`` for a batch of transitions, non-finite values zeroed (and counted);
+        ``terminated`` (N bool) is used by ``potential_discount`` only."""
         assert self.reward_model is not None
+        discounted: dict[str, Any] = {}
+        if self.config.potential_discount:
+            gamma = float(self.model.gamma)  # type: ignore[attr-defined]  # on-policy: checked at the start
+            discounted = {"discount": gamma, "terminated": terminated, "top": self._phi_top}
         r_hat = self.config.reward_scale * self.reward_model.agent_reward(
-            obs, actions, next_obs, normalize=self.config.normalize_reward, optimism=self.config.optimism
+            obs,
+            actions,
+            next_obs,
+            normalize=self.config.normalize_reward,
+            optimism=self.config.optimism,
+            **discounted,
         )
         bad = ~np.isfinite(r_hat)
         if bad.any():
@@ -591,9 +625,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
             return
         rb = self.model.rollout_buffer  # type: ignore[attr-defined]
         n = rb.buffer_size if rb.full else rb.pos
-        obs, actions, next_obs = self._rollout.get(n)
+        obs, actions, next_obs, terminated = self._rollout.get(n)
         r_hat = (  # env-major, see RolloutRecord.get
-            self._shaped(obs, actions, next_obs)
+            self._shaped(obs, actions, next_obs, terminated)
             if self.reward_model.trained
             else np.zeros(len(obs), dtype=np.float32)
         )
@@ -989,6 +1023,11 @@ class TrajectoryFeedbackCallback(BaseCallback):
             if pred.std() > 0 and truth.std() > 0:
                 out["rp_truth_corr_all"] = float(np.corrcoef(pred, truth)[0, 1])
         out["reward_sigma"] = float(self.reward_model.r_std)
+        if self.config.potential_discount:  # Phi is measured from its top on the labelled states
+            mask = batch["mask"].astype(bool)
+            states = np.concatenate([batch["obs"][mask], batch["next_obs"][mask]])
+            self._phi_top = float(self.reward_model.potential(states, self.config.optimism).max())
+            out["potential_top"] = self._phi_top
         if self.checkpoint_path is not None:
             self.reward_model.save(self.checkpoint_path)
         if self.off_policy:

@@ -840,12 +840,18 @@ class RewardModel(nn.Module):
         next_obs: np.ndarray,
         normalize: bool = True,
         optimism: float = 0.0,
+        discount: float = 1.0,
+        terminated: np.ndarray | None = None,
+        top: float = 0.0,
     ) -> np.ndarray:
         """The per-step reward the agent is paid (before ``reward_scale``), (N,) float32.
 
-        Potential form: divided by the per-step std on labelled data, never shifted (a shift would pay the
-        agent for every step it stays out of the goal). Free forms: centred and divided by the std. Zero until
-        the model has seen a label.
+        Potential form: ``Phi(s') - Phi(s)`` divided by the per-step std on labelled data, never shifted (a
+        shift would pay the agent for every step it stays out of the goal). With ``discount`` < 1 (the agent's
+        gamma, ``FeedbackConfig.potential_discount``) it is ``gamma * Phi(s') - Phi(s)`` with Phi measured
+        from ``top`` and zero after a step that ``terminated`` the episode (N bool): Ng et al.'s (1999) form,
+        under which no learned potential changes which policy is best for the env's own reward. Free forms:
+        centred and divided by the std. Zero until the model has seen a label.
         """
         if not self.trained:
             return np.zeros(len(obs), dtype=np.float32)
@@ -862,6 +868,11 @@ class RewardModel(nn.Module):
             if (~chained).any():
                 phi_n[~chained] = self._phi(self.feat.obs(n[~chained]), optimism)
             scale = self.r_std if normalize else torch.ones(())
+            if discount != 1.0 or terminated is not None:
+                phi_o, phi_n = phi_o - top, phi_n - top
+                if terminated is not None:
+                    phi_n = phi_n.masked_fill(torch.as_tensor(np.asarray(terminated, dtype=bool)), 0.0)
+                phi_n = discount * phi_n
             r = phi_n - phi_o
             cost = self.still_cost()
             if cost is not None:  # the ensemble mean of -c on every step that changes nothing
@@ -871,6 +882,17 @@ class RewardModel(nn.Module):
         if normalize:
             r = (r - self.r_mean) / self.r_std
         return r.numpy().astype(np.float32)
+
+    def potential(self, obs: np.ndarray, optimism: float = 0.0) -> np.ndarray:
+        """The potential the agent is paid the difference of (ensemble mean + ``optimism`` * std of Phi, in
+        label units), (N,) float64; potential form only."""
+        if self.config.form != "potential":
+            raise ValueError(
+                f"potential() is for the potential form; this model's form is {self.config.form!r}"
+            )
+        with torch.no_grad():
+            raw = torch.as_tensor(obs if obs.dtype == np.uint8 else np.asarray(obs, dtype=np.float32))
+            return self._phi_of(raw, optimism).double().numpy()
 
     def f_of(self, raw: Tensor) -> Tensor:
         """``f`` of raw observations, (K?, N, obs_dim) (images also (K?, N, *shape)) -> (K, N); without

@@ -104,6 +104,87 @@ def test_ppo_rollout_buffer_holds_env_reward_plus_scaled_prediction_and_keeps_ti
     assert np.abs(rec.buffer_rewards).sum() > 0
 
 
+class EndsPastHalf(PointEnv):
+    """PointEnv whose episode ends (terminated, not truncated) once the point passes x = 0.5."""
+
+    def step(self, action):
+        obs, r, _, trunc, info = super().step(action)
+        ended = self._x > 0.5
+        return obs, r, ended, trunc and not ended, info
+
+
+class LastRollout(Recorder):
+    """The steps and shaped rewards of the latest rollout, and the model and top that shaped it (this
+    callback runs before the feedback callback's rollout end, where a fit may change them)."""
+
+    def __init__(self, fb) -> None:
+        super().__init__()
+        self.fb = fb
+
+    def _on_rollout_start(self) -> None:
+        self.steps = []
+
+    def _on_rollout_end(self) -> None:
+        self.buffer_rewards = self.model.rollout_buffer.rewards.copy()
+        self.shaped_by = (copy.deepcopy(self.fb.reward_model), self.fb._phi_top)
+        for step in self.steps:
+            step["terminal_values"] = {}
+            for i, info in enumerate(step["infos"]):
+                if "terminal_observation" in info and info.get("TimeLimit.truncated"):
+                    with torch.no_grad():
+                        obs = self.model.policy.obs_to_tensor(info["terminal_observation"])[0]
+                        step["terminal_values"][i] = float(self.model.policy.predict_values(obs))
+
+
+def test_potential_discount_pays_gamma_phi_next_minus_phi_from_the_top_and_zero_after_the_end(tmp_path):
+    env = make_vec_env(lambda: EndsPastHalf(horizon=12), n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, gamma=0.9, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("discrete", -5, 0),
+        window_len=5,
+        label_budget=40,
+        retrain_every=5,
+        reward_scale=0.5,
+        potential_discount=True,
+        background_fit=False,
+    )
+    rec = LastRollout(fb)
+    model.learn(64 * 2 * 4, callback=CallbackList([rec, fb]))
+    rm, top = rec.shaped_by
+    assert rm.trained and top != 0.0 and fb.figures["potential_top"] == fb._phi_top
+    ends = truncations = 0
+    for t, step in enumerate(rec.steps):
+        nxt, ended = step["new_obs"].copy(), np.zeros(2, dtype=bool)
+        for i, d in enumerate(step["dones"]):
+            if d:
+                nxt[i] = step["infos"][i]["terminal_observation"]
+                ended[i] = not step["infos"][i].get("TimeLimit.truncated", False)
+        phi_s = rm.potential(step["obs"], 0.5) - top
+        phi_n = np.where(ended, 0.0, rm.potential(nxt, 0.5) - top)
+        expected = step["rewards"] + 0.5 * (0.9 * phi_n - phi_s) / float(rm.r_std)
+        for i, v in step["terminal_values"].items():
+            expected[i] += 0.9 * v  # SB3's time-out bootstrap, kept
+        np.testing.assert_allclose(rec.buffer_rewards[t], expected, rtol=1e-4, atol=1e-5, err_msg=f"step {t}")
+        ends, truncations = ends + int(ended.sum()), truncations + len(step["terminal_values"])
+    assert ends > 0 and truncations > 0
+
+
+def test_potential_discount_is_refused_where_it_does_not_apply(tmp_path):
+    sac = SAC("MlpPolicy", make_vec_env(PointEnv, n_envs=1, seed=0), learning_starts=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -5, 0), potential_discount=True
+    )
+    with pytest.raises(ValueError, match="on-policy agent"):
+        sac.learn(10, callback=fb)
+    ppo = PPO("MlpPolicy", make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_steps=64, batch_size=64)
+    frozen = TrajectoryFeedbackCallback(
+        reward_model=RewardModel(ppo.observation_space, ppo.action_space), potential_discount=True
+    )
+    with pytest.raises(ValueError, match="potential_discount=False"):
+        ppo.learn(64, callback=frozen)
+
+
 def test_ppo_returns_are_computed_once_per_rollout_from_the_shaped_rewards(monkeypatch):
     """The rollout is shaped inside SB3's call to compute its returns, so they are computed once; the hook
     is gone after learn(), and one left by a run that raised never shapes a later run's rollout twice."""

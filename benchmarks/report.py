@@ -671,8 +671,8 @@ def image_results() -> list[dict[str, Any]]:
 
 
 def overlap_learning_values() -> dict[str, Any]:
-    """Four rooms at 200 labels with ``fit_overlap=1`` beside the defaults on the same seeds, as the studies
-    wrote them (``results/overlap_early``, ``results/labellers_early``)."""
+    """Four rooms at 200 labels with ``fit_overlap=1`` beside the defaults on the same seeds and the same
+    machine, as the study wrote them (``results/early_shaping``)."""
 
     def of(study: str, condition: str) -> dict[str, Any]:
         row = json.loads((ROOT / "results" / study / "results.json").read_text())["aggregate"][condition]
@@ -682,7 +682,7 @@ def overlap_learning_values() -> dict[str, Any]:
             "solved": f"{row['solved_seeds']}/{row['seeds']}",
         }
 
-    overlap, default = of("overlap_early", "discrete-early-overlap"), of("labellers_early", "discrete-early")
+    overlap, default = of("early_shaping", "discrete-early-overlap"), of("early_shaping", "discrete-early")
     return {
         **{f"overlap_learn_{k}": v for k, v in overlap.items()},
         **{f"default_learn_{k}": v for k, v in default.items()},

@@ -141,6 +141,15 @@ def _headline(root: Path) -> str:
             f"({g['solved_seeds']:.0f} solved) | {'yes' if g['success_mean'] >= 0.9 else 'no'}"
             f"{'' if budget <= 100 else ' (but the target asks for <= 100 labels)'} |"
         )
+    rerun_path = root / "results/core_rerun/results.json"
+    if rerun_path.is_file():  # the 200-label condition again, on another machine (study 11)
+        rerun = json.loads(rerun_path.read_text())
+        g = rerun["aggregate"]["feedback-potential-b200-opt05"]
+        lines.append(
+            f"| the same, 200 labels, rerun on another machine ({rerun['machine']['cpu']}, "
+            f"`results/core_rerun`) | mean success {g['success_mean']:.2f} over {g['seeds']:.0f} seeds "
+            f"({g['solved_seeds']:.0f} solved) | {'yes' if g['success_mean'] >= 0.9 else 'no'} |"
+        )
     offline_path = root / "results/offline/results.json"
     if offline_path.is_file():
         g = json.loads(offline_path.read_text())["aggregate"].get("offline-n200")
@@ -190,6 +199,7 @@ def glance(root: Path = ROOT) -> str:
     core = _load(root, "results/core/results.json")["aggregate"]
     online = _load(root, "results/core_optimism/results.json")["aggregate"]
     b200, b100 = online["feedback-potential-b200-opt05"], online["feedback-potential-b100-opt05"]
+    rerun = _load(root, "results/core_rerun/results.json")["aggregate"]["feedback-potential-b200-opt05"]
     sparse, dense = core["sparse"], core["dense-progress"]
     reset = _load(root, "results/hopper_1m_agentreset/results.json")["summary"]
     hopper_sparse = _load(root, "results/hopper_1m_sparse/results.json")["summary"]["sparse"]
@@ -215,9 +225,10 @@ def glance(root: Path = ROOT) -> str:
 - **Four rooms, PPO, 300K transitions.** Sparse reward alone: success {sparse["success_mean"]:.2f}
   ({sparse["seeds"]} seeds; dense `progress` shaping: {dense["success_mean"]:.2f}); plus the reward learned
   from 200 simulated window scores: {b200["success_mean"]:.2f} over {b200["seeds"]} seeds
-  ({b200["solved_seeds"]} solved); from 100: {b100["success_mean"]:.2f}.
-  `results/core_optimism/results.json` from `{CORE_OPTIMISM}`; baselines `results/core/results.json` from
-  `python -m experiments.core_study`.
+  ({b200["solved_seeds"]} solved; on another machine {rerun["success_mean"]:.2f} over {rerun["seeds"]});
+  from 100: {b100["success_mean"]:.2f}.
+  `results/core_optimism/results.json` from `{CORE_OPTIMISM}`; `results/core_rerun/results.json`
+  from its 200-label condition alone, `--seeds 10 --out results/core_rerun`; baselines `results/core/results.json` from `python -m experiments.core_study`.
 - **Labellers like people** (200 labels, [docs/people.md](docs/people.md)): success with {labellers}
   (5 seeds each). `results/labellers_early/results.json` from `{LABELLERS_EARLY}`.
 - **Sparse Hopper, SAC, 100K transitions** (+1 per 1 m, `reset_agent=True`): {hopper} of dense SAC's true

@@ -151,7 +151,8 @@ class FeedbackConfig:
     potential_discount: bool = False  # potential form, on-policy: pay gamma * Phi(s') - Phi(s) with the
     # agent's gamma, Phi measured from its highest value on labelled states and 0 after a step that ends the
     # episode (Ng et al. 1999), so a potential that peaks short of the goal cannot hold the agent there: the
-    # env's reward alone decides which policy is best. False: Phi(s') - Phi(s)
+    # env's reward alone decides which policy is best. Measured on four rooms it loses every seed, as the
+    # sparse reward alone does: it removes the pull with the trap (RESULTS.md study 11). False: Phi(s') - Phi(s)
     explore: float = 0.0  # on-policy: a state-novelty bonus (rp_callback.explore) of about this many learned-
     # reward units per step at the start, paid for reaching states rare in the rollout; 0: none
     explore_horizon: float = 0.5  # ... falling linearly to 0 over this share of the run

@@ -64,6 +64,10 @@ CONDITIONS.update(
         # gamma * Phi(s') - Phi(s), Phi from its top and 0 once the goal ends the episode: a peak of Phi short
         # of the goal can no longer hold the agent (FeedbackConfig.potential_discount)
         "discrete-early-discount": {**EARLY, "potential_discount": True},
+        # a smaller learned reward beside the goal's +1: a ridge short of the goal is worth less than reaching it
+        # (a trap needs the ridge's excess over the goal's Phi, times reward_scale / sigma, above the +1)
+        "discrete-early-scale005": {**EARLY, "reward_scale": 0.05},
+        "discrete-early-scale003": {**EARLY, "reward_scale": 0.03},
         "noisy-1-early-reset": {**EARLY, **LABELLERS["noisy-1"], "reset_agent": True},
     }
 )

@@ -352,30 +352,49 @@ def kill_server(db: Db, kills: int = 5, per_burst: int = 40, seed: int = 0) -> d
 
 
 # --- 3. load -----------------------------------------------------------------------------------------------
+async def _send(
+    http: httpx.AsyncClient, method: str, path: str, resent: list[int], **kw: Any
+) -> httpx.Response:
+    """One request, sent again once if its kept-alive connection was closed under it (the server drops an idle
+    one just as the client reuses it; a browser resends too). Every call here is safe to repeat: a lease comes
+    back to its labeller, a label or skip given twice is stored once."""
+    try:
+        return await http.request(method, path, **kw)
+    except (httpx.ReadError, httpx.RemoteProtocolError, httpx.WriteError):
+        resent[0] += 1
+        return await http.request(method, path, **kw)
+
+
 async def _client(
     http: httpx.AsyncClient,
     name: str,
     stop_at: float,
     rng: random.Random,
     log: Callable[[str, float, httpx.Response], None],
+    resent: list[int],
 ) -> list[int]:
     mine: list[int] = []
     while time.monotonic() < stop_at:
         await asyncio.sleep(rng.uniform(0.2, 0.8))  # still several times faster than a person
         t0 = time.perf_counter()
-        res = await http.post("/api/next", json={"labeller": name})
+        res = await _send(http, "POST", "/api/next", resent, json={"labeller": name})
         log("next", t0, res)
         window = res.json().get("window") if res.status_code == 200 else None
         if window is None:
             continue
         t0 = time.perf_counter()
-        log("gif", t0, await http.get(window["gif_url"]))
+        log("gif", t0, await _send(http, "GET", window["gif_url"], resent))
         t0 = time.perf_counter()
         if rng.random() < 0.1:
-            log("skip", t0, await http.post(f"/api/windows/{window['id']}/skip", json={"labeller": name}))
+            skip = f"/api/windows/{window['id']}/skip"
+            log("skip", t0, await _send(http, "POST", skip, resent, json={"labeller": name}))
             continue
-        res = await http.post(
-            f"/api/windows/{window['id']}/label", json={"score": rng.randint(1, 10), "labeller": name}
+        res = await _send(
+            http,
+            "POST",
+            f"/api/windows/{window['id']}/label",
+            resent,
+            json={"score": rng.randint(1, 10), "labeller": name},
         )
         log("label", t0, res)
         if res.status_code in (200, 201):
@@ -400,6 +419,7 @@ def load(
     lat: dict[str, list[float]] = {}
     codes: dict[str, int] = {}
     locked = 0
+    resent = [0]  # requests sent again after their connection was closed under them
 
     def log(kind: str, t0: float, res: httpx.Response) -> None:
         nonlocal locked
@@ -417,7 +437,7 @@ def load(
             stop_at = time.monotonic() + seconds
             return await asyncio.gather(
                 *(
-                    _client(http, f"load-{i}", stop_at, random.Random(seed * 100 + i), log)
+                    _client(http, f"load-{i}", stop_at, random.Random(seed * 100 + i), log, resent)
                     for i in range(clients)
                 )
             )
@@ -453,6 +473,7 @@ def load(
         "labels_duplicated": len(stored) - len(set(stored)),
         "status_codes": codes,
         "locked_errors": locked,
+        "connections_closed_then_resent": resent[0],
         "latency_ms": {k: summary(v) for k, v in lat.items()},
     }
 

@@ -156,8 +156,8 @@ def test_skip_sets_the_window_aside(client, queue):
 def test_expired_lease_returns_the_window_to_the_pool(db, queue):
     # long enough that a loaded CI machine answers the second request inside it
     client = _client(db, lease_seconds=2.0)
-    leased = time.monotonic()
     first = _next(client, "ada")["id"]
+    leased = time.monotonic()  # the lease runs out 2 s after the server took it, so by 2 s after this at most
     assert _next(client, "bo")["id"] != first  # the lease holds
     time.sleep(max(0.0, leased + 2.2 - time.monotonic()))
     assert _next(client, "cy")["id"] == first  # expired: the highest priority window again
@@ -422,8 +422,8 @@ def test_upcoming_is_the_lease_order_less_the_windows_whose_gif_is_cached(queue)
     assert queue.upcoming(3, without_gif_key="bars@300/1200ms") == [4, 6]  # of the next 3, those uncached
     assert queue.upcoming(3, without_gif_key={"other", "bars@300/1200ms"}) == [4, 6]
     assert queue.upcoming(3, without_gif_key="other") == [4, 2, 6]  # cached under another key: rebuilt
-    leased = time.monotonic()
     assert queue.next_window("ada", lease_seconds=1.5) == 4
+    leased = time.monotonic()  # the lease runs out by 1.5 s after this
     assert queue.upcoming(2) == [2, 6]  # leased: not next in line ...
     time.sleep(max(0.0, leased + 1.7 - time.monotonic()))
     assert queue.upcoming(2) == [4, 2]  # ... until its lease runs out

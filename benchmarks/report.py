@@ -674,15 +674,17 @@ def overlap_learning_values() -> dict[str, Any]:
     """Four rooms at 200 labels with ``fit_overlap=1`` beside the defaults on the same seeds and the same
     machine, as the study wrote them (``results/early_shaping``)."""
 
-    def of(study: str, condition: str) -> dict[str, Any]:
-        row = json.loads((ROOT / "results" / study / "results.json").read_text())["aggregate"][condition]
+    aggregate = json.loads((ROOT / "results" / "early_shaping" / "results.json").read_text())["aggregate"]
+
+    def of(condition: str) -> dict[str, Any]:
+        row = aggregate[condition]
         return {
             "success": row["success_mean"],
             "range": f"{row['success_min']:.2f}-{row['success_max']:.2f}",
             "solved": f"{row['solved_seeds']}/{row['seeds']}",
         }
 
-    overlap, default = of("early_shaping", "discrete-early-overlap"), of("early_shaping", "discrete-early")
+    overlap, default = of("discrete-early-overlap"), of("discrete-early")
     return {
         **{f"overlap_learn_{k}": v for k, v in overlap.items()},
         **{f"default_learn_{k}": v for k, v in default.items()},

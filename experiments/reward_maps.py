@@ -59,7 +59,7 @@ def peak_distance(model: RewardModel, env: FourRoomsEnv) -> int:
     """How many steps from the goal the model's Phi is highest (0: at the goal).
 
     An agent climbs Phi and is paid the goal only once, so a peak a few cells short of the goal is where a
-    run that fails stops: in the studies a failed run's final distance is its peak's distance.
+    run that fails stops: in the studies a failed run ends near its peak's distance.
     """
     phi = potential_map(model, env)
     at = np.unravel_index(np.nanargmax(phi), phi.shape)

@@ -505,12 +505,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         else:
             # Kept until rollout end, where the whole rollout is shaped in one batch (see _shape_rollout).
             assert next_obs is not None
-            ended = np.array(
-                [
-                    bool(d) and not info.get("TimeLimit.truncated", False)
-                    for d, info in zip(dones, infos, strict=True)
-                ]
-            )
+            ended = np.array(dones, dtype=bool)  # terminated: done, less a time limit's truncation
+            for i in ended.nonzero()[0].tolist():
+                ended[i] = not infos[i].get("TimeLimit.truncated", False)
             self._rollout.record(self.model.rollout_buffer.pos, obs, actions, next_obs, ended)  # type: ignore[attr-defined]
         if self.train_reward_model:
             assert next_obs is not None

@@ -57,13 +57,17 @@ class Recorder(BaseCallback):
             self.advantages_consistent = np.allclose(fresh.advantages, rb.advantages) and np.allclose(
                 fresh.returns, rb.returns
             )
-            for step in self.steps:
-                step["terminal_values"] = {}
-                for i, info in enumerate(step["infos"]):
-                    if "terminal_observation" in info:
-                        with torch.no_grad():
-                            obs = self.model.policy.obs_to_tensor(info["terminal_observation"])[0]
-                            step["terminal_values"][i] = float(self.model.policy.predict_values(obs))
+            self._terminal_values()
+
+    def _terminal_values(self) -> None:
+        """Each recorded step's V(terminal_obs) per sub-env that ended, as SB3's time-out bootstrap uses it."""
+        for step in self.steps:
+            step["terminal_values"] = {}
+            for i, info in enumerate(step["infos"]):
+                if "terminal_observation" in info:
+                    with torch.no_grad():
+                        obs = self.model.policy.obs_to_tensor(info["terminal_observation"])[0]
+                        step["terminal_values"][i] = float(self.model.policy.predict_values(obs))
 
 
 def test_ppo_rollout_buffer_holds_env_reward_plus_scaled_prediction_and_keeps_timeout_bootstrap():
@@ -127,13 +131,7 @@ class LastRollout(Recorder):
     def _on_rollout_end(self) -> None:
         self.buffer_rewards = self.model.rollout_buffer.rewards.copy()
         self.shaped_by = (copy.deepcopy(self.fb.reward_model), self.fb._phi_top)
-        for step in self.steps:
-            step["terminal_values"] = {}
-            for i, info in enumerate(step["infos"]):
-                if "terminal_observation" in info and info.get("TimeLimit.truncated"):
-                    with torch.no_grad():
-                        obs = self.model.policy.obs_to_tensor(info["terminal_observation"])[0]
-                        step["terminal_values"][i] = float(self.model.policy.predict_values(obs))
+        self._terminal_values()
 
 
 def test_potential_discount_pays_gamma_phi_next_minus_phi_from_the_top_and_zero_after_the_end(tmp_path):
@@ -163,10 +161,11 @@ def test_potential_discount_pays_gamma_phi_next_minus_phi_from_the_top_and_zero_
         phi_s = rm.potential(step["obs"], 0.5) - top
         phi_n = np.where(ended, 0.0, rm.potential(nxt, 0.5) - top)
         expected = step["rewards"] + 0.5 * (0.9 * phi_n - phi_s) / float(rm.r_std)
-        for i, v in step["terminal_values"].items():
-            expected[i] += 0.9 * v  # SB3's time-out bootstrap, kept
+        truncated = [i for i in step["terminal_values"] if step["infos"][i].get("TimeLimit.truncated")]
+        for i in truncated:
+            expected[i] += 0.9 * step["terminal_values"][i]  # SB3's time-out bootstrap, kept
         np.testing.assert_allclose(rec.buffer_rewards[t], expected, rtol=1e-4, atol=1e-5, err_msg=f"step {t}")
-        ends, truncations = ends + int(ended.sum()), truncations + len(step["terminal_values"])
+        ends, truncations = ends + int(ended.sum()), truncations + len(truncated)
     assert ends > 0 and truncations > 0
 
 

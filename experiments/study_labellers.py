@@ -69,6 +69,11 @@ CONDITIONS.update(
         "discrete-early-scale005": {**EARLY, "reward_scale": 0.05},
         "discrete-early-scale003": {**EARLY, "reward_scale": 0.03},
         "noisy-1-early-reset": {**EARLY, **LABELLERS["noisy-1"], "reset_agent": True},
+        # a quarter of the gate's picks (at least one) for windows that end at the goal: the goal's own Phi is
+        # the least known value on the map while the budget is spent (FeedbackConfig.terminal_fraction)
+        "discrete-early-terminal": {**EARLY, "terminal_fraction": 0.25},
+        "noisy-1-early-terminal": {**EARLY, **LABELLERS["noisy-1"], "terminal_fraction": 0.25},
+        "panel-early-terminal": {**EARLY, **LABELLERS["panel"], "terminal_fraction": 0.25},
     }
 )
 

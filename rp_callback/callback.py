@@ -31,7 +31,7 @@ from rp_callback.reward_net import RewardModel, check_spaces, image_layout, spac
 from rp_callback.scoring import Scorer, score_pending
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.uncertainty import UncertaintyGate
-from rp_callback.window import Window, WindowBuffer, real_next_obs, stack_windows
+from rp_callback.window import Window, WindowBuffer, real_next_obs, stack_windows, terminated_flags
 
 
 def _env_id(venv: Any) -> str:
@@ -505,9 +505,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         else:
             # Kept until rollout end, where the whole rollout is shaped in one batch (see _shape_rollout).
             assert next_obs is not None
-            ended = np.array(dones, dtype=bool)  # terminated: done, less a time limit's truncation
-            for i in ended.nonzero()[0].tolist():
-                ended[i] = not infos[i].get("TimeLimit.truncated", False)
+            ended = terminated_flags(dones, infos)
             self._rollout.record(self.model.rollout_buffer.pos, obs, actions, next_obs, ended)  # type: ignore[attr-defined]
         if self.train_reward_model:
             assert next_obs is not None
@@ -859,7 +857,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
             return {}
         batch = stack_windows(cands)
         ret, var = self.reward_model.predict_windows(batch)
-        decision = self.gate.select(var, self.num_timesteps, self.total_timesteps, returns=ret)
+        ends = np.array([w.terminated for w in cands]) if self.config.terminal_fraction else None
+        decision = self.gate.select(var, self.num_timesteps, self.total_timesteps, returns=ret, terminal=ends)
         picked, priorities = [cands[i] for i in decision.picked], var[decision.picked].tolist()
         picked, repeats, priorities = self._with_repeats(picked, priorities)
         self._asked.update(w.digest() for w in picked)

@@ -114,6 +114,12 @@ class FeedbackConfig:
     return_fraction: float = 0.0  # share of each gate's picks taken by the highest predicted window return
     # instead of by variance: the windows the model pays most for, where the agent is drawn and where an
     # over-estimate (a ridge the agent climbs and stays on) is corrected by a label; 0: none
+    terminal_fraction: float = (
+        0.0  # share of each gate's picks (at least one) kept for windows whose last step
+    )
+    # ended the episode by termination, not a time limit (a goal reached, a fall), most uncertain first: the
+    # rarest windows of a run, and the ones that fix Phi where episodes end, which under the potential form
+    # decides whether ending the episode is worth more to the agent than stopping short of it; 0: none
     repeat_fraction: float = 0.0  # share of the windows asked that re-show one this run has labelled (drawn
     # uniformly, never one still waiting for a score), scored again to measure test-retest and inter-labeller
     # agreement (rp_callback.repeats); repeats count against label_budget
@@ -182,6 +188,11 @@ class FeedbackConfig:
             raise ValueError(
                 f"return_fraction must be in [0, 1 - uniform_fraction] = [0, {1.0 - self.uniform_fraction:g}], got "
                 f"{self.return_fraction}: the uniform and the return-ranked picks are shares of one gate's picks"
+            )
+        if not 0.0 <= self.terminal_fraction <= 1.0:
+            raise ValueError(
+                f"terminal_fraction must be in [0, 1], got {self.terminal_fraction}: the share of each gate's picks "
+                "kept for windows that end their episode by termination (e.g. 0.25)"
             )
         if not 0.0 <= self.repeat_fraction <= 0.5:
             raise ValueError(

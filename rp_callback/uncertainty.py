@@ -31,7 +31,8 @@ class UncertaintyGate:
     In both, ``return_fraction`` of the picks are the candidates with the highest predicted return among
     those not picked by variance (where the agent is drawn: an over-estimate there is what it exploits), and
     ``uniform_fraction`` are drawn uniformly from the rest, so the labelled set also covers what the ensemble
-    is wrongly sure about.
+    is wrongly sure about. Before all of these, ``terminal_fraction`` of the picks (at least one) go to the
+    candidates whose last step ended their episode by termination (``terminal``), most uncertain first.
     """
 
     def __init__(self, config: FeedbackConfig, rng: np.random.Generator) -> None:
@@ -52,10 +53,16 @@ class UncertaintyGate:
         return int(budget * min(1.0, frac))
 
     def select(
-        self, variances: np.ndarray, step: int, total_steps: int, returns: np.ndarray | None = None
+        self,
+        variances: np.ndarray,
+        step: int,
+        total_steps: int,
+        returns: np.ndarray | None = None,
+        terminal: np.ndarray | None = None,
     ) -> GateDecision:
         """Picks candidates to queue; ``variances`` (and ``returns``, the ensemble-mean predicted return, needed
-        when ``return_fraction`` > 0) are (N,) and finite. Updates the count of labels asked."""
+        when ``return_fraction`` > 0; ``terminal``, bool, which candidates end their episode by termination,
+        used when ``terminal_fraction`` > 0) are (N,) and finite. Updates the count of labels asked."""
         n = len(variances)
         room = max(0, self.allowed(step, total_steps) - self.asked)
         if n == 0 or room == 0:
@@ -66,6 +73,12 @@ class UncertaintyGate:
             k = min(room, eligible)
         else:
             k = min(room, n)
+        first = order[:0]
+        if self.config.terminal_fraction and k and terminal is not None:
+            ends = order[np.asarray(terminal, dtype=bool)[order]]  # most uncertain first
+            first = ends[: max(1, int(round(k * self.config.terminal_fraction)))]
+            order = order[~np.isin(order, first)]
+            k -= len(first)
         n_uniform = int(round(k * self.config.uniform_fraction))
         n_return = int(round(k * self.config.return_fraction))
         if n_return and returns is None:
@@ -81,7 +94,7 @@ class UncertaintyGate:
         uniform = (
             self.rng.choice(rest, size=min(n_uniform, len(rest)), replace=False) if n_uniform else rest[:0]
         )
-        picked = np.concatenate([by_var, by_return, uniform]).astype(np.int64)
+        picked = np.concatenate([first, by_var, by_return, uniform]).astype(np.int64)
         self.asked += len(picked)
         threshold = float(variances[by_var[-1]]) if len(by_var) else float("nan")
         return GateDecision(picked, threshold)

@@ -28,6 +28,8 @@ class Window:
         env_index: which sub-env the window came from.
         start_step: the callback's global transition counter at the window's first step.
         episode_end: True when the window's last step ended its episode.
+        terminated: True when that end was the env's own (``terminated``), not a time limit's truncation
+            (``info["TimeLimit.truncated"]``): where the agent reached a goal, or failed.
         context_states: (c, k) render states of the c steps just before the window in its episode (at most
             the buffer's ``context``), or None.
         episode_step: the window's first step within its episode (0: the episode's first step), counted from
@@ -43,6 +45,7 @@ class Window:
     env_index: int = 0
     start_step: int = 0
     episode_end: bool = False
+    terminated: bool = False
     context_states: np.ndarray | None = None
     episode_step: int | None = None
 
@@ -124,6 +127,15 @@ def real_next_obs(new_obs: np.ndarray, dones: np.ndarray, infos: Sequence[dict[s
     return out
 
 
+def terminated_flags(dones: np.ndarray, infos: Sequence[dict[str, Any]]) -> np.ndarray:
+    """(n_envs,) bool: the sub-envs whose episode ended at this step by termination, a time limit's
+    truncation (``info["TimeLimit.truncated"]``, which SB3's VecEnvs set) not counted."""
+    ended = np.array(dones, dtype=bool).reshape(-1)
+    for i in ended.nonzero()[0].tolist():  # only the envs that are done: most steps have none
+        ended[i] = not infos[i].get("TimeLimit.truncated", False)
+    return ended
+
+
 class WindowBuffer:
     """Cuts the windows out of a vectorised rollout: per sub-env, a window ends when it is full or when its
     episode ends.
@@ -153,7 +165,9 @@ class WindowBuffer:
         self.short_windows = short_windows
         self.min_len = min(min_len, window_len)
         self.context = max(0, context)
-        self._steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[Any], list[Any]]] = []
+        self._steps: list[
+            tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[Any], list[Any]]
+        ] = []
         self._carry: dict[str, np.ndarray] | None = (
             None  # the open windows' steps, as arrays (rows, n_envs, ...)
         )
@@ -186,6 +200,7 @@ class WindowBuffer:
                 np.array(actions),
                 np.asarray(next_obs),
                 np.array(dones, dtype=bool),
+                terminated_flags(dones, infos),
                 truth,
                 states,
             )
@@ -275,7 +290,7 @@ class WindowBuffer:
     def _stack_recorded(self) -> dict[str, np.ndarray]:
         # np.array stacks a list of same-shape arrays as np.stack does (values, dtype; ragged ones raise), in
         # less than half the time: np.stack adds an axis to each array in Python first.
-        obs, actions, nxt, dones, truth, states = zip(*self._steps, strict=True)
+        obs, actions, nxt, dones, terminated, truth, states = zip(*self._steps, strict=True)
         self._steps = []
         act = np.array(actions)
         act = act.astype(np.int64) if np.issubdtype(act.dtype, np.integer) else act.astype(np.float32)
@@ -288,6 +303,7 @@ class WindowBuffer:
             "actions": act,
             "next_obs": n,
             "dones": np.array(dones),
+            "terminated": np.array(terminated),
             **_truth_arrays(truth, shape),
         }
         if not any(x is None for row in states for x in row):  # every step has one: a single conversion
@@ -332,7 +348,7 @@ class WindowBuffer:
         if np.issubdtype(act.dtype, np.floating):
             bad |= ~np.isfinite(act.reshape(flat)).all(2)
         finite = ~(bad & mask).any(1) & ~(has_truth & (~np.isfinite(truth) & mask).any(1))
-        episode_end = a["dones"][t_end, env]
+        episode_end, terminated = a["dones"][t_end, env], a["terminated"][t_end, env]
         first_step = ep_step[t_start, env]
         context = self._context(a, t_start, env, np.minimum(first_step, t_start))
         windows = [
@@ -346,6 +362,7 @@ class WindowBuffer:
                 env_index=int(env[j]),
                 start_step=int((self._base + t_start[j]) * self.n_envs),
                 episode_end=bool(episode_end[j]),
+                terminated=bool(terminated[j]),
                 context_states=context[j],
                 episode_step=int(first_step[j]),
             )

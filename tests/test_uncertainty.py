@@ -47,6 +47,30 @@ def test_return_share_takes_the_windows_the_model_pays_most_for():
         UncertaintyGate(cfg, np.random.default_rng(0)).select(var, 0, 1000)
 
 
+def test_terminal_share_asks_first_for_the_windows_that_end_their_episode():
+    var = np.arange(100, dtype=float)
+    terminal = np.zeros(100, dtype=bool)
+    terminal[[3, 7, 50]] = True  # three windows that reach the goal, none among the most uncertain
+    cfg = FeedbackConfig(label_budget=8, initial_fraction=1.0, uniform_fraction=0.25, terminal_fraction=0.25)
+    d = UncertaintyGate(cfg, np.random.default_rng(0)).select(var, 0, 1000, terminal=terminal)
+    assert d.picked[:2].tolist() == [50, 7]  # a quarter of 8, most uncertain first
+    assert d.picked[2:6].tolist() == [99, 98, 97, 96]  # the variance share of the other 6
+    assert len(set(d.picked.tolist())) == 8 and 3 not in d.picked[2:6]
+    # at least one, however few the picks; none where no candidate ends an episode
+    one = FeedbackConfig(label_budget=2, initial_fraction=1.0, uniform_fraction=0.0, terminal_fraction=0.1)
+    d = UncertaintyGate(one, np.random.default_rng(0)).select(var, 0, 1000, terminal=terminal)
+    assert d.picked.tolist() == [50, 99]
+    d = UncertaintyGate(one, np.random.default_rng(0)).select(
+        var, 0, 1000, terminal=np.zeros(100, dtype=bool)
+    )
+    assert d.picked.tolist() == [99, 98]
+    # off (the default): the same picks as without the flags
+    off = FeedbackConfig(label_budget=8, initial_fraction=1.0, uniform_fraction=0.25)
+    a = UncertaintyGate(off, np.random.default_rng(0)).select(var, 0, 1000, terminal=terminal)
+    b = UncertaintyGate(off, np.random.default_rng(0)).select(var, 0, 1000)
+    assert a.picked.tolist() == b.picked.tolist()
+
+
 def test_no_return_share_draws_exactly_what_it_drew_before():
     var = np.random.default_rng(3).random(50)
     cfg = FeedbackConfig(label_budget=10, initial_fraction=1.0, uniform_fraction=0.3)
@@ -78,6 +102,7 @@ def test_threshold_gate_asks_above_the_line_only_within_budget():
         ({"uniform_fraction": 1.5}, "uniform_fraction"),
         ({"uniform_fraction": 0.5, "return_fraction": 0.6}, "return_fraction"),
         ({"return_fraction": -0.1}, "return_fraction"),
+        ({"terminal_fraction": 1.5}, "terminal_fraction"),
     ],
 )
 def test_bad_config_says_what_to_change(kwargs, match):

@@ -36,6 +36,25 @@ def test_windows_never_cross_episodes():
     assert lengths == [2, 5]  # 7 = 5 + a masked tail of 2
     tails = [w for w in windows if w.length == 2]
     assert all(w.episode_end and not w.mask[2:].any() and (w.obs[2:] == 0).all() for w in tails)
+    assert not any(w.terminated for w in windows)  # every episode here ends at its time limit
+
+
+def test_a_window_knows_whether_its_episode_terminated_or_was_cut_by_a_time_limit():
+    buf = WindowBuffer(n_envs=3, window_len=4)
+    obs, act = np.zeros((3, 4), dtype=np.float32), np.zeros(3, dtype=np.int64)
+    buf.add(obs, act, obs, np.zeros(3, dtype=bool), [{}, {}, {}])
+    ended = buf.add(
+        obs,
+        act,
+        obs,
+        np.array([True, True, False]),
+        [{"terminal_observation": obs[0]}, {"terminal_observation": obs[1], "TimeLimit.truncated": True}, {}],
+    )
+    assert [(w.env_index, w.episode_end, w.terminated) for w in ended] == [(0, True, True), (1, True, False)]
+    rest = [w for _ in range(2) for w in buf.add(obs, act, obs, np.zeros(3, dtype=bool), [{}, {}, {}])]
+    assert [(w.env_index, w.episode_end, w.terminated) for w in rest if w.env_index == 2] == [
+        (2, False, False)
+    ]
 
 
 def test_short_tails_dropped_by_config():

@@ -21,7 +21,9 @@ from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
 from rp_callback.config import FeedbackConfig
 from rp_callback.replay import shape_replay_buffer
+from rp_callback.queue import FeedbackQueue
 from rp_callback.trainer import LabelSet, fit_reward_model
+from rp_callback.uncertainty import UncertaintyGate
 
 
 class Recorder(BaseCallback):
@@ -167,6 +169,38 @@ def test_potential_discount_pays_gamma_phi_next_minus_phi_from_the_top_and_zero_
         np.testing.assert_allclose(rec.buffer_rewards[t], expected, rtol=1e-4, atol=1e-5, err_msg=f"step {t}")
         ends, truncations = ends + int(ended.sum()), truncations + len(truncated)
     assert ends > 0 and truncations > 0
+
+
+def test_terminal_share_queues_first_the_windows_whose_episode_terminated(tmp_path, monkeypatch):
+    gates = []  # per gate: how many picks, and how many candidates had terminated their episode
+    select = UncertaintyGate.select
+
+    def recording(self, variances, step, total_steps, returns=None, terminal=None):
+        decision = select(self, variances, step, total_steps, returns, terminal)
+        gates.append((len(decision.picked), int(np.sum(terminal))))
+        return decision
+
+    monkeypatch.setattr(UncertaintyGate, "select", recording)
+    env = make_vec_env(lambda: EndsPastHalf(horizon=30), n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("discrete", -5, 0),
+        window_len=5,
+        label_budget=24,
+        budget_horizon=1.0,
+        uniform_fraction=0.0,
+        terminal_fraction=1.0,
+        background_fit=False,
+    )
+    model.learn(64 * 2 * 6, callback=fb)
+    queue = FeedbackQueue(tmp_path / "q.sqlite")
+    windows = [w for _, w in queue.labelled(fb.run_id)] + [w for _, w in queue.pending(fb.run_id)]
+    # EndsPastHalf terminates past x = 0.5 (the observation's first entry) and is truncated at 30 steps
+    terminated = sum(bool(w.episode_end and w.next_obs[w.mask][-1, 0] > 0.5) for w in windows)
+    assert len(windows) == 24 and sum(k for k, _ in gates) == 24
+    assert sum(n for _, n in gates) >= terminated > 0
+    assert terminated == sum(min(k, n) for k, n in gates)  # every gate took them first, as many as it could
 
 
 def test_potential_discount_is_refused_where_it_does_not_apply(tmp_path):

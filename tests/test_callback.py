@@ -20,8 +20,8 @@ from experiments.envs import FourRoomsEnv
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
 from rp_callback.config import FeedbackConfig
-from rp_callback.replay import shape_replay_buffer
 from rp_callback.queue import FeedbackQueue
+from rp_callback.replay import shape_replay_buffer
 from rp_callback.trainer import LabelSet, fit_reward_model
 from rp_callback.uncertainty import UncertaintyGate
 

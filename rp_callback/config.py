@@ -14,6 +14,7 @@ Trunk = Literal["auto", "mlp", "cnn"]
 
 SCORE_LOW = 1.0
 SCORE_HIGH = 10.0
+MIN_SLOPE = 0.05  # a labeller's calibration map stays increasing: a higher return never means a lower score
 
 
 def score_to_target(score: float) -> float:

@@ -24,9 +24,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from rp_callback.config import RewardNetConfig
+from rp_callback.config import MIN_SLOPE, RewardNetConfig
 
-MIN_SLOPE = 0.05  # a labeller's map stays increasing: a higher return never means a lower score
 # weigh_labellers: a labeller's variance, as a share of the pooled one, stays in this range
 NOISE_RATIO = (0.1, 10.0)
 

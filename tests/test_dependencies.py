@@ -7,6 +7,8 @@ Every import statement of every library module is read (an AST walk, so imports 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -47,3 +49,21 @@ def test_the_walk_sees_imports_inside_functions(tmp_path):
     module = tmp_path / "m.py"
     module.write_text("def f():\n    from experiments.envs import GOAL\n    import webui.app\n")
     assert {top for top, _ in imported_packages(module)} == {"experiments", "webui"}
+
+
+@pytest.mark.parametrize("module", ["webui.app", "labeller", "rp_callback.queue", "rp_callback.dataset"])
+def test_the_page_and_the_queue_load_without_torch_or_sb3(module):
+    # A web worker, a labeller or an export needs the database layer only: torch alone would add seconds to
+    # every start and some hundred MB to every worker (rp_callback's own names are imported on first use).
+    code = f"import sys, {module}; print(sorted({{'torch', 'stable_baselines3'}} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]", f"importing {module} loads {out.stdout.strip()}"
+
+
+def test_the_package_names_load_on_first_use():
+    import rp_callback
+
+    assert rp_callback.TrajectoryFeedbackCallback.__module__ == "rp_callback.callback"
+    assert rp_callback.score_to_target(10.0) == 1.0 and "RewardModel" in dir(rp_callback)
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        rp_callback.Nope  # noqa: B018

@@ -34,7 +34,17 @@ _HOME = {
     "score_to_target": "rp_callback.config",
 }
 
-__all__ = [*sorted(_HOME), "__version__"]
+__all__ = [
+    "FeedbackConfig",
+    "FeedbackQueue",
+    "RewardModel",
+    "RewardNetConfig",
+    "TrajectoryFeedbackCallback",
+    "Window",
+    "WindowBuffer",
+    "__version__",
+    "score_to_target",
+]
 
 
 def __getattr__(name: str) -> Any:

@@ -67,3 +67,4 @@ def test_the_package_names_load_on_first_use():
     assert rp_callback.score_to_target(10.0) == 1.0 and "RewardModel" in dir(rp_callback)
     with pytest.raises(AttributeError, match="no attribute 'Nope'"):
         rp_callback.Nope  # noqa: B018
+    assert set(rp_callback.__all__) == {*rp_callback._HOME, "__version__"}

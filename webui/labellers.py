@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
-from rp_callback.labellers import FitRecord, finite, label_log, latest_fit_figures
 from rp_callback.config import MIN_SLOPE
+from rp_callback.labellers import FitRecord, finite, label_log, latest_fit_figures
 from rp_callback.queue import FeedbackQueue
 from rp_callback.repeats import Agreement, ScorePairs, repeat_count
 from webui.schemas import AgreementOut, DiagnosticsOut, LabellerOut, LabellersOut, PotentialOut

@@ -195,14 +195,21 @@ def _progress(db: Db, run: str) -> int:
 
 
 def kill_trainer(
-    run_dir: Path, random_kills: int = 10, seed: int = 0, db: Db | None = None
+    run_dir: Path,
+    random_kills: int = 10,
+    seed: int = 0,
+    db: Db | None = None,
+    crash_points: tuple[str, ...] = CRASH_POINTS,
 ) -> dict[str, Any]:
-    """SIGKILLs the trainer ``random_kills`` times at random moments and once at each crash point."""
+    """SIGKILLs the trainer ``random_kills`` times at random moments and once at each of ``crash_points``."""
+    unknown = set(crash_points) - set(CRASH_POINTS)
+    if unknown:
+        raise ValueError(f"unknown crash point(s) {sorted(unknown)}; the trainer has {CRASH_POINTS}")
     rng = random.Random(seed)
     db = db or run_dir / "feedback.sqlite"
     labeller = Labeller(db, run_dir.name)
     labeller.start()
-    plan: list[str | None] = [None] * random_kills + [f"{p}:{rng.randint(1, 2)}" for p in CRASH_POINTS]
+    plan: list[str | None] = [None] * random_kills + [f"{p}:{rng.randint(1, 2)}" for p in crash_points]
     rng.shuffle(plan)
     kills: list[dict[str, Any]] = []
     known: set[int] = set()

@@ -22,19 +22,25 @@ def _db(backend, request, tmp_path, name):
     return request.getfixturevalue("postgres").database()
 
 
+# On the server, the crash point inside the database's write transaction: the others (mid-fit, a checkpoint's
+# temp file and its rename) are the trainer's files, the same whichever database holds the queue.
+CRASH_POINTS = {"sqlite": reliability.CRASH_POINTS, "postgresql": ("enqueue",)}
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_trainer_survives_sigkill_at_random_moments_and_every_crash_point(tmp_path, backend, request):
     random_kills = (
         2 if backend == "sqlite" else 1
     )  # the benchmark's loop does 10 (python -m benchmarks.reliability)
     db = None if backend == "sqlite" else _db(backend, request, tmp_path, "")
-    r = reliability.kill_trainer(tmp_path / "run", random_kills=random_kills, db=db)
-    assert r["kills"] >= random_kills + len(reliability.CRASH_POINTS)
+    crash = CRASH_POINTS[backend]
+    r = reliability.kill_trainer(tmp_path / "run", random_kills=random_kills, db=db, crash_points=crash)
+    assert r["kills"] >= random_kills + len(crash)
     assert r["labels_submitted"] > 0
     assert r["labels_lost"] == 0 and r["labelled_windows_offered_again"] == 0
     assert r["labels_used_after_resume"] == r["labels_submitted"]
     points = {k["crash_point"].split(":")[0] for k in r["per_kill"]}
-    assert points == {"random", *reliability.CRASH_POINTS}
+    assert points == {"random", *crash}
     # every checkpoint a kill left behind loaded (check_run_dir raises otherwise), and the run ends with both
     assert r["final_checkpoints_loaded"] and any(k["agent"] for k in r["per_kill"])
 

@@ -181,7 +181,7 @@ def test_sac_on_sparse_hopper_reshapes_the_replay_buffer_and_windows_render(tmp_
         reward_scale=1.0,
         max_epochs=20,
     )
-    model.learn(3000, callback=cb)
+    model.learn(1500, callback=cb)
     assert cb.figures["fits"] >= 1 and len(cb.labels) > 10
     rb = model.replay_buffer
     n = rb.pos

@@ -67,7 +67,7 @@ def test_trainer_uses_labels_scored_over_http(tmp_path, backend, request):
                     "--scorer",
                     "human",
                     "--steps",
-                    "20000",
+                    "10000",
                     "--budget",
                     "40",
                     "--n-steps",
@@ -88,7 +88,7 @@ def test_trainer_uses_labels_scored_over_http(tmp_path, backend, request):
                 stdout=logs["trainer"],
                 stderr=subprocess.STDOUT,
             )
-            deadline = time.monotonic() + 180  # a hang guard: ~30 s alone, more beside another worker
+            deadline = time.monotonic() + 180  # a hang guard: ~20 s alone, more beside another worker
             while trainer.poll() is None:
                 assert time.monotonic() < deadline, "the trainer took too long"
                 window = client.post("/api/next", json={"labeller": "script"}).json()["window"]

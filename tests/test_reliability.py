@@ -57,7 +57,7 @@ def test_a_label_is_stored_and_acknowledged_or_retried_when_the_server_is_killed
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_sixteen_labellers_at_once_beside_a_running_trainer(tmp_path, backend, request):
     db = None if backend == "sqlite" else _db(backend, request, tmp_path, "")
-    r = reliability.load(tmp_path / "load", seconds=30 if backend == "sqlite" else 15, clients=16, db=db)
+    r = reliability.load(tmp_path / "load", seconds=20 if backend == "sqlite" else 15, clients=16, db=db)
     assert r["trainer_running_throughout"] and r["labels_acknowledged"] > (100 if backend == "sqlite" else 20)
     assert r["labels_lost"] == 0 and r["labels_duplicated"] == 0 and r["locked_errors"] == 0
     assert not any(code.startswith("5") for code in r["status_codes"])

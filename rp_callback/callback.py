@@ -489,6 +489,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         actions = np.asarray(loc.get("clipped_actions", loc["actions"]))
         dones, infos, rewards = loc["dones"], loc["infos"], loc["rewards"]
         obs, next_obs = self._step_observations(dones, infos)
+        ended: np.ndarray | None = None  # on-policy: the envs whose episode terminated at this step
         if self.off_policy:
             rb = self.model.replay_buffer  # type: ignore[attr-defined]
             # This step's env reward, where the buffer will store it (raw under VecNormalize, as SB3 stores).
@@ -509,7 +510,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self._rollout.record(self.model.rollout_buffer.pos, obs, actions, next_obs, ended)  # type: ignore[attr-defined]
         if self.train_reward_model:
             assert next_obs is not None
-            self._collect(obs, actions, next_obs, dones, infos)
+            self._collect(obs, actions, next_obs, dones, infos, ended)
         return True
 
     def _step_observations(
@@ -653,8 +654,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
         next_obs: np.ndarray,
         dones: np.ndarray,
         infos: list[dict[str, Any]],
+        terminated: np.ndarray | None = None,
     ) -> None:
-        """Keeps the step for the window buffer, which cuts its windows in one batch at the next sync."""
+        """Keeps the step for the window buffer, which cuts its windows in one batch at the next sync
+        (``terminated``: the step's ``terminated_flags``, where the caller has them)."""
         key = self.config.truth_key
         if not self._truth_checked:
             self._truth_checked = True
@@ -664,7 +667,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
                     f"there or pass truth_key=<your key> (info keys seen: {sorted(infos[0])})"
                 )
         states = self.capture.step(infos)
-        self.buffer.record(obs, actions, next_obs, dones, infos, truth_key=key, render_states=states)
+        self.buffer.record(
+            obs, actions, next_obs, dones, infos, truth_key=key, render_states=states, terminated=terminated
+        )
 
     def _take_windows(self) -> None:
         """Moves the windows completed since the last sync to the candidates; NaN/inf ones are dropped."""

@@ -184,11 +184,13 @@ class WindowBuffer:
         infos: Sequence[dict[str, Any]],
         truth_key: str | None = None,
         render_states: np.ndarray | None = None,
+        terminated: np.ndarray | None = None,
     ) -> None:
         """Keeps one vectorised step; ``next_obs`` is the real one (``real_next_obs``), not the reset obs.
 
         ``render_states`` (n_envs, ...): a render state per sub-env for the steps whose info has none (what
         ``rp_callback.capture.RenderCapture`` recorded); ``info["render_state"]`` wins where present.
+        ``terminated`` (n_envs,): ``terminated_flags(dones, infos)`` where the caller has it already.
         """
         truth = [info.get(truth_key) for info in infos] if truth_key is not None else [None] * self.n_envs
         states = [info.get("render_state") for info in infos]
@@ -200,7 +202,7 @@ class WindowBuffer:
                 np.array(actions),
                 np.asarray(next_obs),
                 np.array(dones, dtype=bool),
-                terminated_flags(dones, infos),
+                terminated_flags(dones, infos) if terminated is None else np.array(terminated, dtype=bool),
                 truth,
                 states,
             )

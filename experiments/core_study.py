@@ -58,7 +58,20 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "min_rel_improvement": 0.01,
     },
     "feedback-potential-b200-opt1": {**FEEDBACK, "budget": 200, "optimism": 1.0},
-    "feedback-potential-b200-opt05-discount": {**FEEDBACK, "budget": 200, "potential_discount": True},
+    "feedback-potential-b200-opt05-discount": {
+        **FEEDBACK,
+        "budget": 200,
+        "optimism": 0.5,
+        "potential_discount": True,
+    },
+    # a quarter of each gate's picks (at least one) for windows that reach the goal (terminal_fraction)
+    "feedback-potential-b200-opt05-terminal": {
+        **FEEDBACK,
+        "budget": 200,
+        "optimism": 0.5,
+        "terminal_fraction": 0.25,
+    },
+    "feedback-potential-b100-opt05-terminal": {**FEEDBACK, "optimism": 0.5, "terminal_fraction": 0.25},
     "feedback-potential-b100-opt1": {**FEEDBACK, "optimism": 1.0},
     "feedback-potential-b100-opt3": {**FEEDBACK, "optimism": 3.0},
     "feedback-potential-b100-noprior": {**FEEDBACK, "prior_scale": 0.0},

@@ -31,7 +31,7 @@ import numpy as np
 from experiments.cli import parse_args
 from experiments.four_rooms import Args, main
 from experiments.outputs import machine, nanmean, per_condition, plot_curves, write_csv, write_json
-from rp_callback.db import describe
+from rp_callback.db import describe, is_url
 
 # condition name -> overrides of four_rooms.Args. Feedback conditions pin optimism to the value they were
 # measured with (the sweeps behind the default ran before the default became 0.5).
@@ -101,7 +101,7 @@ DEFAULT = [
 CSV_COLUMNS = (
     "condition", "layout", "seed", "success", "deterministic_success", "labels_used", "windows_queued",
     "final_distance", "transitions", "seconds", "rp_val_loss", "rp_truth_corr", "rp_map_corr",
-    "rp_peak_distance",
+    "rp_peak_distance", "goal_labels",
 )  # fmt: skip
 
 
@@ -178,6 +178,8 @@ def _one(job: Job) -> dict[str, Any]:
     rp = Path(args.runs) / args.name / "rp.pt"
     if "rp_peak_distance" not in summary and args.form == "potential" and rp.is_file():
         summary = {**summary, **_map_figures(rp, args.layout)}
+    if args.reward == "feedback" and "goal_labels" not in summary:
+        summary = {**summary, "goal_labels": goal_labels(args)}
     return {
         "condition": f"{name}/layout-{args.layout}" if args.layout else name,
         "layout": args.layout,
@@ -195,6 +197,23 @@ def _map_figures(rp: Path, layout: int) -> dict[str, float]:
 
     model, env = RewardModel.load(rp), FourRoomsEnv(layout=layout)
     return {"rp_map_corr": map_corr(model, env), "rp_peak_distance": float(peak_distance(model, env))}
+
+
+def goal_labels(args: Args) -> float:
+    """How many of the run's labelled windows end at the goal (where the episode terminates): the labels that
+    fix the goal's own Phi. NaN where the run's queue is gone or its observations are pixels."""
+    from rp_callback.queue import FeedbackQueue
+
+    db = args.db or str(Path(args.runs) / args.name / "feedback.sqlite")
+    if not is_url(db) and not Path(db).is_file():
+        return float("nan")
+    queue = FeedbackQueue(db, create=False)
+    run = queue.run(args.name)
+    if run is None or args.obs != "vector":
+        return float("nan")
+    # a vector observation is (row, col, goal row, goal col) / size: at the goal its halves are equal
+    ends = [w.next_obs[w.mask][-1] for _, w in queue.labelled(run.id)]
+    return float(sum(bool(np.allclose(x[:2], x[2:4])) for x in ends))
 
 
 def run(
@@ -312,6 +331,7 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
             "rp_truth_corr_mean": nanmean([r.get("rp_truth_corr", np.nan) for r in rs]),
             "rp_map_corr_mean": nanmean([r.get("rp_map_corr", np.nan) for r in rs]),
             "rp_peak_distance_mean": nanmean([r.get("rp_peak_distance", np.nan) for r in rs]),
+            "goal_labels_mean": nanmean([r.get("goal_labels", np.nan) for r in rs]),
         }
 
     return per_condition(rows, figures)
@@ -321,10 +341,13 @@ def format_table(agg: dict[str, dict[str, float]]) -> str:
     """A markdown table of the aggregate; the whole-map columns where a potential-form run measured them (the
     correlation with the true potential, and how far from the goal Phi peaks)."""
     mapped = any(np.isfinite(g.get("rp_map_corr_mean", np.nan)) for g in agg.values())
+    goal = any(np.isfinite(g.get("goal_labels_mean", np.nan)) for g in agg.values())
     lines = [
         "| condition | seeds | success mean (min-max) | solved seeds | labels | final distance | RP val loss "
-        "| RP-truth corr |" + (" RP-map corr | Phi peak's distance |" if mapped else ""),
-        "|---|---|---|---|---|---|---|---|" + ("---|---|" if mapped else ""),
+        "| RP-truth corr |"
+        + (" RP-map corr | Phi peak's distance |" if mapped else "")
+        + (" labels at the goal |" if goal else ""),
+        "|---|---|---|---|---|---|---|---|" + ("---|---|" if mapped else "") + ("---|" if goal else ""),
     ]
     for name, g in agg.items():
         lines.append(
@@ -336,6 +359,7 @@ def format_table(agg: dict[str, dict[str, float]]) -> str:
                 if mapped
                 else ""
             )
+            + (f" {_fmt(g.get('goal_labels_mean'), '.1f')} |" if goal else "")
         )
     return "\n".join(lines)
 

@@ -191,6 +191,30 @@ def test_peak_distance_is_how_far_from_the_goal_phi_is_highest(monkeypatch):
     assert reward_maps.peak_distance(None, env) == 3
 
 
+def test_goal_labels_counts_the_labelled_windows_that_end_at_the_goal(tmp_path):
+    from experiments.envs import SIZE, FourRoomsEnv
+    from experiments.four_rooms import Args
+    from rp_callback.queue import FeedbackQueue
+    from rp_callback.window import Window
+
+    goal = np.array(FourRoomsEnv().goal, dtype=np.float32)
+
+    def window(last_cell):
+        obs = np.tile(np.r_[goal - 2, goal] / SIZE, (3, 1)).astype(np.float32)
+        nxt = obs.copy()
+        nxt[-1, :2] = np.asarray(last_cell, dtype=np.float32) / SIZE
+        return Window(obs, np.zeros(3, np.int64), nxt, np.ones(3, bool))
+
+    args = Args(runs=str(tmp_path), name="r", reward="feedback")
+    assert np.isnan(core_study.goal_labels(args))  # no queue (yet): unknown, not 0
+    queue = FeedbackQueue(tmp_path / "r" / "feedback.sqlite")
+    run = queue.ensure_run("r", env_id="FourRooms-v0", label_budget=3)
+    ids = queue.enqueue(run, [window(goal), window(goal - 1), window(goal)], [1.0, 0.5, 0.2])
+    for i in ids[:2]:
+        queue.label(i, 7, "a")  # the third, at the goal too, is never labelled
+    assert core_study.goal_labels(args) == 1.0
+
+
 def _study_outputs_ok(out, conditions):
     results = json.loads((out / "results.json").read_text())
     assert set(results["aggregate"]) == set(conditions)

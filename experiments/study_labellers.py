@@ -74,6 +74,12 @@ CONDITIONS.update(
         "discrete-early-terminal": {**EARLY, "terminal_fraction": 0.25},
         "noisy-1-early-terminal": {**EARLY, **LABELLERS["noisy-1"], "terminal_fraction": 0.25},
         "panel-early-terminal": {**EARLY, **LABELLERS["panel"], "terminal_fraction": 0.25},
+        "noisy-1-early-terminal-floor": {
+            **EARLY,
+            **LABELLERS["noisy-1"],
+            "terminal_fraction": 0.25,
+            "optimism_floor": 0.9,
+        },
     }
 )
 

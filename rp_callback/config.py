@@ -121,7 +121,8 @@ class FeedbackConfig:
     # ended the episode by termination, not a time limit (a goal reached, a fall), most uncertain first: the
     # rarest windows of a run, and the ones that fix Phi where episodes end, which under the potential form
     # decides whether ending the episode is worth more to the agent than stopping short of it. Four rooms
-    # (RESULTS.md study 12): 0.25 lifts the noise-free scorer's success 0.40 -> 0.77, not a noisy one's; 0: none
+    # (RESULTS.md study 12), 0.25: the noise-free early budget 0.40 -> 0.77, but the headline condition 0.78 ->
+    # 0.65 and 100 labels 0.36 -> 0.00 (labels the rest of the map then lacks), a noisy scorer no gain; 0: none
     repeat_fraction: float = 0.0  # share of the windows asked that re-show one this run has labelled (drawn
     # uniformly, never one still waiting for a score), scored again to measure test-retest and inter-labeller
     # agreement (rp_callback.repeats); repeats count against label_budget

@@ -205,11 +205,11 @@ def goal_labels(args: Args) -> float:
     from rp_callback.queue import FeedbackQueue
 
     db = args.db or str(Path(args.runs) / args.name / "feedback.sqlite")
-    if not is_url(db) and not Path(db).is_file():
+    if args.obs != "vector" or (not is_url(db) and not Path(db).is_file()):
         return float("nan")
     queue = FeedbackQueue(db, create=False)
     run = queue.run(args.name)
-    if run is None or args.obs != "vector":
+    if run is None:
         return float("nan")
     # a vector observation is (row, col, goal row, goal col) / size: at the goal its halves are equal
     ends = [w.next_obs[w.mask][-1] for _, w in queue.labelled(run.id)]

@@ -115,10 +115,8 @@ class FeedbackConfig:
     return_fraction: float = 0.0  # share of each gate's picks taken by the highest predicted window return
     # instead of by variance: the windows the model pays most for, where the agent is drawn and where an
     # over-estimate (a ridge the agent climbs and stays on) is corrected by a label; 0: none
-    terminal_fraction: float = (
-        0.0  # share of each gate's picks (at least one) kept for windows whose last step
-    )
-    # ended the episode by termination, not a time limit (a goal reached, a fall), most uncertain first: the
+    terminal_fraction: float = 0.0  # share of each gate's picks (at least one) kept for windows whose last
+    # step ended the episode by termination, not a time limit (a goal reached, a fall), most uncertain first: the
     # rarest windows of a run, and the ones that fix Phi where episodes end, which under the potential form
     # decides whether ending the episode is worth more to the agent than stopping short of it. Four rooms
     # (RESULTS.md study 12), 0.25: the noise-free early budget 0.40 -> 0.77, but the headline condition 0.78 ->

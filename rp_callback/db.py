@@ -19,6 +19,12 @@ from rp_callback.tables import OPEN_WINDOW_INDEXES, SCHEMA_VERSION
 
 BUSY_TIMEOUT_MS = 15_000
 CACHE_KIB = 32_768  # SQLite's page cache per connection (its default is 2 MiB)
+# SQLite copies its write-ahead log into the file (a checkpoint, two flushes to disk) once the log holds this
+# many pages; its default of 1,000 pages (4 MiB) checkpointed every few batches of windows and halved the
+# enqueue rate of a large queue (benchmarks/queue_scale.py). After a checkpoint the log file is cut back to
+# WAL_LIMIT_BYTES, so it never stays larger than about that on disk.
+WAL_CHECKPOINT_PAGES = 16_384
+WAL_LIMIT_BYTES = 64 * 2**20
 CONNECT_TIMEOUT_S = 10  # a server that does not answer within this is reported, not waited on
 SERVER_DRIVERS = {
     "postgresql": ("psycopg",)
@@ -279,6 +285,8 @@ def _on_connect(dbapi_conn: Any, _record: Any, synchronous: str = "FULL") -> Non
     _set_wal(cur)
     cur.execute(f"PRAGMA synchronous={synchronous}")
     cur.execute(f"PRAGMA cache_size=-{CACHE_KIB}")  # a large queue's indexes stay in memory as it grows
+    cur.execute(f"PRAGMA wal_autocheckpoint={WAL_CHECKPOINT_PAGES}")
+    cur.execute(f"PRAGMA journal_size_limit={WAL_LIMIT_BYTES}")
     cur.execute("PRAGMA foreign_keys=ON")
     cur.close()
 

@@ -398,8 +398,8 @@ class FeedbackQueue:
                 {
                     "run_id": run_id,
                     "env_id": env_id,
-                    "env_index": w.env_index,
-                    "start_step": w.start_step,
+                    "env_index": int(w.env_index),
+                    "start_step": int(w.start_step),
                     "length": w.length,
                     "priority": float(p),
                     "status": "pending",
@@ -413,13 +413,13 @@ class FeedbackQueue:
                     "truth": None if w.truth is None else to_npy(w.truth),
                     "render_kind": render_kind,
                     "context_states": None if w.context_states is None else to_npy(w.context_states),
-                    "episode_step": w.episode_step,
-                    "episode_end": w.episode_end,
+                    "episode_step": None if w.episode_step is None else int(w.episode_step),
+                    "episode_end": None if w.episode_end is None else bool(w.episode_end),
                 }
                 for w, p in zip(windows[:room], priorities[:room], strict=True)
             ]
             if self.path is not None:
-                conn.execute(insert(WindowRow), rows)
+                _insert_windows_sqlite(conn, rows)
                 # The batch holds the write lock from its first row on, so its rowids are consecutive.
                 last = int(conn.execute(text("SELECT last_insert_rowid()")).scalar_one())
                 ids = list(range(last - len(rows) + 1, last + 1))
@@ -884,6 +884,18 @@ class FeedbackQueue:
         )
         with self.fast_engine.begin() as conn:
             conn.execute(stmt)
+
+
+def _insert_windows_sqlite(conn: Any, rows: list[dict[str, Any]]) -> None:
+    """Inserts window rows on SQLite in ``conn``'s transaction, as one driver-level ``executemany``.
+
+    SQLAlchemy's ``insert(WindowRow)`` spent about as long building each row's parameters as SQLite took to
+    store it; the rows are plain Python values already (ints, floats, strings, bytes, None), so they go to
+    the driver as they are.
+    """
+    columns = list(rows[0])
+    sql = f"INSERT INTO windows ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})"
+    conn.exec_driver_sql(sql, [tuple(row.values()) for row in rows])
 
 
 def _copy_windows(conn: Any, rows: list[dict[str, Any]]) -> list[int]:

@@ -633,17 +633,23 @@ class FeedbackQueue:
                         if exists is None:
                             raise UnknownWindowError(f"no window with id {window_id}")
                         raise AlreadyLabelledError(f"window {window_id} is already labelled")
-                    res = conn.execute(
-                        insert(LabelRow).values(
-                            window_id=window_id,
-                            run_id=run,
-                            labeller=labeller,
-                            score=score,
-                            seconds=seconds,
-                            created_at=now,
-                        )
-                    )
-                    out.append(int(res.inserted_primary_key[0]))  # type: ignore[index]
+                    # a fixed statement, compiled once: insert(LabelRow).values(...) built and keyed a new
+                    # one for every label, a third of the label's CPU
+                    label_id = conn.execute(
+                        text(
+                            "INSERT INTO labels (window_id, run_id, labeller, score, seconds, created_at) "
+                            "VALUES (:i, :run, :who, :score, :seconds, :now) RETURNING id"
+                        ),
+                        {
+                            "i": window_id,
+                            "run": run,
+                            "who": labeller,
+                            "score": score,
+                            "seconds": seconds,
+                            "now": now,
+                        },
+                    ).scalar_one()
+                    out.append(int(label_id))
         except (AlreadyLabelledError, IntegrityError) as e:
             stored = self._labels_stored_at(checked, labeller, now) if retry else None
             if stored is not None:

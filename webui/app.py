@@ -188,6 +188,9 @@ def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> 
         summary="Score short windows of an agent's behaviour 1..10 while it trains.",
         version=VERSION,
         lifespan=lifespan,
+        # FastAPI's own OpenTelemetry, off: with no provider set up it does nothing, yet it checked for one on
+        # every request (older FastAPI releases keep the argument as an unused extra)
+        telemetry={"tracing": False, "metrics": False, "logs": False},
     )
     app.state.settings = settings
     app.state.queue = queue

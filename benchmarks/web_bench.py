@@ -164,8 +164,46 @@ def start_server(
                 time.sleep(0.1)
 
 
+class Connection:
+    """One labeller's keep-alive HTTP/1.1 connection, spoken over asyncio streams.
+
+    The load generator shares the two cores with the server, and every request's latency includes the time
+    the generator's one event loop spends on the other labellers' requests. ``httpx.AsyncClient`` spent about
+    8 ms of CPU a request here (16 labellers in lockstep: some three quarters of a core, so that requests
+    queued in the generator itself for tens of milliseconds); this client spends about 0.4 ms
+    (``client_cpu_ms_per_request``), so the figures are the server's. JSON bodies in, any body out (read by
+    its ``Content-Length``, which the server always sends).
+    """
+
+    def __init__(self, url: str) -> None:
+        host, port = url.removeprefix("http://").rsplit(":", 1)
+        self.host, self.port = host, int(port)
+        self._reader: asyncio.StreamReader | None = None
+        self._writer: asyncio.StreamWriter | None = None
+
+    async def request(self, method: str, path: str, body: Any = None) -> tuple[int, dict[str, str], bytes]:
+        """Sends one request and reads its response: status, headers (lower-case names) and body."""
+        if self._writer is None:
+            self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
+        assert self._reader is not None
+        data = b"" if body is None else json.dumps(body).encode()
+        head = f"{method} {path} HTTP/1.1\r\nHost: {self.host}\r\nContent-Length: {len(data)}\r\n"
+        if body is not None:
+            head += "Content-Type: application/json\r\n"
+        self._writer.write(head.encode() + b"\r\n" + data)
+        status_line, *lines = (await self._reader.readuntil(b"\r\n\r\n")).decode("latin-1").split("\r\n")
+        headers = {k.lower(): v.strip() for k, _, v in (line.partition(":") for line in lines if line)}
+        content = await self._reader.readexactly(int(headers["content-length"]))
+        return int(status_line.split()[1]), headers, content
+
+    async def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            await self._writer.wait_closed()
+
+
 async def _labeller(
-    client: httpx.AsyncClient,
+    client: Connection,
     name: str,
     rounds: int,
     stop_at: float,
@@ -179,34 +217,37 @@ async def _labeller(
         if time.monotonic() > stop_at:
             return
         t0 = time.perf_counter()
-        res = await client.post("/api/next", json={"labeller": name})
+        status, _, body = await client.request("POST", "/api/next", {"labeller": name})
         lat["next"].append(1000 * (time.perf_counter() - t0))
-        window = res.json()["window"]
+        assert status == 200, body
+        window = json.loads(body)["window"]
         if window is None:
             return
         t0 = time.perf_counter()
-        gif = await client.get(window["gif_url"])
+        status, headers, _ = await client.request("GET", window["gif_url"])
         lat["gif"].append(1000 * (time.perf_counter() - t0))
-        assert gif.status_code == 200 and gif.headers["content-type"] == "image/gif"
+        assert status == 200 and headers["content-type"] == "image/gif"
         t0 = time.perf_counter()
-        res = await client.post(
-            f"/api/windows/{window['id']}/label", json={"score": 1 + r % 10, "labeller": name, "seconds": 1.0}
+        status, _, body = await client.request(
+            "POST",
+            f"/api/windows/{window['id']}/label",
+            {"score": 1 + r % 10, "labeller": name, "seconds": 1.0},
         )
         lat["label"].append(1000 * (time.perf_counter() - t0))
-        assert res.status_code == 201, res.text
+        assert status == 201, body
 
 
 async def _load(
     url: str, clients: int, rounds: int, max_seconds: float, think_s: float, jitter: bool = False
 ) -> dict[str, list[float]]:
     lat: dict[str, list[float]] = {"next": [], "gif": [], "label": []}
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as client:
+    connections = [Connection(url) for _ in range(clients)]  # one each, as each person has a browser
+    try:
         stop_at = time.monotonic() + max_seconds
         await asyncio.gather(
             *(
                 _labeller(
-                    client,
+                    connection,
                     f"bench-{i}",
                     rounds,
                     stop_at,
@@ -214,9 +255,11 @@ async def _load(
                     think_s,
                     np.random.default_rng(i) if jitter else None,
                 )
-                for i in range(clients)
+                for i, connection in enumerate(connections)
             )
         )
+    finally:
+        await asyncio.gather(*(c.close() for c in connections))
     return lat
 
 
@@ -272,9 +315,10 @@ def bench_latency(
             for i in [] if cold else ids:  # cached from here on (in the queue; in memory where built)
                 c.get(f"/api/windows/{i}/gif").raise_for_status()
         processes = [server.pid, *_children(server.pid)]
-        cpu0, t0 = sum(map(_cpu_seconds, processes)), time.perf_counter()
+        cpu0, t0, own0 = sum(map(_cpu_seconds, processes)), time.perf_counter(), time.process_time()
         lat = asyncio.run(_load(url, clients, rounds, max_seconds, think_s, jitter))
         seconds, cpu = time.perf_counter() - t0, sum(map(_cpu_seconds, processes)) - cpu0
+        own = time.process_time() - own0
     finally:
         server.terminate()
         server.wait(15)
@@ -290,6 +334,7 @@ def bench_latency(
         seconds=round(seconds, 2),
         requests=requests,
         server_cpu_ms_per_request=round(1000 * cpu / max(requests, 1), 3),
+        client_cpu_ms_per_request=round(1000 * own / max(requests, 1), 3),
     )
     return out
 

@@ -142,3 +142,43 @@ def test_two_workers_prefetch_the_next_windows_and_store_each_gif_once(tmp_path,
             assert time.monotonic() < deadline, f"prefetched: {sorted(_stamps(queue))}"
             time.sleep(0.1)
         assert {i: t for i, t in _stamps(queue).items() if i in stamps} == stamps
+
+
+def test_the_latency_benchmarks_client_speaks_to_the_real_server(tmp_path):
+    """``benchmarks.web_bench.Connection``, the load generator's light HTTP/1.1 client: a labeller's round
+    (next window, its GIF, a score) over one kept-alive connection, through ``python -m webui``."""
+    import asyncio
+    import json
+
+    from benchmarks.web_bench import Connection, start_server
+
+    db = tmp_path / "q.sqlite"
+    q = FeedbackQueue(db)
+    q.enqueue(q.ensure_run("r", env_id="FourRooms-v0"), random_four_rooms_windows(2), [0.2, 0.9])
+    server, url = start_server(db)
+
+    async def round_trip() -> list[tuple[int, str, bytes]]:
+        c = Connection(url)
+        try:
+            status, _, body = await c.request("POST", "/api/next", {"labeller": "ada"})
+            window = json.loads(body)["window"]
+            gif = await c.request("GET", window["gif_url"])
+            label = await c.request(
+                "POST", f"/api/windows/{window['id']}/label", {"score": 7, "labeller": "ada"}
+            )
+            again = await c.request(
+                "POST", f"/api/windows/{window['id']}/label", {"score": 3, "labeller": "bo"}
+            )
+            return [(status, "", body), (gif[0], gif[1]["content-type"], gif[2][:6]), label, again]
+        finally:
+            await c.close()
+
+    try:
+        (next_status, _, _), gif, label, again = asyncio.run(round_trip())
+    finally:
+        server.terminate()
+        server.wait(15)
+    assert next_status == 200 and gif == (200, "image/gif", b"GIF89a")
+    assert label[0] == 201 and json.loads(label[2])["score"] == 7
+    assert again[0] == 409  # another score for the same window: refused, and the connection still works
+    assert [(r.score, r.labeller) for r, _ in q.labelled(q.runs()[0].id)] == [(7.0, "ada")]

@@ -11,7 +11,7 @@ PORT ?= 8000
 PYTEST_ARGS ?=
 # The suite runs on this many worker processes (pytest-xdist; each its own PostgreSQL cluster); 0: in one process.
 # Three on a 2-core machine: many tests wait on subprocesses starting and servers answering; from a clean clone
-# the tests took 11.7 min with three against 16.7 with two.
+# the tests took 11.7-12.6 min with three against 16.7 with two (two runs and one).
 TEST_WORKERS ?= 3
 
 .PHONY: demo test lint bench docs venv clean

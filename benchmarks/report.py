@@ -776,7 +776,7 @@ def web_matrix_table(m: dict[str, Any]) -> str:
     rows = [
         f"| {c['database']} | {c['setting']} | {runs[c['run']]} | {c['next']['median']:.0f} / {c['next']['p99']:.0f} ms | "
         f"{c['gif']['p99']:.0f} ms | {c['label']['p99']:.0f} ms | {c['gifs_ready_when_leased']:.2f} | "
-        f"{c['server_cpu_ms_per_request']:.1f} ms | {_load_cpu(c)} |"
+        f"{c['server_cpu_ms_per_request']:.1f} ms | {c['client_cpu_ms_per_request']:.1f} ms |"
         for c in m["cells"]
     ]
     head = (
@@ -788,12 +788,6 @@ def web_matrix_table(m: dict[str, Any]) -> str:
         f"{m['when'][:10]}; goal p99 {m['goals_ms']['next_p99']:.0f} ms."
     )
     return "\n".join([head, "|---|---|---|---|---|---|---|---|---|", *rows, "", note])
-
-
-def _load_cpu(cell: dict[str, Any]) -> str:
-    """The load generator's CPU a request, where the cell records it (runs before it did not)."""
-    ms = cell.get("client_cpu_ms_per_request")
-    return "not recorded" if ms is None else f"{ms:.1f} ms"
 
 
 def render_postgres(text: str) -> str:

@@ -170,10 +170,13 @@ class Connection:
     The load generator shares the two cores with the server, and every request's latency includes the time
     the generator's one event loop spends on the other labellers' requests. ``httpx.AsyncClient`` spent about
     8 ms of CPU a request here (16 labellers in lockstep: some three quarters of a core, so that requests
-    queued in the generator itself for tens of milliseconds); this client spends about 0.4 ms
+    queued in the generator itself for tens of milliseconds); this client spends 0.4-0.7 ms
     (``client_cpu_ms_per_request``), so the figures are the server's. JSON bodies in, any body out (read by
-    its ``Content-Length``, which the server always sends).
+    its ``Content-Length``, which the server always sends). A response that takes longer than ``TIMEOUT_S``
+    raises ``TimeoutError``, as httpx's timeout did.
     """
+
+    TIMEOUT_S = 30.0
 
     def __init__(self, url: str) -> None:
         host, port = url.removeprefix("http://").rsplit(":", 1)
@@ -191,9 +194,13 @@ class Connection:
         if body is not None:
             head += "Content-Type: application/json\r\n"
         self._writer.write(head.encode() + b"\r\n" + data)
-        status_line, *lines = (await self._reader.readuntil(b"\r\n\r\n")).decode("latin-1").split("\r\n")
+        return await asyncio.wait_for(self._response(self._reader), self.TIMEOUT_S)
+
+    @staticmethod
+    async def _response(reader: asyncio.StreamReader) -> tuple[int, dict[str, str], bytes]:
+        status_line, *lines = (await reader.readuntil(b"\r\n\r\n")).decode("latin-1").split("\r\n")
         headers = {k.lower(): v.strip() for k, _, v in (line.partition(":") for line in lines if line)}
-        content = await self._reader.readexactly(int(headers["content-length"]))
+        content = await reader.readexactly(int(headers["content-length"]))
         return int(status_line.split()[1]), headers, content
 
     async def close(self) -> None:

@@ -20,9 +20,9 @@ from rp_callback.tables import OPEN_WINDOW_INDEXES, SCHEMA_VERSION
 BUSY_TIMEOUT_MS = 15_000
 CACHE_KIB = 32_768  # SQLite's page cache per connection (its default is 2 MiB)
 # SQLite copies its write-ahead log into the file (a checkpoint, two flushes to disk) once the log holds this
-# many pages; its default of 1,000 pages (4 MiB) checkpointed every few batches of windows and halved the
-# enqueue rate of a large queue (benchmarks/queue_scale.py). After a checkpoint the log file is cut back to
-# WAL_LIMIT_BYTES, so it never stays larger than about that on disk.
+# many pages; its default of 1,000 pages (4 MiB) checkpointed every few batches of windows and about halved
+# the enqueue rate of a large queue (benchmarks/queue_scale.py). After a checkpoint the log file is cut back
+# to WAL_LIMIT_BYTES (it grows past it while a reader holds an older snapshot).
 WAL_CHECKPOINT_PAGES = 16_384
 WAL_LIMIT_BYTES = 64 * 2**20
 CONNECT_TIMEOUT_S = 10  # a server that does not answer within this is reported, not waited on

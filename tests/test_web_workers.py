@@ -157,28 +157,28 @@ def test_the_latency_benchmarks_client_speaks_to_the_real_server(tmp_path):
     q.enqueue(q.ensure_run("r", env_id="FourRooms-v0"), random_four_rooms_windows(2), [0.2, 0.9])
     server, url = start_server(db)
 
-    async def round_trip() -> list[tuple[int, str, bytes]]:
+    async def round_trip() -> dict[str, tuple[int, dict[str, str], bytes]]:
         c = Connection(url)
         try:
-            status, _, body = await c.request("POST", "/api/next", {"labeller": "ada"})
-            window = json.loads(body)["window"]
-            gif = await c.request("GET", window["gif_url"])
-            label = await c.request(
-                "POST", f"/api/windows/{window['id']}/label", {"score": 7, "labeller": "ada"}
-            )
-            again = await c.request(
-                "POST", f"/api/windows/{window['id']}/label", {"score": 3, "labeller": "bo"}
-            )
-            return [(status, "", body), (gif[0], gif[1]["content-type"], gif[2][:6]), label, again]
+            out = {"next": await c.request("POST", "/api/next", {"labeller": "ada"})}
+            window = json.loads(out["next"][2])["window"]
+            label = f"/api/windows/{window['id']}/label"
+            out["gif"] = await c.request("GET", window["gif_url"])
+            out["label"] = await c.request("POST", label, {"score": 7, "labeller": "ada"})
+            out["again"] = await c.request("POST", label, {"score": 3, "labeller": "bo"})
+            out["gif after 409"] = await c.request("GET", window["gif_url"])
+            return out
         finally:
             await c.close()
 
     try:
-        (next_status, _, _), gif, label, again = asyncio.run(round_trip())
+        got = asyncio.run(round_trip())
     finally:
         server.terminate()
         server.wait(15)
-    assert next_status == 200 and gif == (200, "image/gif", b"GIF89a")
-    assert label[0] == 201 and json.loads(label[2])["score"] == 7
-    assert again[0] == 409  # another score for the same window: refused, and the connection still works
+    assert got["next"][0] == 200
+    for gif in (got["gif"], got["gif after 409"]):  # the connection still serves after a refused score
+        assert gif[0] == 200 and gif[1]["content-type"] == "image/gif" and gif[2][:6] == b"GIF89a"
+    assert got["label"][0] == 201 and json.loads(got["label"][2])["score"] == 7
+    assert got["again"][0] == 409  # another score for the same window: refused
     assert [(r.score, r.labeller) for r, _ in q.labelled(q.runs()[0].id)] == [(7.0, "ada")]

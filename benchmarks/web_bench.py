@@ -169,7 +169,7 @@ class Connection:
 
     The load generator shares the two cores with the server, and every request's latency includes the time
     the generator's one event loop spends on the other labellers' requests. ``httpx.AsyncClient`` spent about
-    8 ms of CPU a request here (16 labellers in lockstep: some three quarters of a core, so that requests
+    8 ms of CPU a request here (a one-off measurement; 16 labellers in lockstep: some three quarters of a core, so that requests
     queued in the generator itself for tens of milliseconds); this client spends 0.4-0.7 ms
     (``client_cpu_ms_per_request``), so the figures are the server's. JSON bodies in, any body out (read by
     its ``Content-Length``, which the server always sends). A response that takes longer than ``TIMEOUT_S``

@@ -89,6 +89,7 @@ class Args:
         0  # rollouts a fit may run on in the child process before it is joined (library default)
     )
     potential_discount: bool = False  # pay gamma * Phi(s') - Phi(s), Phi from its top, 0 after the goal
+    reward_fade: float = 0.0  # the learned reward falls linearly to 0 over this share of the run at its end
     patience: int = 10  # the reward-model fit's early stop: epochs without improvement (library default)
     min_rel_improvement: float = 0.0  # ... and the share an epoch must improve by (library default)
     dense_scale: float = 0.1  # dense baseline: r_env + dense_scale * truth
@@ -194,7 +195,7 @@ FEEDBACK_FIELDS = (
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
     "calibration", "loss", "rank_weight", "still_cost", "optimism_floor",
     "weigh_labellers", "reset_agent", "explore", "explore_horizon", "return_fraction", "fit_overlap",
-    "potential_discount", "terminal_fraction",
+    "potential_discount", "terminal_fraction", "reward_fade",
 )  # fmt: skip
 
 
@@ -202,7 +203,10 @@ def feedback_callback(a: Args, out: Path) -> TrajectoryFeedbackCallback | None:
     """The feedback callback of the run: learning from scores, or a frozen reward model; None for baselines."""
     if a.reward_model:
         return make_feedback(
-            a, ("reward_scale", "optimism", "explore", "explore_horizon"), None, reward_model=a.reward_model
+            a,
+            ("reward_scale", "optimism", "explore", "explore_horizon", "reward_fade"),
+            None,
+            reward_model=a.reward_model,
         )
     if a.reward != "feedback":
         return None

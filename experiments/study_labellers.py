@@ -71,6 +71,12 @@ CONDITIONS.update(
         "noisy-1-early-reset": {**EARLY, **LABELLERS["noisy-1"], "reset_agent": True},
         # a quarter of the gate's picks (at least one) for windows that end at the goal: the goal's own Phi is
         # the least known value on the map while the budget is spent (FeedbackConfig.terminal_fraction)
+        # The learned reward fading to 0 over the second half of the run, once the budget is spent: the agent
+        # finishes on the env's reward alone, so a potential that peaks short of the goal stops holding it.
+        "discrete-early-fade": {**EARLY, "reward_fade": 0.5},
+        "noisy-1-early-fade": {**EARLY, **LABELLERS["noisy-1"], "reward_fade": 0.5},
+        "panel-early-fade": {**EARLY, **LABELLERS["panel"], "reward_fade": 0.5},
+        "stuck-is-bad-early-fade": {**EARLY, **LABELLERS["stuck-is-bad"], "reward_fade": 0.5},
         "discrete-early-terminal": {**EARLY, "terminal_fraction": 0.25},
         "noisy-1-early-terminal": {**EARLY, **LABELLERS["noisy-1"], "terminal_fraction": 0.25},
         "panel-early-terminal": {**EARLY, **LABELLERS["panel"], "terminal_fraction": 0.25},

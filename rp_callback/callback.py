@@ -306,6 +306,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 f"(here: {type(self.model).__name__}, form={self.reward_model.config.form!r}, "
                 f"train_reward_model={self.train_reward_model})"
             )
+        if self.config.reward_fade and self.off_policy:
+            raise ValueError(
+                "reward_fade lowers the learned reward of each new on-policy rollout (PPO, A2C); an off-policy "
+                f"agent's replay buffer would hold rewards of every scale at once. {type(self.model).__name__} is "
+                "off-policy: set reward_fade=0"
+            )
         if self.config.fit_overlap and self.off_policy:
             raise ValueError(
                 "fit_overlap counts rollouts of an on-policy agent (PPO, A2C); "
@@ -594,7 +600,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
         if self.config.potential_discount:
             gamma = float(self.model.gamma)  # type: ignore[attr-defined]  # on-policy: checked at the start
             discounted = {"discount": gamma, "terminated": terminated, "top": self._phi_top}
-        r_hat = self.config.reward_scale * self.reward_model.agent_reward(
+        scale = self.config.reward_scale * self.fade()
+        r_hat = scale * self.reward_model.agent_reward(
             obs,
             actions,
             next_obs,
@@ -607,6 +614,15 @@ class TrajectoryFeedbackCallback(BaseCallback):
             self.figures["nonfinite_dropped"] += int(bad.sum())
             r_hat[bad] = 0.0
         return r_hat
+
+    def fade(self) -> float:
+        """The share of ``reward_scale`` the learned reward is paid at now: 1, falling linearly to 0 over the
+        last ``reward_fade`` of the run."""
+        fade = self.config.reward_fade
+        if not fade:
+            return 1.0
+        left = 1.0 - self.num_timesteps / max(1, getattr(self, "total_timesteps", 1))
+        return float(min(1.0, max(0.0, left / fade)))
 
     def _shape_rollout(self, recompute: bool) -> None:
         """Adds the learned reward to the whole rollout buffer in one batch (``recompute``: then recomputes
@@ -633,6 +649,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
             if extra is not None:
                 r_hat += self.config.reward_scale * extra
         rb.rewards[:n] += r_hat.reshape(-1, n).T.astype(rb.rewards.dtype)
+        if self.config.reward_fade:
+            self.logger.record("feedback/reward_fade", self.fade())
         if recompute:
             rb.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
 

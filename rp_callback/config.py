@@ -160,6 +160,9 @@ class FeedbackConfig:
     # episode (Ng et al. 1999), so a potential that peaks short of the goal cannot hold the agent there: the
     # env's reward alone decides which policy is best. Measured on four rooms it loses every seed, as the
     # sparse reward alone does: it removes the pull with the trap (RESULTS.md study 11). False: Phi(s') - Phi(s)
+    reward_fade: float = 0.0  # on-policy: over this share of the run at its end the learned reward falls
+    # linearly to 0, so the agent finishes on the env's reward alone and a learned potential that peaks short of
+    # the goal stops holding it there (the pull has brought it close by then); 0: none
     explore: float = 0.0  # on-policy: a state-novelty bonus (rp_callback.explore) of about this many learned-
     # reward units per step at the start, paid for reaching states rare in the rollout; 0: none
     explore_horizon: float = 0.5  # ... falling linearly to 0 over this share of the run
@@ -218,6 +221,11 @@ class FeedbackConfig:
             raise ValueError(
                 f"explore must be >= 0 (got {self.explore}), explore_horizon in (0, 1] (got "
                 f"{self.explore_horizon}) and explore_k >= 1 (got {self.explore_k})"
+            )
+        if not 0.0 <= self.reward_fade <= 1.0:
+            raise ValueError(
+                f"reward_fade must be in [0, 1], got {self.reward_fade}: the share of the run, at its end, over "
+                "which the learned reward falls to 0 (e.g. 0.3; 0: never)"
             )
         if self.retrain_every < 1:
             raise ValueError(f"retrain_every must be >= 1, got {self.retrain_every}")

@@ -171,6 +171,60 @@ def test_potential_discount_pays_gamma_phi_next_minus_phi_from_the_top_and_zero_
     assert ends > 0 and truncations > 0
 
 
+class EveryRollout(Recorder):
+    """Each rollout's steps, as the env returned them, and its rewards once the feedback callback shaped them."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rollouts: list[tuple[list[dict], np.ndarray]] = []
+
+    def _on_rollout_start(self) -> None:
+        self.steps = []
+
+    def _on_rollout_end(self) -> None:
+        self._terminal_values()
+        self.rollouts.append((self.steps, self.model.rollout_buffer.rewards.copy()))
+
+
+def test_reward_fade_lowers_the_learned_reward_linearly_to_zero_over_the_end_of_the_run():
+    """n_steps=32 over 2 envs: rollouts end at 64, 128, 192 and 256 of 256 transitions, so with
+    reward_fade=0.5 the learned reward is paid at 1, 1, 0.5 and 0 of reward_scale; the last rollout's learner
+    sees the env's reward alone (with SB3's time-out bootstrap)."""
+    rm = fitted_four_rooms_model()
+    env = make_vec_env("FourRooms-v0", n_envs=2, seed=0, env_kwargs={"max_steps": 6})
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=32, n_epochs=1, gamma=0.9, seed=0)
+    rec = EveryRollout()
+    fb = TrajectoryFeedbackCallback(db=None, reward_model=rm, reward_scale=0.5, reward_fade=0.5)
+    model.learn(256, callback=CallbackList([rec, fb]))
+    assert len(rec.rollouts) == 4
+    for (steps, shaped), fade in zip(rec.rollouts, (1.0, 1.0, 0.5, 0.0), strict=True):
+        for t, step in enumerate(steps):
+            nxt = step["new_obs"].copy()
+            for i, d in enumerate(step["dones"]):
+                if d:
+                    nxt[i] = step["infos"][i]["terminal_observation"]
+            expected = step["rewards"] + 0.5 * fade * rm.agent_reward(
+                step["obs"], step["actions"], nxt, optimism=0.5
+            )
+            for i, v in step["terminal_values"].items():
+                if step["infos"][i].get("TimeLimit.truncated"):
+                    expected[i] += 0.9 * v
+            np.testing.assert_allclose(
+                shaped[t], expected, rtol=1e-4, atol=1e-5, err_msg=f"fade {fade}, step {t}"
+            )
+    assert fb.fade() == 0.0 and FeedbackConfig().reward_fade == 0.0
+
+
+def test_reward_fade_is_refused_off_policy_and_outside_zero_to_one(tmp_path):
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="reward_fade must be in"):
+            FeedbackConfig(reward_fade=bad)
+    sac = SAC("MlpPolicy", make_vec_env(PointEnv, n_envs=1, seed=0), learning_starts=0)
+    fb = TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", reward_fade=0.3)
+    with pytest.raises(ValueError, match="set reward_fade=0"):
+        sac.learn(10, callback=fb)
+
+
 def test_terminal_share_queues_first_the_windows_whose_episode_terminated(tmp_path, monkeypatch):
     gates = []  # per gate: how many picks, and how many candidates had terminated their episode
     select = UncertaintyGate.select

@@ -72,6 +72,9 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "terminal_fraction": 0.25,
     },
     "feedback-potential-b100-opt05-terminal": {**FEEDBACK, "optimism": 0.5, "terminal_fraction": 0.25},
+    # the first three windows that reach the goal asked whatever their variance (terminal_first)
+    "feedback-potential-b200-opt05-first3": {**FEEDBACK, "budget": 200, "optimism": 0.5, "terminal_first": 3},
+    "feedback-potential-b100-opt05-first3": {**FEEDBACK, "optimism": 0.5, "terminal_first": 3},
     "feedback-potential-b100-opt1": {**FEEDBACK, "optimism": 1.0},
     "feedback-potential-b100-opt3": {**FEEDBACK, "optimism": 3.0},
     "feedback-potential-b100-noprior": {**FEEDBACK, "prior_scale": 0.0},

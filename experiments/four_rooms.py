@@ -69,6 +69,9 @@ class Args:
         0.0  # share of the gate's picks by highest predicted return (where the agent goes)
     )
     terminal_fraction: float = 0.0  # share of the gate's picks kept for windows that reach the goal
+    terminal_first: int = (
+        0  # the first this many windows that reach the goal are asked whatever their variance
+    )
     budget_horizon: float = 0.8  # spend the label budget over this fraction of the run
     noise_std: float = 1.0  # score points, for --scorer noisy
     score_range: float = 0.0  # the window return mapped onto 1 and 10 is -R..R (progress); 0: the whole -W..W
@@ -195,7 +198,7 @@ FEEDBACK_FIELDS = (
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
     "calibration", "loss", "rank_weight", "still_cost", "optimism_floor",
     "weigh_labellers", "reset_agent", "explore", "explore_horizon", "return_fraction", "fit_overlap",
-    "potential_discount", "terminal_fraction", "reward_fade",
+    "potential_discount", "terminal_fraction", "reward_fade", "terminal_first",
 )  # fmt: skip
 
 

@@ -77,6 +77,9 @@ CONDITIONS.update(
         "noisy-1-early-fade": {**EARLY, **LABELLERS["noisy-1"], "reward_fade": 0.5},
         "panel-early-fade": {**EARLY, **LABELLERS["panel"], "reward_fade": 0.5},
         "stuck-is-bad-early-fade": {**EARLY, **LABELLERS["stuck-is-bad"], "reward_fade": 0.5},
+        # The first three windows that reach the goal asked whatever their variance (terminal_first)
+        "discrete-early-first3": {**EARLY, "terminal_first": 3},
+        "noisy-1-early-first3": {**EARLY, **LABELLERS["noisy-1"], "terminal_first": 3},
         "discrete-early-terminal": {**EARLY, "terminal_fraction": 0.25},
         "noisy-1-early-terminal": {**EARLY, **LABELLERS["noisy-1"], "terminal_fraction": 0.25},
         "panel-early-terminal": {**EARLY, **LABELLERS["panel"], "terminal_fraction": 0.25},

@@ -880,7 +880,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
             return {}
         batch = stack_windows(cands)
         ret, var = self.reward_model.predict_windows(batch)
-        ends = np.array([w.terminated for w in cands]) if self.config.terminal_fraction else None
+        ends_used = self.config.terminal_fraction or self.config.terminal_first
+        ends = np.array([w.terminated for w in cands]) if ends_used else None
         decision = self.gate.select(var, self.num_timesteps, self.total_timesteps, returns=ret, terminal=ends)
         picked, priorities = [cands[i] for i in decision.picked], var[decision.picked].tolist()
         picked, repeats, priorities = self._with_repeats(picked, priorities)

@@ -121,6 +121,11 @@ class FeedbackConfig:
     # decides whether ending the episode is worth more to the agent than stopping short of it. Four rooms
     # (RESULTS.md study 12), 0.25: the noise-free early budget 0.40 -> 0.77, but the headline condition 0.78 ->
     # 0.65 and 100 labels 0.36 -> 0.00 (labels the rest of the map then lacks), a noisy scorer no gain; 0: none
+    terminal_first: int = 0  # the first this many windows whose last step ended the episode by termination
+    # are asked whatever their variance, each at the first gate that sees it (within the schedule): a run's
+    # first goal reached (or first fall) is where the model cannot extrapolate to. Four rooms (RESULTS.md
+    # study 12): of 21 runs that labelled no goal window, 20 ended at success 0. A resumed run counts them
+    # afresh; 0: none
     repeat_fraction: float = 0.0  # share of the windows asked that re-show one this run has labelled (drawn
     # uniformly, never one still waiting for a score), scored again to measure test-retest and inter-labeller
     # agreement (rp_callback.repeats); repeats count against label_budget
@@ -197,6 +202,12 @@ class FeedbackConfig:
             raise ValueError(
                 f"terminal_fraction must be in [0, 1], got {self.terminal_fraction}: the share of each gate's picks "
                 "kept for windows that end their episode by termination (e.g. 0.25)"
+            )
+        first = self.terminal_first
+        if isinstance(first, bool) or not isinstance(first, numbers.Integral) or first < 0:
+            raise ValueError(
+                f"terminal_first must be a whole number of windows >= 0, got {first!r}: how many of the first "
+                "windows that end their episode by termination to ask whatever their variance (e.g. 3; 0: none)"
             )
         if not 0.0 <= self.repeat_fraction <= 0.5:
             raise ValueError(

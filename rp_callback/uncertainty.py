@@ -32,13 +32,16 @@ class UncertaintyGate:
     those not picked by variance (where the agent is drawn: an over-estimate there is what it exploits), and
     ``uniform_fraction`` are drawn uniformly from the rest, so the labelled set also covers what the ensemble
     is wrongly sure about. Before all of these, ``terminal_fraction`` of the picks (at least one) go to the
-    candidates whose last step ended their episode by termination (``terminal``), most uncertain first.
+    candidates whose last step ended their episode by termination (``terminal``), most uncertain first; and
+    until ``terminal_first`` such windows have been asked, every one a gate sees is (within what the schedule
+    allows at that gate).
     """
 
     def __init__(self, config: FeedbackConfig, rng: np.random.Generator) -> None:
         self.config = config
         self.rng = rng
         self.asked = 0
+        self.terminal_asked = 0  # windows asked because they end their episode by termination
 
     def allowed(self, step: int, total_steps: int) -> int:
         """How many labels the run may have asked for by ``step`` (the whole budget for threshold mode)."""
@@ -74,11 +77,14 @@ class UncertaintyGate:
         else:
             k = min(room, n)
         first = order[:0]
-        if self.config.terminal_fraction and k and terminal is not None:
+        n_end = max(1, int(round(k * self.config.terminal_fraction))) if self.config.terminal_fraction else 0
+        n_end = max(n_end, min(k, self.config.terminal_first - self.terminal_asked))
+        if n_end > 0 and k and terminal is not None:
             ends = order[np.asarray(terminal, dtype=bool)[order]]  # most uncertain first
-            first = ends[: max(1, int(round(k * self.config.terminal_fraction)))]
+            first = ends[:n_end]
             order = order[~np.isin(order, first)]
             k -= len(first)
+            self.terminal_asked += len(first)
         n_uniform = int(round(k * self.config.uniform_fraction))
         n_return = int(round(k * self.config.return_fraction))
         if n_return and returns is None:

@@ -257,6 +257,25 @@ def test_terminal_share_queues_first_the_windows_whose_episode_terminated(tmp_pa
     assert terminated == sum(min(k, n) for k, n in gates)  # every gate took them first, as many as it could
 
 
+def test_terminal_first_queues_the_first_windows_whose_episode_terminated(tmp_path):
+    env = make_vec_env(lambda: EndsPastHalf(horizon=30), n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("discrete", -5, 0),
+        window_len=5,
+        label_budget=24,
+        budget_horizon=1.0,
+        terminal_first=3,
+        background_fit=False,
+    )
+    model.learn(64 * 2 * 6, callback=fb)
+    queue = FeedbackQueue(tmp_path / "q.sqlite")
+    windows = [w for _, w in queue.labelled(fb.run_id)] + [w for _, w in queue.pending(fb.run_id)]
+    terminated = sum(bool(w.episode_end and w.next_obs[w.mask][-1, 0] > 0.5) for w in windows)
+    assert fb.gate.terminal_asked == 3 and terminated >= 3
+
+
 def test_potential_discount_is_refused_where_it_does_not_apply(tmp_path):
     sac = SAC("MlpPolicy", make_vec_env(PointEnv, n_envs=1, seed=0), learning_starts=0)
     fb = TrajectoryFeedbackCallback(

@@ -71,6 +71,30 @@ def test_terminal_share_asks_first_for_the_windows_that_end_their_episode():
     assert a.picked.tolist() == b.picked.tolist()
 
 
+def test_the_first_terminal_windows_are_asked_whatever_their_variance_then_no_more():
+    var = np.arange(100, dtype=float)
+    terminal = np.zeros(100, dtype=bool)
+    terminal[[3, 7]] = True  # two goal windows the ensemble is sure about
+    cfg = FeedbackConfig(label_budget=50, initial_fraction=1.0, uniform_fraction=0.0, terminal_first=3)
+    gate = UncertaintyGate(cfg, np.random.default_rng(0))
+    d = gate.select(var, 0, 1000, terminal=terminal)
+    assert d.picked[:2].tolist() == [7, 3] and d.picked[2:5].tolist() == [99, 98, 97]
+    assert gate.terminal_asked == 2 and len(d.picked) == 50
+    gate.asked = 0  # room for more: one terminal window is still owed, then none
+    d = gate.select(var, 0, 1000, terminal=terminal)
+    assert d.picked[0] == 7 and 3 not in d.picked.tolist() and gate.terminal_asked == 3
+    gate.asked = 0
+    d = gate.select(var, 0, 1000, terminal=terminal)
+    assert d.picked[:3].tolist() == [99, 98, 97] and gate.terminal_asked == 3
+    # never beyond what the schedule allows at that gate
+    two = FeedbackConfig(label_budget=1, initial_fraction=1.0, uniform_fraction=0.0, terminal_first=3)
+    d = UncertaintyGate(two, np.random.default_rng(0)).select(var, 0, 1000, terminal=terminal)
+    assert d.picked.tolist() == [7]
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="terminal_first"):
+            FeedbackConfig(terminal_first=bad)
+
+
 def test_no_return_share_draws_exactly_what_it_drew_before():
     var = np.random.default_rng(3).random(50)
     cfg = FeedbackConfig(label_budget=10, initial_fraction=1.0, uniform_fraction=0.3)

@@ -80,6 +80,7 @@ CONDITIONS.update(
         # The first three windows that reach the goal asked whatever their variance (terminal_first)
         "discrete-early-first3": {**EARLY, "terminal_first": 3},
         "noisy-1-early-first3": {**EARLY, **LABELLERS["noisy-1"], "terminal_first": 3},
+        "stuck-is-bad-early-first3": {**EARLY, **LABELLERS["stuck-is-bad"], "terminal_first": 3},
         "discrete-early-terminal": {**EARLY, "terminal_fraction": 0.25},
         "noisy-1-early-terminal": {**EARLY, **LABELLERS["noisy-1"], "terminal_fraction": 0.25},
         "panel-early-terminal": {**EARLY, **LABELLERS["panel"], "terminal_fraction": 0.25},

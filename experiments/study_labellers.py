@@ -81,6 +81,15 @@ CONDITIONS.update(
         "discrete-early-first3": {**EARLY, "terminal_first": 3},
         "noisy-1-early-first3": {**EARLY, **LABELLERS["noisy-1"], "terminal_first": 3},
         "stuck-is-bad-early-first3": {**EARLY, **LABELLERS["stuck-is-bad"], "terminal_first": 3},
+        # ... and the agent re-initialised once the budget is spent and fitted, so it learns from the finished
+        # potential rather than from the policy that the changing one left it with
+        "discrete-early-first3-reset": {**EARLY, "terminal_first": 3, "reset_agent": True},
+        "noisy-1-early-first3-reset": {
+            **EARLY,
+            **LABELLERS["noisy-1"],
+            "terminal_first": 3,
+            "reset_agent": True,
+        },
         "discrete-early-terminal": {**EARLY, "terminal_fraction": 0.25},
         "noisy-1-early-terminal": {**EARLY, **LABELLERS["noisy-1"], "terminal_fraction": 0.25},
         "panel-early-terminal": {**EARLY, **LABELLERS["panel"], "terminal_fraction": 0.25},

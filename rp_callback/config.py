@@ -123,9 +123,10 @@ class FeedbackConfig:
     # 0.65 and 100 labels 0.36 -> 0.00 (labels the rest of the map then lacks), a noisy scorer no gain; 0: none
     terminal_first: int = 0  # the first this many windows whose last step ended the episode by termination
     # are asked whatever their variance, each at the first gate that sees it (within the schedule): a run's
-    # first goal reached (or first fall) is where the model cannot extrapolate to. Four rooms (RESULTS.md
-    # study 12): of 21 runs that labelled no goal window, 20 ended at success 0. A resumed run counts them
-    # afresh; 0: none
+    # first goal reached (or first fall) is where the model cannot extrapolate to. Four rooms: of 21 runs that
+    # labelled no goal window, 20 ended at success 0 (RESULTS.md study 12); with 3, nearly every run labels two
+    # or more, but success moves only within five seeds' spread, up or down (study 13). A resumed run counts
+    # them afresh; 0: none
     repeat_fraction: float = 0.0  # share of the windows asked that re-show one this run has labelled (drawn
     # uniformly, never one still waiting for a score), scored again to measure test-retest and inter-labeller
     # agreement (rp_callback.repeats); repeats count against label_budget
@@ -167,7 +168,8 @@ class FeedbackConfig:
     # sparse reward alone does: it removes the pull with the trap (RESULTS.md study 11). False: Phi(s') - Phi(s)
     reward_fade: float = 0.0  # on-policy: over this share of the run at its end the learned reward falls
     # linearly to 0, so the agent finishes on the env's reward alone and a learned potential that peaks short of
-    # the goal stops holding it there (the pull has brought it close by then); 0: none
+    # the goal stops holding it there. Four rooms (RESULTS.md study 13), 0.5: the same seeds solve and fail as
+    # without it (an agent held near the goal does not explore to it once the pull is gone); 0: none
     explore: float = 0.0  # on-policy: a state-novelty bonus (rp_callback.explore) of about this many learned-
     # reward units per step at the start, paid for reaching states rare in the rollout; 0: none
     explore_horizon: float = 0.5  # ... falling linearly to 0 over this share of the run

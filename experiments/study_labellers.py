@@ -69,14 +69,10 @@ CONDITIONS.update(
         "discrete-early-scale005": {**EARLY, "reward_scale": 0.05},
         "discrete-early-scale003": {**EARLY, "reward_scale": 0.03},
         "noisy-1-early-reset": {**EARLY, **LABELLERS["noisy-1"], "reset_agent": True},
-        # a quarter of the gate's picks (at least one) for windows that end at the goal: the goal's own Phi is
-        # the least known value on the map while the budget is spent (FeedbackConfig.terminal_fraction)
         # The learned reward fading to 0 over the second half of the run, once the budget is spent: the agent
         # finishes on the env's reward alone, so a potential that peaks short of the goal stops holding it.
         "discrete-early-fade": {**EARLY, "reward_fade": 0.5},
         "noisy-1-early-fade": {**EARLY, **LABELLERS["noisy-1"], "reward_fade": 0.5},
-        "panel-early-fade": {**EARLY, **LABELLERS["panel"], "reward_fade": 0.5},
-        "stuck-is-bad-early-fade": {**EARLY, **LABELLERS["stuck-is-bad"], "reward_fade": 0.5},
         # The first three windows that reach the goal asked whatever their variance (terminal_first)
         "discrete-early-first3": {**EARLY, "terminal_first": 3},
         "noisy-1-early-first3": {**EARLY, **LABELLERS["noisy-1"], "terminal_first": 3},
@@ -90,6 +86,8 @@ CONDITIONS.update(
             "terminal_first": 3,
             "reset_agent": True,
         },
+        # a quarter of the gate's picks (at least one) for windows that end at the goal: the goal's own Phi is
+        # the least known value on the map while the budget is spent (FeedbackConfig.terminal_fraction)
         "discrete-early-terminal": {**EARLY, "terminal_fraction": 0.25},
         "noisy-1-early-terminal": {**EARLY, **LABELLERS["noisy-1"], "terminal_fraction": 0.25},
         "panel-early-terminal": {**EARLY, **LABELLERS["panel"], "terminal_fraction": 0.25},

@@ -617,7 +617,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
 
     def fade(self) -> float:
         """The share of ``reward_scale`` the learned reward is paid at now: 1, falling linearly to 0 over the
-        last ``reward_fade`` of the run."""
+        last ``reward_fade`` of the run. A rollout is shaped at its end, so it is paid the share of that moment
+        (the run's last rollout is paid 0)."""
         fade = self.config.reward_fade
         if not fade:
             return 1.0
@@ -884,7 +885,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
         ends = np.array([w.terminated for w in cands]) if ends_used else None
         decision = self.gate.select(var, self.num_timesteps, self.total_timesteps, returns=ret, terminal=ends)
         picked, priorities = [cands[i] for i in decision.picked], var[decision.picked].tolist()
-        picked, repeats, priorities = self._with_repeats(picked, priorities)
+        # Windows taken for ending their episode go to the front of the page's queue, whatever their variance.
+        priorities[: decision.forced] = [float(var.max())] * decision.forced
+        picked, repeats, priorities = self._with_repeats(picked, priorities, decision.forced)
         self._asked.update(w.digest() for w in picked)
         # Within the run's budget, which the queue enforces for every trainer of the run.
         if picked or repeats:
@@ -915,19 +918,22 @@ class TrajectoryFeedbackCallback(BaseCallback):
         return out
 
     def _with_repeats(
-        self, picked: list[Window], priorities: list[float]
+        self, picked: list[Window], priorities: list[float], forced: int = 0
     ) -> tuple[list[Window], list[Window], list[float]]:
         """``repeat_fraction``: gives up the gate's least uncertain picks to labelled windows shown again
         (``rp_callback.repeats``), which bypass the dedupe on purpose. Returns the new picks, the repeats and
         every priority in that order: a repeat takes the priority of the pick it replaced, so the page serves
         it among this batch's windows (its own variance, low once labelled, would put it behind every new one).
+        The first ``forced`` picks (``GateDecision.forced``) are never given up.
         """
         assert self.queue is not None
-        n = self.repeats.how_many(len(picked))
+        n = min(self.repeats.how_many(len(picked)), len(picked) - forced)
         repeats = self.repeats.draw(n, open_digests(self.queue, self.run_id)) if n else []
         if not repeats:
             return picked, [], priorities
-        order = np.argsort(-np.asarray(priorities), kind="stable")
+        rank = np.asarray(priorities, dtype=float)
+        rank[:forced] = np.inf  # kept whatever their priority
+        order = np.argsort(-rank, kind="stable")
         keep, give_up = order[: len(picked) - len(repeats)], order[len(picked) - len(repeats) :]
         return [picked[i] for i in keep], repeats, [priorities[i] for i in (*keep, *give_up)]
 

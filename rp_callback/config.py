@@ -125,8 +125,8 @@ class FeedbackConfig:
     # are asked whatever their variance, each at the first gate that sees it (within the schedule): a run's
     # first goal reached (or first fall) is where the model cannot extrapolate to. Four rooms: of 21 runs that
     # labelled no goal window, 20 ended at success 0 (RESULTS.md study 12); with 3, nearly every run labels two
-    # or more, but success moves only within five seeds' spread, up or down (study 13). A resumed run counts
-    # them afresh; 0: none
+    # or more, but success moves both ways, unsettled at five seeds (study 13). terminal_fraction's picks
+    # count toward these. A resumed run counts them afresh; 0: none
     repeat_fraction: float = 0.0  # share of the windows asked that re-show one this run has labelled (drawn
     # uniformly, never one still waiting for a score), scored again to measure test-retest and inter-labeller
     # agreement (rp_callback.repeats); repeats count against label_budget

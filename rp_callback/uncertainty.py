@@ -15,6 +15,8 @@ class GateDecision:
 
     picked: np.ndarray  # (n_picked,) indices into the candidates, most uncertain first
     threshold: float  # variance of the least uncertain window picked by variance (NaN if none)
+    forced: int = 0  # how many of the first picks were taken for ending their episode (terminal_first or
+    # terminal_fraction), whatever their variance: the caller must queue them, not trade them for repeats
 
 
 class UncertaintyGate:
@@ -34,7 +36,8 @@ class UncertaintyGate:
     is wrongly sure about. Before all of these, ``terminal_fraction`` of the picks (at least one) go to the
     candidates whose last step ended their episode by termination (``terminal``), most uncertain first; and
     until ``terminal_first`` such windows have been asked, every one a gate sees is (within what the schedule
-    allows at that gate).
+    allows at that gate, in threshold mode too: whatever their variance). The windows ``terminal_fraction``
+    takes count toward ``terminal_first``'s.
     """
 
     def __init__(self, config: FeedbackConfig, rng: np.random.Generator) -> None:
@@ -65,20 +68,23 @@ class UncertaintyGate:
     ) -> GateDecision:
         """Picks candidates to queue; ``variances`` (and ``returns``, the ensemble-mean predicted return, needed
         when ``return_fraction`` > 0; ``terminal``, bool, which candidates end their episode by termination,
-        used when ``terminal_fraction`` > 0) are (N,) and finite. Updates the count of labels asked."""
+        used when ``terminal_fraction`` or ``terminal_first`` > 0) are (N,) and finite. Updates the count of
+        labels asked."""
         n = len(variances)
         room = max(0, self.allowed(step, total_steps) - self.asked)
         if n == 0 or room == 0:
             return GateDecision(np.zeros(0, dtype=np.int64), float("nan"))
         order = np.argsort(-variances, kind="stable")
+        owed = max(0, self.config.terminal_first - self.terminal_asked) if terminal is not None else 0
         if self.config.gate == "threshold":
             eligible = int((variances > self.config.threshold).sum())
-            k = min(room, eligible)
+            # the owed terminal windows are asked whatever their variance, so they widen the pick
+            k = min(room, max(eligible, min(owed, int(np.sum(terminal))) if owed else 0))
         else:
             k = min(room, n)
         first = order[:0]
         n_end = max(1, int(round(k * self.config.terminal_fraction))) if self.config.terminal_fraction else 0
-        n_end = max(n_end, min(k, self.config.terminal_first - self.terminal_asked))
+        n_end = max(n_end, min(k, owed))
         if n_end > 0 and k and terminal is not None:
             ends = order[np.asarray(terminal, dtype=bool)[order]]  # most uncertain first
             first = ends[:n_end]
@@ -103,4 +109,4 @@ class UncertaintyGate:
         picked = np.concatenate([first, by_var, by_return, uniform]).astype(np.int64)
         self.asked += len(picked)
         threshold = float(variances[by_var[-1]]) if len(by_var) else float("nan")
-        return GateDecision(picked, threshold)
+        return GateDecision(picked, threshold, forced=len(first))

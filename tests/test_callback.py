@@ -257,7 +257,20 @@ def test_terminal_share_queues_first_the_windows_whose_episode_terminated(tmp_pa
     assert terminated == sum(min(k, n) for k, n in gates)  # every gate took them first, as many as it could
 
 
-def test_terminal_first_queues_the_first_windows_whose_episode_terminated(tmp_path):
+def test_terminal_first_queues_the_first_windows_whose_episode_terminated(tmp_path, monkeypatch):
+    """The first three windows that end their episode by termination are queued, at the top of their batch,
+    and never traded for the repeats that repeat_fraction shows again."""
+    forced = []  # the windows each gate took for ending their episode, and the priorities they were queued at
+    with_repeats = TrajectoryFeedbackCallback._with_repeats
+
+    def recording(self, picked, priorities, n_forced=0):
+        top = max(priorities, default=0.0)
+        forced.extend(
+            (w.digest(), p == top) for w, p in zip(picked[:n_forced], priorities[:n_forced], strict=True)
+        )
+        return with_repeats(self, picked, priorities, n_forced)
+
+    monkeypatch.setattr(TrajectoryFeedbackCallback, "_with_repeats", recording)
     env = make_vec_env(lambda: EndsPastHalf(horizon=30), n_envs=2, seed=0)
     model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)
     fb = TrajectoryFeedbackCallback(
@@ -266,14 +279,19 @@ def test_terminal_first_queues_the_first_windows_whose_episode_terminated(tmp_pa
         window_len=5,
         label_budget=24,
         budget_horizon=1.0,
+        uniform_fraction=0.0,
         terminal_first=3,
+        repeat_fraction=0.5,
+        repeat_min_delay=0,
         background_fit=False,
     )
     model.learn(64 * 2 * 6, callback=fb)
     queue = FeedbackQueue(tmp_path / "q.sqlite")
-    windows = [w for _, w in queue.labelled(fb.run_id)] + [w for _, w in queue.pending(fb.run_id)]
-    terminated = sum(bool(w.episode_end and w.next_obs[w.mask][-1, 0] > 0.5) for w in windows)
-    assert fb.gate.terminal_asked == 3 and terminated >= 3
+    queued = {w.digest() for _, w in queue.labelled(fb.run_id)} | {
+        w.digest() for _, w in queue.pending(fb.run_id)
+    }
+    assert fb.gate.terminal_asked == 3 and len(forced) == 3 and fb.figures.get("repeats_queued", 0) > 0
+    assert all(d in queued for d, _ in forced) and all(top for _, top in forced)
 
 
 def test_potential_discount_is_refused_where_it_does_not_apply(tmp_path):

@@ -87,9 +87,22 @@ def test_the_first_terminal_windows_are_asked_whatever_their_variance_then_no_mo
     d = gate.select(var, 0, 1000, terminal=terminal)
     assert d.picked[:3].tolist() == [99, 98, 97] and gate.terminal_asked == 3
     # never beyond what the schedule allows at that gate
-    two = FeedbackConfig(label_budget=1, initial_fraction=1.0, uniform_fraction=0.0, terminal_first=3)
-    d = UncertaintyGate(two, np.random.default_rng(0)).select(var, 0, 1000, terminal=terminal)
-    assert d.picked.tolist() == [7]
+    one = FeedbackConfig(label_budget=1, initial_fraction=1.0, uniform_fraction=0.0, terminal_first=3)
+    d = UncertaintyGate(one, np.random.default_rng(0)).select(var, 0, 1000, terminal=terminal)
+    assert d.picked.tolist() == [7] and d.forced == 1
+    # threshold mode: asked whatever their variance, even when no window is above the threshold
+    low = FeedbackConfig(
+        gate="threshold", threshold=1e9, label_budget=50, uniform_fraction=0.0, terminal_first=3
+    )
+    d = UncertaintyGate(low, np.random.default_rng(0)).select(var, 0, 1000, terminal=terminal)
+    assert d.picked.tolist() == [7, 3] and d.forced == 2
+    # terminal_fraction's picks count toward terminal_first's
+    both = FeedbackConfig(
+        label_budget=40, initial_fraction=1.0, uniform_fraction=0.0, terminal_fraction=0.25, terminal_first=1
+    )
+    gate = UncertaintyGate(both, np.random.default_rng(0))
+    d = gate.select(var, 0, 1000, terminal=terminal)
+    assert d.picked[:2].tolist() == [7, 3] and d.forced == 2 and gate.terminal_asked == 2
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="terminal_first"):
             FeedbackConfig(terminal_first=bad)

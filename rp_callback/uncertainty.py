@@ -79,7 +79,8 @@ class UncertaintyGate:
         if self.config.gate == "threshold":
             eligible = int((variances > self.config.threshold).sum())
             # the owed terminal windows are asked whatever their variance, so they widen the pick
-            k = min(room, max(eligible, min(owed, int(np.sum(terminal))) if owed else 0))
+            ends_here = int(np.sum(terminal)) if terminal is not None else 0
+            k = min(room, max(eligible, min(owed, ends_here)))
         else:
             k = min(room, n)
         first = order[:0]

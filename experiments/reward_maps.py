@@ -66,6 +66,29 @@ def peak_distance(model: RewardModel, env: FourRoomsEnv) -> int:
     return int(env.dist[at])
 
 
+def local_maxima(model: RewardModel, env: FourRoomsEnv) -> list[tuple[int, int]]:
+    """The free cells other than the goal where the model's Phi is at least that of every free neighbour.
+
+    The true potential (minus the BFS distance) has none: every other cell has a neighbour one step closer.
+    A learned one that rises toward the goal as the crow flies has them beside walls that face the goal's side,
+    and an agent that climbs Phi can stop there even when the highest Phi is at the goal.
+    """
+    phi = potential_map(model, env)
+    out = []
+    rows, cols = phi.shape
+    for r, c in zip(*np.nonzero(~np.isnan(phi)), strict=True):
+        if (r, c) == tuple(env.goal):
+            continue
+        near = [
+            phi[r + dr, c + dc]
+            for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1))
+            if 0 <= r + dr < rows and 0 <= c + dc < cols and not np.isnan(phi[r + dr, c + dc])
+        ]
+        if near and phi[r, c] >= max(near):
+            out.append((int(r), int(c)))
+    return out
+
+
 def run(a: MapArgs) -> dict[str, Any]:
     torch.set_num_threads(1)
     env = FourRoomsEnv(layout=a.layout)

@@ -191,6 +191,20 @@ def test_peak_distance_is_how_far_from_the_goal_phi_is_highest(monkeypatch):
     assert reward_maps.peak_distance(None, env) == 3
 
 
+def test_local_maxima_are_the_cells_no_neighbour_beats_and_the_true_potential_has_none(monkeypatch):
+    from experiments import reward_maps
+    from experiments.envs import FourRoomsEnv
+
+    env = FourRoomsEnv()
+    truth = np.where(env.walls, np.nan, -env.dist.astype(float))
+    monkeypatch.setattr(reward_maps, "potential_map", lambda model, env: truth)
+    assert reward_maps.local_maxima(None, env) == []
+    bump = truth.copy()
+    bump[15, 28] = -1.0  # below the goal room's wall: higher than its neighbours, lower than the goal
+    monkeypatch.setattr(reward_maps, "potential_map", lambda model, env: bump)
+    assert reward_maps.local_maxima(None, env) == [(15, 28)]
+
+
 def test_goal_labels_counts_the_labelled_windows_that_end_at_the_goal(tmp_path):
     from experiments.envs import SIZE, FourRoomsEnv
     from experiments.four_rooms import Args

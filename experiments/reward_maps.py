@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from experiments.cli import parse_args
-from experiments.envs import FourRoomsEnv, random_walk_windows
+from experiments.envs import MOVES, FourRoomsEnv, random_walk_windows
 from experiments.outputs import write_json
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig
@@ -81,7 +81,7 @@ def local_maxima(model: RewardModel, env: FourRoomsEnv) -> list[tuple[int, int]]
             continue
         near = [
             phi[r + dr, c + dc]
-            for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1))
+            for dr, dc in MOVES
             if 0 <= r + dr < rows and 0 <= c + dc < cols and not np.isnan(phi[r + dr, c + dc])
         ]
         if near and phi[r, c] >= max(near):

@@ -615,6 +615,10 @@ class TrajectoryFeedbackCallback(BaseCallback):
             r_hat[bad] = 0.0
         return r_hat
 
+    def _progress(self) -> float:
+        """The share of the run's transitions done so far."""
+        return self.num_timesteps / max(1, self.total_timesteps)
+
     def fade(self) -> float:
         """The share of ``reward_scale`` the learned reward is paid at now: 1, falling linearly to 0 over the
         last ``reward_fade`` of the run. A rollout is shaped at its end, so it is paid the share of that moment
@@ -622,7 +626,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
         fade = self.config.reward_fade
         if not fade:
             return 1.0
-        left = 1.0 - self.num_timesteps / max(1, getattr(self, "total_timesteps", 1))
+        left = 1.0 - self._progress()
         return float(min(1.0, max(0.0, left / fade)))
 
     def _shape_rollout(self, recompute: bool) -> None:
@@ -645,7 +649,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             else np.zeros(len(obs), dtype=np.float32)
         )
         if bonus is not None:
-            extra = bonus(next_obs, self.num_timesteps / max(1, self.total_timesteps))
+            extra = bonus(next_obs, self._progress())
             self.logger.record("feedback/explore_bonus", 0.0 if extra is None else float(extra.mean()))
             if extra is not None:
                 r_hat += self.config.reward_scale * extra

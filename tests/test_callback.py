@@ -225,6 +225,26 @@ def test_reward_fade_is_refused_off_policy_and_outside_zero_to_one(tmp_path):
         sac.learn(10, callback=fb)
 
 
+def _run_ending_past_half(tmp_path, **options):
+    """PPO on EndsPastHalf (terminated past x = 0.5, truncated at 30 steps) with a 24-label budget spent over
+    the whole run and no uniform picks; returns the callback and every window its run queued."""
+    env = make_vec_env(lambda: EndsPastHalf(horizon=30), n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("discrete", -5, 0),
+        window_len=5,
+        label_budget=24,
+        budget_horizon=1.0,
+        uniform_fraction=0.0,
+        background_fit=False,
+        **options,
+    )
+    model.learn(64 * 2 * 6, callback=fb)
+    queue = FeedbackQueue(tmp_path / "q.sqlite")
+    return fb, [w for _, w in queue.labelled(fb.run_id)] + [w for _, w in queue.pending(fb.run_id)]
+
+
 def test_terminal_share_queues_first_the_windows_whose_episode_terminated(tmp_path, monkeypatch):
     gates = []  # per gate: how many picks, and how many candidates had terminated their episode
     select = UncertaintyGate.select
@@ -235,21 +255,7 @@ def test_terminal_share_queues_first_the_windows_whose_episode_terminated(tmp_pa
         return decision
 
     monkeypatch.setattr(UncertaintyGate, "select", recording)
-    env = make_vec_env(lambda: EndsPastHalf(horizon=30), n_envs=2, seed=0)
-    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite",
-        scorer=SimulatedScorer("discrete", -5, 0),
-        window_len=5,
-        label_budget=24,
-        budget_horizon=1.0,
-        uniform_fraction=0.0,
-        terminal_fraction=1.0,
-        background_fit=False,
-    )
-    model.learn(64 * 2 * 6, callback=fb)
-    queue = FeedbackQueue(tmp_path / "q.sqlite")
-    windows = [w for _, w in queue.labelled(fb.run_id)] + [w for _, w in queue.pending(fb.run_id)]
+    fb, windows = _run_ending_past_half(tmp_path, terminal_fraction=1.0)
     # EndsPastHalf terminates past x = 0.5 (the observation's first entry) and is truncated at 30 steps
     terminated = sum(bool(w.episode_end and w.next_obs[w.mask][-1, 0] > 0.5) for w in windows)
     assert len(windows) == 24 and sum(k for k, _ in gates) == 24
@@ -271,25 +277,8 @@ def test_terminal_first_queues_the_first_windows_whose_episode_terminated(tmp_pa
         return with_repeats(self, picked, priorities, n_forced)
 
     monkeypatch.setattr(TrajectoryFeedbackCallback, "_with_repeats", recording)
-    env = make_vec_env(lambda: EndsPastHalf(horizon=30), n_envs=2, seed=0)
-    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite",
-        scorer=SimulatedScorer("discrete", -5, 0),
-        window_len=5,
-        label_budget=24,
-        budget_horizon=1.0,
-        uniform_fraction=0.0,
-        terminal_first=3,
-        repeat_fraction=0.5,
-        repeat_min_delay=0,
-        background_fit=False,
-    )
-    model.learn(64 * 2 * 6, callback=fb)
-    queue = FeedbackQueue(tmp_path / "q.sqlite")
-    queued = {w.digest() for _, w in queue.labelled(fb.run_id)} | {
-        w.digest() for _, w in queue.pending(fb.run_id)
-    }
+    fb, windows = _run_ending_past_half(tmp_path, terminal_first=3, repeat_fraction=0.5, repeat_min_delay=0)
+    queued = {w.digest() for w in windows}
     assert fb.gate.terminal_asked == 3 and len(forced) == 3 and fb.figures.get("repeats_queued", 0) > 0
     assert all(d in queued for d, _ in forced) and all(top for _, top in forced)
 

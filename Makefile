@@ -14,7 +14,7 @@ PYTEST_ARGS ?=
 # the tests took 11.7-12.6 min with three against 16.7 with two (two runs and one).
 TEST_WORKERS ?= 3
 
-.PHONY: demo test lint bench docs venv clean
+.PHONY: demo test test-slow lint bench docs venv clean
 
 venv: $(VENV)/.installed
 
@@ -32,9 +32,14 @@ $(VENV)/.installed: pyproject.toml
 demo: venv
 	$(PY) -m experiments.demo --scorer $(SCORER) $(if $(STEPS),--steps $(STEPS)) --budget $(BUDGET) --seed $(SEED) --port $(PORT)
 
-# The 20 slowest tests are listed at the end, so a CI log says where the suite's time goes.
+# The 20 slowest tests are listed at the end, so a CI log says where the suite's time goes. `make test` is
+# the suite without the end-to-end tests marked slow; `make test-slow` runs those (the trainer killed at every
+# crash point, 16 labellers under load, trainer and page as two processes, SAC on Hopper). .ci/run runs both.
 test: venv
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --durations=20 $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --durations=20 -m "not slow" $(PYTEST_ARGS)
+
+test-slow: venv
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --durations=20 -m slow $(PYTEST_ARGS)
 
 lint: venv
 	$(PY) -m ruff check rp_callback labeller webui experiments benchmarks tools tests

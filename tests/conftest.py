@@ -14,8 +14,8 @@ import experiments  # noqa: F401  (registers FourRooms-v0)
 
 torch.set_num_threads(1)
 
-# The longest tests (minutes each) start first, so that with the suite split over workers (``make test``
-# runs ``pytest -n 2``) none of them begins last and runs on alone while the other worker idles.
+# The longest tests (minutes each) start first, so that with the suite split over workers (``make test-slow``
+# runs them on ``TEST_WORKERS``) none of them begins last and runs on alone while the others idle.
 FIRST = ("test_reliability.py",)
 
 

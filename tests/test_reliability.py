@@ -4,7 +4,7 @@ PostgreSQL server, with fewer kills and a shorter load than the benchmark's (few
 suite's time.
 
 Slow (about five minutes together, the longest tests of the suite, so ``conftest.py`` starts them first):
-deselect with ``-m 'not slow'``; ``.ci/run`` runs them.
+``make test-slow`` runs them, ``make test`` leaves them out, ``.ci/run`` runs both.
 """
 
 import pytest

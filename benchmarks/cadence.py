@@ -39,6 +39,7 @@ VARIANTS: dict[str, dict[str, Any] | None] = {
     "inline": {"background_fit": False},  # every fit in the trainer's process
     "growth": {"retrain_growth": 0.2},  # a refit once the label set has grown by a fifth as well
     "overlap": {"fit_overlap": 1},  # each fit joined a rollout later, so it has two rollouts to finish in
+    "caller-threads": {"fit_threads": 0},  # fits on the trainer's torch thread count (the default is 1)
     # a frozen reward model (fit beforehand on 200 scored random-walk windows, loaded from its file as a user
     # would) with the gate queueing windows that nobody scores
     "frozen": {"train_reward_model": True, "retrain_every": 10**9},

@@ -46,6 +46,10 @@ class RewardNetConfig:
         0.0  # an epoch improves only if it lowers the best validation loss by this share
     )
     min_updates_per_epoch: int = 10  # minibatch updates per epoch, however few the windows
+    fit_threads: int = 1  # torch threads of each fit, in the fit worker and inline alike (the caller's count
+    # is restored after it): the same bits wherever a fit runs, and a fit worker that takes one core beside
+    # the agent's threads, not as many as the agent has (docs/performance.md: "torch's own thread count");
+    # 0: the caller's count
     val_fraction: float = 0.2  # held-out share of the labelled windows (none below 10 windows)
     bootstrap: bool = True  # resample each member's training split with replacement
     reinit: bool = False  # re-initialise the members before every fit instead of warm-starting
@@ -89,6 +93,8 @@ class RewardNetConfig:
             )
         if self.trunk not in ("auto", "mlp", "cnn"):
             raise ValueError(f"trunk must be 'auto', 'mlp' or 'cnn', got {self.trunk!r}")
+        if self.fit_threads < 0:
+            raise ValueError(f"fit_threads must be >= 0 (0: the caller's torch thread count), got {self.fit_threads}")
         if self.ensemble_size < 1:
             raise ValueError(f"ensemble_size must be >= 1, got {self.ensemble_size}")
         if not 0.0 <= self.val_fraction < 1.0:

@@ -45,7 +45,29 @@ def fit_reward_model(
     Returns:
         ``train_loss`` and ``val_loss`` (MSE in label units^2; val is NaN without a held-out split), ``epochs``,
         ``n_train``, ``n_val``, ``seconds``.
+
+    The fit runs on ``config.fit_threads`` torch threads (0: the caller's), set for the fit and restored
+    after it, so a fit gives the same bits in the fit worker and inline, whatever threads the agent uses.
     """
+    threads, before = model.config.fit_threads or torch.get_num_threads(), torch.get_num_threads()
+    if threads != before:
+        torch.set_num_threads(threads)
+    try:
+        return _fit(model, batch, targets, rng, held_out, labellers)
+    finally:
+        if threads != before:
+            torch.set_num_threads(before)
+
+
+def _fit(
+    model: RewardModel,
+    batch: dict[str, np.ndarray],
+    targets: np.ndarray,
+    rng: np.random.Generator,
+    held_out: np.ndarray | None,
+    labellers: Sequence[str] | None,
+) -> dict[str, float]:
+    """``fit_reward_model`` on the thread count it set."""
     t0 = time.perf_counter()
     cfg = model.config
     n = len(targets)

@@ -182,6 +182,26 @@ def test_the_written_out_adam_is_torchs(weight_decay):
         opt.step()
 
 
+def test_a_fit_runs_on_fit_threads_and_gives_the_caller_its_thread_count_back(monkeypatch):
+    import rp_callback.trainer as trainer
+
+    seen = []
+    fit = trainer._fit
+    monkeypatch.setattr(trainer, "_fit", lambda *a: seen.append(torch.get_num_threads()) or fit(*a))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        for threads in (1, 0):  # 0: the caller's
+            model, batch, y = _setup("four_rooms", "potential", {"fit_threads": threads}, 20)
+            fit_reward_model(model, batch, y, np.random.default_rng(0))
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [1, 2]
+    with pytest.raises(ValueError, match="fit_threads"):
+        RewardNetConfig(fit_threads=-1)
+
+
 def test_a_fit_gives_the_parameters_their_own_storage_back():
     model, batch, y = _setup("four_rooms", "potential", {}, 40)
     before = [p.data_ptr() for p in model.parameters()]

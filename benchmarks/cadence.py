@@ -205,7 +205,7 @@ def format_report(r: dict[str, Any]) -> str:
 
     lines = [
         f"{r['steps']} transitions, {r['label_budget']} labels, {r['rounds']} rounds, each run a fresh process",
-        cadence_table([r]),
+        cadence_table([r], ["this one"]),
     ]
     for v in r["ratios"]:
         if not fit_rows(r["runs"][v]):

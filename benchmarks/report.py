@@ -18,6 +18,7 @@ import argparse
 import json
 import math
 import statistics
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -546,31 +547,41 @@ def reliability_table(r: dict[str, Any]) -> str:
 
 
 # Whole runs at the studies' cadence (``benchmarks.cadence``): the retraining variants, and the frozen model.
-CADENCE = ("cadence.json", "cadence_overlap.json")  # the default variants; fit_overlap=1, a run of its own
+# cadence.json: the default variants; cadence_overlap.json: the defaults and fit_overlap=1 in one rotation;
+# cadence_threads0.json: the defaults with torch's own thread count (a script that never sets it)
+CADENCE = ("cadence.json", "cadence_overlap.json", "cadence_threads0.json")
 CADENCE_TITLES = {
     "callback": "retraining, the library's defaults",
     "growth": "retraining, `retrain_growth=0.2`",
     "inline": "retraining, every fit inline",
     "overlap": "retraining, `fit_overlap=1`",
     "frozen": "frozen RP + gate",
+    "caller-threads": "retraining, fits on the trainer's threads (`fit_threads=0`)",
 }
 
 
-def cadence_table(results: list[dict[str, Any]]) -> str:
-    """Each variant's whole-run ratio to plain PPO (``benchmarks.cadence``'s files, ``CADENCE``)."""
+def cadence_table(results: list[dict[str, Any]], names: Sequence[str] = CADENCE) -> str:
+    """Each variant's whole-run ratio to plain PPO (``benchmarks.cadence``'s files, ``CADENCE``; ``names``:
+    what the rotation column calls each of ``results``)."""
     rows = []
-    for r in results:
+    for name, r in zip(names, results, strict=False):
+        name = f"`{name}`" if name.endswith(".json") else name
         plain = statistics.median(p["process_s"] for p in r["runs"]["plain"])
+        threads = r["threads"] or "torch's own"
         for v, row in r["ratios"].items():
             a, b = row["process_s"], row["learn_s"]
             rows.append(
-                f"| {CADENCE_TITLES.get(v, v)} | {_r(a['median'])} ({a['range'][0]:.2f}-{a['range'][1]:.2f}) "
+                f"| {CADENCE_TITLES.get(v, v)} | {name} | {threads} "
+                f"| {_r(a['median'])} ({a['range'][0]:.2f}-{a['range'][1]:.2f}) "
                 f"| {_r(b['median'])} ({b['range'][0]:.2f}-{b['range'][1]:.2f}) | {r['rounds']} | {plain:.0f} s |"
             )
-    head = "| variant | whole process over plain's (median, range) | `learn()` alone | rounds | plain PPO's process |"
+    head = (
+        "| variant | rotation (file) | torch threads | whole process over plain's (median, range) "
+        "| `learn()` alone | rounds | plain PPO's process |"
+    )
     dropped = [f"{v}: {why}" for r in results for v, why in r.get("dropped", {}).items()]
-    notes = ["", "Left out of this file: " + "; ".join(dropped)] if dropped else []
-    return "\n".join([head, "|---|---|---|---|---|", *rows, *notes])
+    notes = ["", "Left out of `cadence.json`: " + "; ".join(dropped)] if dropped else []
+    return "\n".join([head, "|---|---|---|---|---|---|---|", *rows, *notes])
 
 
 def cadence_fits_table(r: dict[str, Any], variant: str = "callback") -> str:
@@ -605,6 +616,7 @@ def cadence_values(r: dict[str, Any]) -> dict[str, Any]:
         out[f"cadence_{v}_verdict"] = _verdict(float(f"{_r(a['median'])}"), goal)
         out[f"cadence_{v}_start_s"] = med(v, lambda x: x["process_s"] - x["learn_s"])
         out[f"cadence_{v}_own_s"] = med(v, lambda x: x["callback_own_s"])
+        out[f"cadence_{v}_success"] = med(v, lambda x: x["success"])  # the same run every round: the seed
         out[f"cadence_{v}_own_share"] = out[f"cadence_{v}_own_s"] / med("plain", lambda x: x["learn_s"])
         if r["runs"][v][0]["fits"]:
             fits = fit_rows(r["runs"][v])
@@ -660,14 +672,19 @@ def image_values(results: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def image_results() -> list[dict[str, Any]]:
-    """The committed ``benchmarks.image_bench`` outputs, in ``IMAGE``'s order, up to the first missing."""
+def _committed(files: tuple[str, ...]) -> list[dict[str, Any]]:
+    """The committed benchmark outputs ``files``, in their order, up to the first missing."""
     out = []
-    for f in IMAGE:
+    for f in files:
         if not (RESULTS / f).is_file():
             break
         out.append(json.loads((RESULTS / f).read_text()))
     return out
+
+
+def image_results() -> list[dict[str, Any]]:
+    """The committed ``benchmarks.image_bench`` outputs (``IMAGE``)."""
+    return _committed(IMAGE)
 
 
 def overlap_learning_values() -> dict[str, Any]:
@@ -692,8 +709,8 @@ def overlap_learning_values() -> dict[str, Any]:
 
 
 def cadence_results() -> list[dict[str, Any]]:
-    """The committed ``benchmarks.cadence`` outputs (``CADENCE``) that exist."""
-    return [json.loads((RESULTS / f).read_text()) for f in CADENCE if (RESULTS / f).is_file()]
+    """The committed ``benchmarks.cadence`` outputs (``CADENCE``)."""
+    return _committed(CADENCE)
 
 
 def tables() -> dict[str, str]:
@@ -724,6 +741,11 @@ def tables() -> dict[str, str]:
     return out
 
 
+def _prefixed(prefix: str, values: dict[str, Any]) -> dict[str, Any]:
+    """``cadence_values`` of another rotation, each name's ``cadence_`` replaced by ``prefix``."""
+    return {k.replace("cadence_", prefix, 1): v for k, v in values.items()}
+
+
 def page_values() -> dict[str, Any]:
     """Every ``{name}`` of the performance template, from the files under ``benchmarks/results/``."""
     c = json.loads((RESULTS / "core.json").read_text())
@@ -733,10 +755,12 @@ def page_values() -> dict[str, Any]:
         **web_values(json.loads((RESULTS / "web.json").read_text())),
         **hopper_render_values(json.loads((RESULTS / "hopper_render.json").read_text())),
         **cadence_values(json.loads((RESULTS / "cadence.json").read_text())),
-        **{  # fit_overlap's own run: its figures as cadence_o_*
-            k.replace("cadence_", "cadence_o_", 1): v
-            for k, v in cadence_values(json.loads((RESULTS / "cadence_overlap.json").read_text())).items()
-        },
+        # the other rotations' figures: fit_overlap's beside the defaults as cadence_o_*, torch's own thread
+        # count as cadence_t_*
+        **_prefixed("cadence_o_", cadence_values(json.loads((RESULTS / "cadence_overlap.json").read_text()))),
+        **_prefixed(
+            "cadence_t_", cadence_values(json.loads((RESULTS / "cadence_threads0.json").read_text()))
+        ),
         **image_values(image_results()),
         **overlap_learning_values(),
     }

@@ -205,6 +205,7 @@ def glance(root: Path = ROOT) -> str:
     hopper_sparse = _load(root, "results/hopper_1m_sparse/results.json")["summary"]["sparse"]
     cadence = _load(root, "benchmarks/results/cadence.json")
     cad = cadence["ratios"]
+    rotation = _load(root, "benchmarks/results/cadence_overlap.json")["ratios"]["callback"]["process_s"]
     kills = _load(root, "benchmarks/results/reliability.json")
     trainer, server = kills["trainer_kills"], kills["server_kills"]
     hopper = ", ".join(
@@ -235,9 +236,9 @@ def glance(root: Path = ROOT) -> str:
   return ({seeds} seeds each); the sparse reward alone {hopper_sparse["fraction_of_dense"]:.2f}.
   `results/hopper_1m_agentreset/results.json` from `{HOPPER_RESET}` per budget B and seed S, merged with
   `--merge`; `results/hopper_1m_sparse/results.json` from `{HOPPER_SPARSE}`.
-- **Cost.** Whole PPO runs of 300K transitions with 200 labels, each a fresh process, in steps/s over
-  plain PPO's: {_r(cad["callback"]["process_s"]["median"])} retraining,
-  {_r(cad["frozen"]["process_s"]["median"])} with a frozen reward model and the gate (medians of
+- **Cost.** Whole PPO runs of 300K transitions with 200 labels, fresh processes, steps/s over plain PPO's:
+  {_r(cad["callback"]["process_s"]["median"])} retraining ({_r(rotation["median"])} in a second rotation, `--variants plain,callback,overlap`),
+  {_r(cad["frozen"]["process_s"]["median"])} with a frozen model and the gate (medians of
   {cadence["rounds"]} rounds). `benchmarks/results/cadence.json` from `python -m benchmarks.cadence`.
 - **Crash safety.** {trainer["kills"]} SIGKILLs of the trainer: {trainer["labels_lost"]} of
   {trainer["labels_submitted"]} labels lost; {server["kills"]} of the web server mid-burst:

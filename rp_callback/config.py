@@ -94,7 +94,9 @@ class RewardNetConfig:
         if self.trunk not in ("auto", "mlp", "cnn"):
             raise ValueError(f"trunk must be 'auto', 'mlp' or 'cnn', got {self.trunk!r}")
         if self.fit_threads < 0:
-            raise ValueError(f"fit_threads must be >= 0 (0: the caller's torch thread count), got {self.fit_threads}")
+            raise ValueError(
+                f"fit_threads must be >= 0 (0: the caller's torch thread count), got {self.fit_threads}"
+            )
         if self.ensemble_size < 1:
             raise ValueError(f"ensemble_size must be >= 1, got {self.ensemble_size}")
         if not 0.0 <= self.val_fraction < 1.0:

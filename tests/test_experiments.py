@@ -415,7 +415,9 @@ def test_the_cadence_benchmark_times_a_run_and_its_fits_and_ratios_each_round_to
     r = cadence.measure(["plain", "callback"], 2, 4096, 4, 0)
     assert calls == ["plain", "callback", "callback", "plain"]
     assert r["ratios"]["callback"]["process_s"]["rounds"] == [0.5, 0.8]
-    assert "| retraining, the library's defaults | 0.650 (0.50-0.80)" in cadence.format_report(r)
+    assert "| retraining, the library's defaults | this one | 1 | 0.650 (0.50-0.80)" in cadence.format_report(
+        r
+    )
 
 
 def test_the_image_benchmark_times_plain_frozen_and_retraining_cnn_runs_and_sizes_their_windows(

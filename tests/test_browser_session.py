@@ -85,7 +85,7 @@ def test_a_whole_session_paces_the_trainer_uses_every_label_and_ends_on_the_fini
         page.wait_for_function(NEW_WINDOW, arg="", timeout=30_000)
         page.wait_for_function(
             "() => document.getElementById('stat-trainer').textContent.startsWith('waiting for your labels, ')",
-            timeout=15_000,
+            timeout=30_000,  # the trainer's first rollout and sync, on a machine the other tests load too
         )
         held_at = trainer.model.num_timesteps
         time.sleep(1.0)

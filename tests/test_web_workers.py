@@ -7,6 +7,8 @@ to run it there too)."""
 from __future__ import annotations
 
 import contextlib
+import os
+import socket
 import subprocess
 import sys
 import time
@@ -23,8 +25,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _free_port() -> int:
-    import socket
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -144,6 +144,51 @@ def test_two_workers_prefetch_the_next_windows_and_store_each_gif_once(tmp_path,
         assert {i: t for i, t in _stamps(queue).items() if i in stamps} == stamps
 
 
+def _sockets(pids: list[int], port: int, state: str) -> dict[int, int]:
+    """How many sockets on local ``port`` in ``state`` each process holds (Linux /proc; "01" established,
+    "0A" listening)."""
+    owner = {}
+    for pid in pids:
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            with contextlib.suppress(OSError):
+                link = os.readlink(f"/proc/{pid}/fd/{fd}")
+                if link.startswith("socket:["):
+                    owner[int(link[8:-1])] = pid
+    counts = dict.fromkeys(pids, 0)
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            fields = line.split()
+            local_port, inode = int(fields[1].rsplit(":", 1)[1], 16), int(fields[9])
+            if local_port == port and fields[3] == state and inode in owner:
+                counts[owner[inode]] += 1
+    return counts
+
+
+@pytest.mark.slow
+def test_labellers_who_connect_at_once_are_spread_over_the_workers(tmp_path):
+    """16 labellers opening the page at the same moment: each worker serves some of them. (On one shared
+    socket, one worker took all 16 connections and the other served nobody.)"""
+    db = tmp_path / "q.sqlite"
+    FeedbackQueue(db).ensure_run("w", env_id="FourRooms-v0")
+    with _two_workers(str(db), tmp_path, "--prefetch", "0") as (url, server):
+        port = int(url.rsplit(":", 1)[1])
+        deadline = time.monotonic() + 60
+        while min(_sockets(_workers(server.pid), port, "0A").values()) < 1:  # each listens on its own
+            assert time.monotonic() < deadline, "a worker does not listen"
+            time.sleep(0.1)
+        sockets = [socket.create_connection(("127.0.0.1", port)) for _ in range(16)]
+        try:
+            for s in sockets:
+                s.sendall(b"GET /api/stats HTTP/1.1\r\nHost: x\r\n\r\n")
+            for s in sockets:
+                assert s.recv(12).startswith(b"HTTP/1.1 200")
+            counts = _sockets(_workers(server.pid), port, "01")
+        finally:
+            for s in sockets:
+                s.close()
+    assert sum(counts.values()) == 16 and min(counts.values()) >= 2, counts
+
+
 def test_the_latency_benchmarks_client_speaks_to_the_real_server(tmp_path):
     """``benchmarks.web_bench.Connection``, the load generator's light HTTP/1.1 client: a labeller's round
     (next window, its GIF, a score) over one kept-alive connection, through ``python -m webui``."""
@@ -182,3 +227,20 @@ def test_the_latency_benchmarks_client_speaks_to_the_real_server(tmp_path):
     assert got["label"][0] == 201 and json.loads(got["label"][2])["score"] == 7
     assert got["again"][0] == 409  # another score for the same window: refused
     assert [(r.score, r.labeller) for r, _ in q.labelled(q.runs()[0].id)] == [(7.0, "ada")]
+
+
+def test_a_workers_socket_shares_its_address_and_sends_without_delay():
+    """Each worker's socket joins the others on one address (``SO_REUSEPORT``) and is a TCP socket by name,
+    so that asyncio turns Nagle's algorithm off on its connections (a two-write response otherwise waited
+    some 40 ms for the client's delayed acknowledgement)."""
+    from webui import workers
+
+    first = workers.bind("127.0.0.1", 0)
+    try:
+        port = first.getsockname()[1]
+        second = workers.bind("127.0.0.1", port)  # the same address, as the next worker binds it
+        assert first.proto == second.proto == socket.IPPROTO_TCP
+        assert first.getsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT) == 1
+        second.close()
+    finally:
+        first.close()

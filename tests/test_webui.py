@@ -381,6 +381,7 @@ def test_the_command_line_states_the_task_and_rubric_for_one_server_or_several_w
     import uvicorn
 
     from webui import __main__ as entry
+    from webui import workers
 
     q = FeedbackQueue(db)
     run = q.ensure_run("rooms", env_id="FourRooms-v0", label_budget=5)
@@ -393,9 +394,16 @@ def test_the_command_line_states_the_task_and_rubric_for_one_server_or_several_w
     assert entry.main([*argv, "--rubric", "10: closer, 1: away"]) == 0
     client = TestClient(served.pop())
     assert _shown(client, run) == (("Reach the goal.", "10: closer, 1: away"),) * 2
+    monkeypatch.setattr(workers.Workers, "run", lambda self: served.append((workers.APP, self.n)) or 0)
     assert entry.main(["--db", str(db), "--workers", "2", "--task", "Reach the goal."]) == 0
-    assert served.pop() == "webui.__main__:worker_app"  # each worker builds its app from the environment
-    worker = TestClient(entry.worker_app())
+    assert served.pop() == ("webui.__main__:worker_app", 2)  # each worker builds its app from the environment
+    import gc
+
+    try:
+        worker = TestClient(entry.worker_app())
+        assert gc.get_freeze_count() > 0  # start-up's objects are left out of later collections
+    finally:
+        gc.unfreeze()
     assert worker.get(f"/api/runs/{run}").json()["task"] == "Reach the goal."
     assert worker.get(f"/api/runs/{run}").json()["rubric"] is None  # no --rubric: the run's own (none)
 

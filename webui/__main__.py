@@ -16,6 +16,7 @@ keeps it out of ``ps``.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import sys
@@ -114,13 +115,23 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
         host=settings.host, port=settings.port, log_level=log_level, access_log=access_log
     )
     if settings.workers == 1:
+        settle()
         uvicorn.run(app, **run)
         return 0
     app.state.queue.engine.dispose()  # each worker opens its own connections
     app.state.queue.fast_engine.dispose()
     os.environ[WORKER_SETTINGS] = worker_settings(settings)  # the token stays out of ps
-    uvicorn.run("webui.__main__:worker_app", factory=True, workers=settings.workers, **run)
-    return 0
+    from webui import workers
+
+    if not workers.supported():  # uvicorn's workers, on one shared socket
+        uvicorn.run(workers.APP, factory=True, workers=settings.workers, **run)
+        return 0
+    options = {"log_level": log_level, "access_log": access_log}
+    try:
+        return workers.Workers(settings.workers, settings.host, settings.port, options).run()
+    except OSError as e:
+        print(f"{prog}: cannot listen on {settings.host}:{settings.port}: {e}", file=sys.stderr)
+        return 2
 
 
 def _plain(settings: Any) -> dict[str, Any]:
@@ -146,7 +157,22 @@ def worker_app() -> Any:
             f"worker_app is started by `python -m webui --workers N`, which sets {WORKER_SETTINGS}"
         )
     given = json.loads(raw)
-    return create_app(Settings(**given["settings"]))
+    app = create_app(Settings(**given["settings"]))
+    settle()
+    return app
+
+
+def settle() -> None:
+    """Collects the garbage of start-up, then leaves every object alive now out of later collections.
+
+    A server process holds some 100,000 objects once its app is built (the web stack, numpy, the renderers).
+    Python's full collections walk them all: about 75 ms on a slow core, during which the process serves
+    nothing; they come every few thousand allocations, so the first burst of labellers, and now and then a
+    later one, waited for one. Frozen (``gc.freeze``), start-up's objects are never walked again; what
+    requests allocate is collected as before.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 def cli(argv: list[str] | None = None) -> int:

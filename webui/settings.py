@@ -79,7 +79,7 @@ class Settings(BaseSettings):
         1,
         ge=1,
         le=64,
-        description="server processes (uvicorn workers); they share the GIF cache in the queue",
+        description="server processes, each listening on its own socket; they share the GIF cache in the queue",
     )
 
     @field_validator("task", "rubric")

@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from labeller.render import NoRendererError
 from rp_callback.queue import AlreadyLabelledError, InvalidScoreError, UnknownRunError, UnknownWindowError
-from webui.deps import GifsDep, PrefetcherDep, QueueDep, RunDep, SettingsDep, WriteLockDep, require_token
+from webui.deps import QueueDep, RunDep, Served, ServedDep, SettingsDep, require_token
 from webui.intro import Intros, RunIntro
 from webui.labellers import run_diagnostics, run_labellers
 from webui.schemas import (
@@ -77,41 +77,44 @@ def _labelled(window_id: int) -> HTTPException:
 
 
 @router.post(
-    "/next", dependencies=[Depends(require_token)], responses={**MALFORMED, **TOKEN}, summary="Next window"
+    "/next",
+    dependencies=[Depends(require_token)],
+    response_model=NextOut,
+    responses={**MALFORMED, **TOKEN},
+    summary="Next window",
 )
-def next_window(
-    body: NextIn,
-    queue: QueueDep,
-    gifs: GifsDep,
-    intros: IntrosDep,
-    settings: SettingsDep,
-    run_id: RunDep,
-    writes: WriteLockDep,
-    prefetcher: PrefetcherDep,
-) -> NextOut:
+async def next_window(body: NextIn, served: ServedDep, run_id: RunDep) -> Response:
     """Leases the most uncertain waiting window to the labeller (or returns the one they already hold).
 
     Its GIF is made first (usually it was, ahead of demand: each lease wakes the prefetcher): a window that
     cannot be shown goes back to the pool (nothing stored changes), is listed in ``unshown`` with the reason,
     and the next one is offered instead.
     """
+    out = await served.call(_lease, body.labeller, served, run_id)
+    # encoded here: returned as a model, FastAPI would validate it a second time first (``response_model``
+    # above still documents it)
+    return Response(out.model_dump_json(), media_type="application/json")
+
+
+def _lease(labeller: str, served: Served, run_id: int | None) -> NextOut:
+    queue, gifs, settings, writes = served.queue, served.gifs, served.settings, served.writes
     unshown: list[Unshown] = []
     for _ in range(MAX_PASSED_OVER):
         with writes:
             window_id = queue.next_window(
-                body.labeller, settings.lease_seconds, run_id=run_id, exclude=list(gifs.failed)
+                labeller, settings.lease_seconds, run_id=run_id, exclude=list(gifs.failed)
             )
         if window_id is None:
             break
-        prefetcher.wake()  # the line moved up by one
+        served.prefetcher.wake()  # the line moved up by one
         try:
             view = gifs.view(window_id)
         except NoRendererError as e:
             with writes:
-                queue.release(window_id, body.labeller)
+                queue.release(window_id, labeller)
             unshown.append(Unshown(id=window_id, detail=str(e)))
             continue
-        intro = _as_stated(intros.run(view.run_id), settings)
+        intro = _as_stated(served.intros.run(view.run_id), settings)
         window = WindowOut(
             **asdict(replace(view, task=intro.task or None)),
             gif_url=f"/api/windows/{window_id}/gif",
@@ -128,10 +131,11 @@ def next_window(
     responses={200: {"content": {"image/gif": {}}, "description": "a looping GIF"}, **NOT_FOUND, **MALFORMED},
     summary="A window's GIF",
 )
-async def window_gif(window_id: WindowId, gifs: GifsDep) -> Response:
+async def window_gif(window_id: WindowId, served: ServedDep) -> Response:
     """The window replayed from its render states: one frame per step, looping; built once, then cached."""
+    gifs = served.gifs
     try:
-        data = gifs.in_memory(window_id) or await run_in_threadpool(gifs.gif, window_id)
+        data = gifs.in_memory(window_id) or await served.call(gifs.gif, window_id)
     except UnknownWindowError as e:
         raise _unknown(window_id) from e
     except NoRendererError as e:
@@ -152,16 +156,19 @@ async def window_gif(window_id: WindowId, gifs: GifsDep) -> Response:
     },
     summary="Score a window",
 )
-def label_window(
-    window_id: WindowId, body: LabelIn, queue: QueueDep, writes: WriteLockDep, response: Response
-) -> LabelOut:
+async def label_window(window_id: WindowId, body: LabelIn, served: ServedDep, response: Response) -> LabelOut:
     """Stores an integer score 1..10 for the window, with the labeller and the seconds they took.
 
     Safe to retry: when a response was lost (the server died after storing the label), sending the same
     score again from the same labeller answers 200 with ``repeated: true`` and stores nothing new.
     """
+    return await served.call(_label, window_id, body, served, response)
+
+
+def _label(window_id: int, body: LabelIn, served: Served, response: Response) -> LabelOut:
+    queue = served.queue
     try:
-        with writes:
+        with served.writes:
             label_id = queue.label(window_id, body.score, body.labeller, body.seconds)
     except UnknownWindowError as e:
         raise _unknown(window_id) from e
@@ -194,16 +201,20 @@ def label_window(
     },
     summary="Skip a window",
 )
-def skip_window(window_id: WindowId, body: SkipIn, queue: QueueDep, writes: WriteLockDep) -> SkipOut:
+async def skip_window(window_id: WindowId, body: SkipIn, served: ServedDep) -> SkipOut:
     """ "Can't tell": sets the window aside; it is not shown again."""
     try:
-        with writes:
-            queue.skip(window_id, body.labeller)
+        await served.call(_skip, window_id, body.labeller, served)
     except UnknownWindowError as e:
         raise _unknown(window_id) from e
     except AlreadyLabelledError as e:
         raise _labelled(window_id) from e
     return SkipOut(window_id=window_id, status="skipped")
+
+
+def _skip(window_id: int, labeller: str, served: Served) -> None:
+    with served.writes:
+        served.queue.skip(window_id, labeller)
 
 
 @router.get("/stats", summary="Progress and RP figures")

@@ -20,10 +20,11 @@ from labeller.renderers import RendererPlugin, RendererRegistry, load_entry_poin
 from rp_callback import __version__
 from rp_callback.queue import FeedbackQueue, QueueUnavailableError
 from webui.api import router
-from webui.deps import SettingsDep, served_run
+from webui.deps import Served, SettingsDep, served_run
 from webui.gifs import GifStore, Prefetcher
 from webui.intro import Intros
 from webui.settings import Settings
+from webui.writes import WriteLock
 
 HERE = Path(__file__).parent
 MAX_BODY_BYTES = 64 * 1024  # a label or a skip is a few dozen bytes
@@ -182,6 +183,7 @@ def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> 
             await run_in_threadpool(app.state.prefetcher.stop)
             queue.engine.dispose()  # close pooled connections, so the WAL is checkpointed on the way out
             queue.fast_engine.dispose()
+            app.state.write_lock.close()
 
     app = FastAPI(
         title="Trajectory feedback labeller",
@@ -195,7 +197,7 @@ def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> 
     app.state.settings = settings
     app.state.queue = queue
     app.state.run_ids = {}
-    app.state.write_lock = threading.Lock()
+    app.state.write_lock = WriteLock(queue.path)
     app.state.gifs = GifStore(
         queue,
         registry,
@@ -211,6 +213,9 @@ def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> 
         settings.prefetch,
         scope=lambda: served_run(settings, queue, app.state.run_ids),
         idle=in_flight.wait_idle,
+    )
+    app.state.served = Served(
+        settings, queue, app.state.gifs, app.state.prefetcher, app.state.intros, app.state.write_lock
     )
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(QueueUnavailableError, _queue_unavailable)

@@ -1,4 +1,5 @@
-"""FastAPI dependencies: the app's queue, GIF store, prefetcher and settings, the run scope, and the token check.
+"""FastAPI dependencies: the app's parts as one (``Served``), its settings and queue, the run scope, and the
+token check.
 
 They are ``async`` because they only read the app's state: FastAPI runs a plain ``def`` dependency in its
 thread pool, one hop per dependency per request, which shows up in latency with many labellers at once.
@@ -8,16 +9,25 @@ from __future__ import annotations
 
 import hmac
 import threading
-from typing import Annotated
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, Header, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
 from rp_callback.queue import FeedbackQueue
 from webui.gifs import GifStore, Prefetcher
+from webui.intro import Intros
 from webui.settings import Settings
+from webui.writes import WriteLock
 
 NO_RUN = 0  # run ids start at 1: a scope that matches nothing (the named run does not exist yet)
+# Threads that do the labelling routes' queue work at once, per process: fewer than the queue's pooled
+# connections (5), so a burst of labellers never opens and closes connections beyond the pool (each new one
+# costs a millisecond and a cold page cache), and two cores are not shared among dozens of busy threads.
+QUEUE_THREADS = 4
+T = TypeVar("T")
 
 
 async def get_settings(request: Request) -> Settings:
@@ -30,30 +40,40 @@ async def get_queue(request: Request) -> FeedbackQueue:
     return request.app.state.queue
 
 
-async def get_gifs(request: Request) -> GifStore:
-    """The app's GIF store."""
-    return request.app.state.gifs
+@dataclass(frozen=True)
+class Served:
+    """Everything a labelling request works with, as one dependency: the routes labellers call every few
+    seconds resolve it once, where one dependency per part cost each request a dependency solve per part."""
+
+    settings: Settings
+    queue: FeedbackQueue
+    gifs: GifStore
+    prefetcher: Prefetcher
+    intros: Intros
+    writes: WriteLock
+    threads: threading.BoundedSemaphore = field(
+        default_factory=lambda: threading.BoundedSemaphore(QUEUE_THREADS)
+    )
+
+    async def call(self, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(*args)`` in the thread pool, as one of at most ``QUEUE_THREADS`` doing queue work at once (a
+        thread semaphore, not an event-loop one: the app may be driven from several loops, as tests do)."""
+
+        def bounded() -> T:
+            with self.threads:
+                return fn(*args)
+
+        return await run_in_threadpool(bounded)
 
 
-async def get_prefetcher(request: Request) -> Prefetcher:
-    """The app's GIF prefetcher (``webui.gifs.Prefetcher``), woken after each lease."""
-    return request.app.state.prefetcher
+async def get_served(request: Request) -> Served:
+    """The app's ``Served`` parts (``create_app``)."""
+    return request.app.state.served
 
 
-async def get_write_lock(request: Request) -> threading.Lock:
-    """The lock the app's writes to the queue take, one at a time.
-
-    SQLite admits one writer and makes the others retry with growing sleeps (the busy timeout), which with
-    many labellers at once left some requests waiting seconds; queueing on a lock in the process is fairer.
-    """
-    return request.app.state.write_lock
-
-
+ServedDep = Annotated[Served, Depends(get_served)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
-WriteLockDep = Annotated[threading.Lock, Depends(get_write_lock)]
 QueueDep = Annotated[FeedbackQueue, Depends(get_queue)]
-GifsDep = Annotated[GifStore, Depends(get_gifs)]
-PrefetcherDep = Annotated[Prefetcher, Depends(get_prefetcher)]
 
 
 def _run_id(queue: FeedbackQueue, name: str) -> int | None:
@@ -73,9 +93,10 @@ def served_run(settings: Settings, queue: FeedbackQueue, known: dict[str, int]) 
     return known[settings.run]
 
 
-async def run_scope(request: Request, settings: SettingsDep, queue: QueueDep) -> int | None:
+async def run_scope(request: Request, served: ServedDep) -> int | None:
     """The run id the app serves (``served_run``); reads the queue only until the run's id is known."""
     known: dict[str, int] = request.app.state.run_ids
+    settings, queue = served.settings, served.queue
     if settings.run is None or settings.run in known:
         return served_run(settings, queue, known)
     return await run_in_threadpool(served_run, settings, queue, known)
@@ -85,10 +106,11 @@ RunDep = Annotated[int | None, Depends(run_scope)]
 
 
 async def require_token(
-    settings: SettingsDep,
+    served: ServedDep,
     x_labeller_token: Annotated[str | None, Header(description="the labeller token, when one is set")] = None,
 ) -> None:
     """Refuses a state-changing request without the right ``X-Labeller-Token`` (when a token is set)."""
+    settings = served.settings
     if settings.token is None:
         return
     expected = settings.token.get_secret_value().encode()

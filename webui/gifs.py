@@ -13,6 +13,7 @@ import random
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any
 
@@ -73,7 +74,7 @@ class GifStore:
         frame_ms: int = 300,
         last_frame_ms: int = 1200,
         memory_items: int = 512,
-        write_lock: threading.Lock | None = None,
+        write_lock: AbstractContextManager[Any] | None = None,
     ) -> None:
         self.queue = queue
         self.renderers = renderers
@@ -84,7 +85,7 @@ class GifStore:
         self._configs: dict[int, dict[str, Any]] = {}
         self._keys: set[str] = set()
         self._lock = threading.Lock()
-        self._write_lock = write_lock or threading.Lock()
+        self._write_lock: AbstractContextManager[Any] = write_lock or threading.Lock()
 
     def key(self, renderer: Renderer) -> str:
         """The cache key of GIFs that ``renderer`` builds with this store's playback."""

@@ -244,3 +244,23 @@ def test_a_workers_socket_shares_its_address_and_sends_without_delay():
         second.close()
     finally:
         first.close()
+
+
+@pytest.mark.slow
+def test_a_worker_that_dies_is_replaced_and_the_page_keeps_serving(tmp_path):
+    db = tmp_path / "q.sqlite"
+    FeedbackQueue(db).ensure_run("w", env_id="FourRooms-v0")
+    with _two_workers(str(db), tmp_path, "--prefetch", "0") as (url, server):
+        first = sorted(_workers(server.pid))
+        os.kill(first[0], 9)
+        deadline = time.monotonic() + 60
+        while True:
+            now = _workers(server.pid)
+            if len(now) == 2 and first[0] not in now:
+                break
+            assert time.monotonic() < deadline, f"workers: {now}"
+            time.sleep(0.2)
+        assert first[1] in now  # the other one was left alone
+        for _ in range(8):  # new connections, over both workers
+            assert httpx.get(f"{url}/api/stats", timeout=10).status_code == 200
+    assert server.returncode is not None

@@ -37,7 +37,7 @@ class WriteLock:
         self._fd: int | None = None
 
     def _file(self) -> int:
-        if self._fd is None:  # opened in the process that takes it (a worker forks after the app is made)
+        if self._fd is None:  # opened on first use: the command's own process builds an app it never serves
             assert self.path is not None
             self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         return self._fd

@@ -90,8 +90,7 @@ def run(db: str | None, n: int, batch: int, pending: int, count: int) -> dict[st
             "bytes_per_window": round(size / n, 1),
             "database_mb": round(size / 2**20, 1),
         }
-        queue.engine.dispose()
-        queue.fast_engine.dispose()
+        queue.dispose()
     result["met"] = {
         "enqueue_per_s": filled["per_s"] >= GOALS["enqueue_per_s"],
         "next_p99_ms": result["next_ms"]["p99"] <= GOALS["next_p99_ms"],

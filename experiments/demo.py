@@ -121,8 +121,7 @@ def _kept(run_dir: Path) -> str:
 
     queue = FeedbackQueue(db, create=False)
     labels = queue.counts()["labels"]
-    queue.engine.dispose()
-    queue.fast_engine.dispose()
+    queue.dispose()
     parts = [f"{labels} labels in {db}"]
     if (run_dir / "rp.pt").exists():
         parts.append(f"the reward model {run_dir / 'rp.pt'}")

@@ -106,7 +106,13 @@ def connection_lost(e: BaseException) -> bool:
     return isinstance(e, OperationalError) or (isinstance(e, DBAPIError) and e.connection_invalidated)
 
 
-def make_engine(db: str | Path, create: bool = True, synchronous: str = "FULL", check: bool = True) -> Engine:
+def make_engine(
+    db: str | Path,
+    create: bool = True,
+    synchronous: str = "FULL",
+    check: bool = True,
+    autocommit: bool = False,
+) -> Engine:
     """Opens (and by default creates) the queue at ``db``; checks it before touching it.
 
     Args:
@@ -117,6 +123,9 @@ def make_engine(db: str | Path, create: bool = True, synchronous: str = "FULL", 
             crash, maybe not a power cut or a server crash: leases, enqueued windows, figures). SQLite's
             ``synchronous``; on a server, ``synchronous_commit`` on or off.
         check: check an existing database first (skip for a second engine on a database already checked).
+        autocommit: on a server, an engine for single statements only: each statement commits by itself,
+            and a connection is lent without a test first (no ``BEGIN``, ``COMMIT`` or ping: one round trip
+            where there were four); its callers retry a lost connection themselves. Ignored for SQLite.
 
     Raises:
         QueueFileError: the directory is not writable, the file is not a SQLite database, it was written by a
@@ -128,7 +137,7 @@ def make_engine(db: str | Path, create: bool = True, synchronous: str = "FULL", 
         raise ValueError(f"synchronous must be 'FULL' or 'NORMAL', got {synchronous!r}")
     where = database(db)
     if isinstance(where, URL):
-        return _server_engine(where, create, synchronous, check)
+        return _server_engine(where, create, synchronous, check, autocommit)
     path = where
     if not path.exists():
         if not create:
@@ -153,11 +162,12 @@ def make_engine(db: str | Path, create: bool = True, synchronous: str = "FULL", 
     return engine
 
 
-def _server_engine(url: URL, create: bool, synchronous: str, check: bool) -> Engine:
+def _server_engine(url: URL, create: bool, synchronous: str, check: bool, autocommit: bool = False) -> Engine:
     """An engine on a database server; its pool tests a connection before lending it (``pool_pre_ping``), so
-    a server restart costs a reconnect, not an error."""
+    a server restart costs a reconnect, not an error (``autocommit``: neither, see ``make_engine``)."""
     shown = url.render_as_string(hide_password=True)
-    engine = create_engine(url, pool_pre_ping=True, connect_args={"connect_timeout": CONNECT_TIMEOUT_S})
+    options: dict[str, Any] = {"isolation_level": "AUTOCOMMIT"} if autocommit else {"pool_pre_ping": True}
+    engine = create_engine(url, connect_args={"connect_timeout": CONNECT_TIMEOUT_S}, **options)
     if synchronous == "NORMAL":
         event.listen(engine, "connect", _commit_without_flush)
     if check:

@@ -13,6 +13,7 @@ import functools
 import io
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, replace
@@ -96,6 +97,7 @@ class WindowMeta:
     gif_key: str | None
     gif_legend: str
     gif_context_frames: int
+    gif: bytes | None = None  # the cached GIF itself, when asked for (``window_meta(with_gif=True)``)
 
 
 @dataclass(frozen=True)
@@ -110,12 +112,15 @@ class ReplayArrays:
     context_states: np.ndarray | None
 
 
-_WINDOW_META = text(
+_META_SQL = (
     "SELECT w.run_id, r.name, w.length, w.lease_expires, w.env_id, r.env_id, w.render_kind, "
-    "w.render_states IS NOT NULL, w.episode_step, w.episode_end, g.key, g.legend, g.context_frames "
+    "w.render_states IS NOT NULL, w.episode_step, w.episode_end, g.key, g.legend, g.context_frames{} "
     "FROM windows AS w JOIN runs AS r ON r.id = w.run_id LEFT JOIN gifs AS g ON g.window_id = w.id "
     "WHERE w.id = :id"
 )
+_WINDOW_META = text(_META_SQL.format(""))
+_WINDOW_META_GIF = text(_META_SQL.format(", g.gif"))  # one read where a lease would make two
+_CACHED_GIF = text("SELECT gif FROM gifs WHERE window_id = :id AND key = :key")
 _REPLAY_ARRAYS = text(
     "SELECT render_states, mask, actions, obs, next_obs, context_states FROM windows WHERE id = :id"
 )
@@ -207,7 +212,17 @@ class FeedbackQueue:
         self.engine: Engine = make_engine(target, create=create)  # labels: on disk before acknowledged
         # Leases, enqueued windows and figures can be redone, so they skip the per-commit disk flush.
         self.fast_engine: Engine = make_engine(target, synchronous="NORMAL", check=False)
+        # The labelling page's single statements (a lease, a window's details, a GIF): on a server, one round
+        # trip each, with no transaction around it (``make_engine``'s ``autocommit``); on SQLite, the engines
+        # above, whose transactions are local calls.
+        self.single_engine: Engine = (
+            make_engine(target, synchronous="NORMAL", check=False, autocommit=True)
+            if self.path is None
+            else self.fast_engine
+        )
+        self._reads = self.engine if self.path is not None else self.single_engine
         self.dialect = self.engine.dialect.name  # "sqlite" or "postgresql"
+        self._lease_statements: dict[tuple[bool, bool], Any] = {}
 
     @property
     def short_name(self) -> str:
@@ -219,6 +234,12 @@ class FeedbackQueue:
 
     def __repr__(self) -> str:
         return f"FeedbackQueue({self.where!r})"
+
+    def dispose(self) -> None:
+        """Closes the pooled connections of every engine (a SQLite file's WAL is checkpointed as the last one
+        closes); the queue opens new ones if used again."""
+        for engine in {id(e): e for e in (self.engine, self.fast_engine, self.single_engine)}.values():
+            engine.dispose()
 
     def _retrying(self, attempt: Callable[[int], T]) -> T:
         """Runs ``attempt(0)``, and on a server ``attempt(1)``, ``attempt(2)``... while the connection is lost,
@@ -497,33 +518,36 @@ class FeedbackQueue:
         whose lease has expired, and not in ``exclude`` (windows the page could not show). A labeller who already holds a live lease gets that window again (a page reload
         does not burn another window).
         """
-        scope, is_open, params = self._lease_scope(run_id, exclude)
+        _, _, params = self._lease_scope(run_id, exclude)
         params.update(exp=params["now"] + lease_seconds, who=labeller)
-        # SQLite runs one writer at a time, so the inner SELECT sees no lease being taken. A server runs them
-        # side by side: each inner SELECT locks the row it picks and passes over rows another is taking.
-        lock = "" if self.path is not None else " FOR UPDATE SKIP LOCKED"
-        with self.fast_engine.begin() as conn:
-            held = conn.execute(
-                self._statement(
-                    f"UPDATE windows SET lease_expires = :exp WHERE id IN (SELECT id FROM windows WHERE status = 'leased' "
-                    f"AND lease_owner = :who AND lease_expires >= :now {scope} ORDER BY priority DESC LIMIT 1{lock}) RETURNING id",
-                    exclude,
-                ),
-                params,
-            ).scalar_one_or_none()
-            if held is not None:
-                return int(held)
-            got = conn.execute(
-                self._statement(
-                    f"UPDATE windows SET status = 'leased', lease_owner = :who, lease_expires = :exp WHERE id IN ("
-                    f"SELECT id FROM {self._open_windows(run_id)} WHERE {is_open} {scope} "
-                    f"ORDER BY priority DESC, id ASC LIMIT 1{lock}) "
-                    "RETURNING id",
-                    exclude,
-                ),
-                params,
-            ).scalar_one_or_none()
+        with self.single_engine.begin() as conn:
+            got = conn.execute(self._lease_statement(run_id, bool(exclude)), params).scalar_one_or_none()
         return None if got is None else int(got)
+
+    def _lease_statement(self, run_id: int | None, exclude: bool) -> Any:
+        """``next_window``'s one statement, built once per scope: the labeller's live lease renewed if they hold
+        one, else the most uncertain open window leased. A statement of its own for each failed every lease a
+        second round trip and a second compile."""
+        key = (run_id is None, exclude)
+        if key not in self._lease_statements:
+            scope, is_open, _ = self._lease_scope(run_id, [0] if exclude else [])
+            # SQLite runs one writer at a time, so the subqueries see no lease being taken. A server runs them
+            # side by side: each subquery locks the row it picks and passes over rows another is taking.
+            lock = "" if self.path is not None else " FOR UPDATE SKIP LOCKED"
+            held = (
+                f"SELECT id FROM windows WHERE status = 'leased' AND lease_owner = :who AND lease_expires >= :now "
+                f"{scope} ORDER BY priority DESC LIMIT 1{lock}"
+            )
+            free = (
+                f"SELECT id FROM {self._open_windows(run_id)} WHERE {is_open} {scope} "
+                f"ORDER BY priority DESC, id ASC LIMIT 1{lock}"
+            )
+            self._lease_statements[key] = self._statement(
+                "UPDATE windows SET status = 'leased', lease_owner = :who, lease_expires = :exp "
+                f"WHERE id = COALESCE(({held}), ({free})) RETURNING id",
+                [0] if exclude else [],
+            )
+        return self._lease_statements[key]
 
     @_reconnecting
     def upcoming(
@@ -546,14 +570,14 @@ class FeedbackQueue:
             f"LEFT JOIN gifs ON gifs.window_id = windows.id WHERE {is_open} {scope} "
             "ORDER BY priority DESC, windows.id ASC LIMIT :n"
         )
-        with self.engine.connect() as conn:
+        with self._reads.connect() as conn:
             rows = conn.execute(self._statement(sql, exclude), {**params, "n": int(n)}).all()
         return [int(i) for i, key in rows if key not in keys]
 
     @_reconnecting
     def release(self, window_id: int, labeller: str) -> None:
         """Gives a window leased to ``labeller`` back to the pool (pending, no lease); any other state is kept."""
-        with self.fast_engine.begin() as conn:
+        with self.single_engine.begin() as conn:
             conn.execute(
                 text(
                     "UPDATE windows SET status = 'pending', lease_owner = NULL, lease_expires = NULL "
@@ -611,7 +635,27 @@ class FeedbackQueue:
         if not labeller or len(labeller) > 200:
             raise ValueError("labeller must be a non-empty name of at most 200 characters")
         now = time.time()  # also the labels' mark: a retry finds them if the lost attempt committed them
+        self._flush_log()
         return self._retrying(lambda attempt: self._label_many(checked, labeller, seconds, now, attempt > 0))
+
+    def _flush_log(self) -> None:
+        """Puts on disk what other writes left in a SQLite file's write-ahead log, before a label's commit.
+
+        Leases, enqueued windows and GIFs commit without a disk flush (``fast_engine``); a label's commit
+        flushes the log, and so flushed all of theirs too, while it held the file's one write lock: the first
+        label after a few hundred GIFs were stored took 30-40 ms, and every lease waited behind it. Flushed
+        here, outside the lock, the commit flushes little more than its own pages.
+        """
+        if self.path is None:
+            return
+        try:
+            fd = os.open(f"{self.path}-wal", os.O_RDONLY)
+        except OSError:
+            return  # no log yet (or the file is gone: the commit says so)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
     def _label_many(
         self, checked: list[tuple[int, float]], labeller: str, seconds: float | None, now: float, retry: bool
@@ -812,13 +856,15 @@ class FeedbackQueue:
 
     # --- what the page draws: window details, arrays and the GIF cache ----------------------------------------
     @_reconnecting
-    def window_meta(self, window_id: int) -> WindowMeta | None:
-        """What the page needs to draw and show the window, with its cached GIF's details; None if no window."""
-        with self.engine.connect() as conn:
-            row = conn.execute(_WINDOW_META, {"id": int(window_id)}).first()
+    def window_meta(self, window_id: int, with_gif: bool = False) -> WindowMeta | None:
+        """What the page needs to draw and show the window, with its cached GIF's details (and, ``with_gif``,
+        the GIF's bytes, whatever its key); None if no window."""
+        with self._reads.connect() as conn:
+            row = conn.execute(_WINDOW_META_GIF if with_gif else _WINDOW_META, {"id": int(window_id)}).first()
         if row is None:
             return None
-        run_id, run, length, lease, w_env, r_env, kind, has, ep_step, ep_end, key, legend, ctx = row
+        run_id, run, length, lease, w_env, r_env, kind, has, ep_step, ep_end, key, legend, ctx = row[:13]
+        gif = row[13] if with_gif else None
         return WindowMeta(
             run_id=int(run_id),
             run=run,
@@ -832,6 +878,7 @@ class FeedbackQueue:
             gif_key=key,
             gif_legend=legend or "",
             gif_context_frames=int(ctx or 0),
+            gif=None if gif is None else bytes(gif),
         )
 
     @_reconnecting
@@ -868,10 +915,8 @@ class FeedbackQueue:
     @_reconnecting
     def cached_gif(self, window_id: int, key: str) -> bytes | None:
         """The window's stored GIF if it was built with ``key`` (renderer and playback), else None."""
-        with self.engine.connect() as conn:
-            gif = conn.execute(
-                select(GifRow.gif).where(GifRow.window_id == int(window_id), GifRow.key == key)
-            ).scalar_one_or_none()
+        with self._reads.connect() as conn:
+            gif = conn.execute(_CACHED_GIF, {"id": int(window_id), "key": key}).scalar_one_or_none()
         return None if gif is None else bytes(gif)
 
     @_reconnecting
@@ -888,7 +933,7 @@ class FeedbackQueue:
         stmt = stmt.on_conflict_do_update(
             index_elements=["window_id"], set_={**values, "created_at": now}, where=col(GifRow.key) != key
         )
-        with self.fast_engine.begin() as conn:
+        with self.single_engine.begin() as conn:
             conn.execute(stmt)
 
 

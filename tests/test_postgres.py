@@ -113,6 +113,19 @@ def test_connections_the_server_dropped_are_replaced_and_the_label_stored(postgr
     assert queue.counts(run)["labels"] == 1
 
 
+def test_the_pages_single_statements_reconnect_when_the_server_dropped_their_connections(postgres):
+    """Their engine lends connections without testing them first; a dropped one costs a retry."""
+    url = postgres.database()
+    queue, run, ids = _fill(url)
+    queue.store_gif(ids[0], "k", b"GIF89a")
+    assert queue.window_meta(ids[0], with_gif=True).gif == b"GIF89a"  # a connection in each pool
+    name = url.rsplit("/", 1)[1]
+    postgres.admin(f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{name}'")
+    assert queue.next_window("ada") == ids[0]
+    assert queue.window_meta(ids[0], with_gif=True).gif == b"GIF89a"
+    assert queue.counts(run)["leased"] == 1
+
+
 def test_a_label_waits_out_a_server_restart_and_is_stored_once(postgres):
     url = postgres.database()
     queue, run, ids = _fill(url)

@@ -230,6 +230,46 @@ def test_labels_commit_with_a_full_sync_and_leases_without(queue):
         assert conn.execute(text(sync)).scalar_one() == leases
 
 
+def test_a_lease_is_one_statement_and_a_windows_details_come_with_its_gif_in_one_read(queue):
+    """The page's hot path: whether the labeller's lease is renewed or a new window leased, one statement;
+    on a server, with no transaction or ping around it."""
+    from sqlalchemy import event, text
+
+    run, _, ids = _fill(queue, 3)
+    statements = []
+    event.listen(queue.single_engine, "before_cursor_execute", lambda *a: statements.append(a[2]))
+    a = queue.next_window("alice")
+    assert queue.next_window("alice") == a == ids[2]  # her own lease, renewed
+    assert queue.next_window("bob", exclude=[ids[1]]) == ids[0]
+    assert len(statements) == 3 and all(s.startswith("UPDATE windows") for s in statements)
+    if queue.path is None:
+        with queue.single_engine.connect() as conn:
+            assert conn.connection.dbapi_connection.autocommit  # no BEGIN, no COMMIT
+            assert conn.execute(text("SHOW synchronous_commit")).scalar_one() == "off"
+    queue.store_gif(ids[1], "k", b"GIF89a")
+    assert queue.window_meta(ids[1], with_gif=True).gif == b"GIF89a"
+    assert queue.window_meta(ids[1]).gif is None and queue.window_meta(ids[1]).gif_key == "k"
+    assert queue.window_meta(ids[0], with_gif=True).gif is None  # none built yet
+    assert queue.window_meta(10_000, with_gif=True) is None
+
+
+def test_a_label_commit_finds_the_log_of_other_writes_already_on_disk(tmp_path, monkeypatch):
+    """Leases, windows and GIFs commit without a flush; the log they leave is flushed before a label's
+    transaction, not inside it (where the file's one write lock is held)."""
+    import os
+
+    queue = FeedbackQueue(tmp_path / "q.sqlite")
+    _, _, ids = _fill(queue, 2)
+    flushed = []
+    real = os.fsync
+    monkeypatch.setattr(
+        os, "fsync", lambda fd: flushed.append(os.readlink(f"/proc/self/fd/{fd}")) or real(fd)
+    )
+    queue.label(ids[0], 5, "ada")
+    assert flushed and flushed[0] == f"{tmp_path / 'q.sqlite'}-wal"
+    assert queue.label_of(ids[0]).score == 5
+
+
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
 def test_processes_opening_a_fresh_file_at_once_all_get_the_schema(tmp_path, backend, request):
     """A trainer and a web server often create the queue at the same moment; neither may fail."""
@@ -366,8 +406,7 @@ def test_a_schema_1_file_gets_each_runs_spent_budget(tmp_path):
     queue = FeedbackQueue(path)
     run = queue.ensure_run("r", label_budget=10)
     queue.enqueue(run, random_four_rooms_windows(4), [0.0] * 4)
-    queue.engine.dispose()
-    queue.fast_engine.dispose()
+    queue.dispose()
     con = sqlite3.connect(path)
     con.execute("ALTER TABLE runs DROP COLUMN asked")  # as schema 1 wrote it
     con.execute("DROP INDEX IF EXISTS ix_windows_digest")  # schema 1 had the column and its index

@@ -181,8 +181,7 @@ def create_app(settings: Settings, renderers: Sequence[RendererPlugin] = ()) -> 
             yield
         finally:
             await run_in_threadpool(app.state.prefetcher.stop)
-            queue.engine.dispose()  # close pooled connections, so the WAL is checkpointed on the way out
-            queue.fast_engine.dispose()
+            queue.dispose()  # close pooled connections, so the WAL is checkpointed on the way out
             app.state.write_lock.close()
 
     app = FastAPI(

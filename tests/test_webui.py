@@ -190,6 +190,32 @@ def test_gif_has_one_frame_per_step_and_is_cached(client, queue):
         assert conn.exec_driver_sql("SELECT COUNT(*) FROM gifs").scalar_one() == 2
 
 
+def test_a_gif_another_worker_built_comes_with_its_window_in_one_read(db, queue, monkeypatch):
+    builder = create_app(Settings(db=db), renderers=[register]).state.gifs
+    other = create_app(Settings(db=db), renderers=[register])  # another worker: nothing in memory
+    built = builder.gif(4)
+
+    def refused(*_args):
+        raise AssertionError("the GIF was read a second time")
+
+    monkeypatch.setattr(other.state.queue, "cached_gif", refused)
+    view = other.state.gifs.view(4)
+    assert view.id == 4 and other.state.gifs.in_memory(4) == built
+
+
+def test_a_worker_is_warmed_before_its_first_labeller_and_nothing_stored_changes(db, queue):
+    from webui.__main__ import warm
+    from webui.deps import QUEUE_THREADS
+
+    app = create_app(Settings(db=db), renderers=[register])
+    before = queue.counts(1)
+    warm(app)
+    assert 1 in app.state.intros._runs  # the live run's introduction, read
+    for engine in (app.state.queue.engine, app.state.queue.fast_engine):
+        assert engine.pool.checkedin() >= QUEUE_THREADS  # connections open, waiting in the pool
+    assert queue.counts(1) == before
+
+
 def test_a_window_without_render_states_gets_the_observation_plot(client, queue):
     w = queue.window(1)
     (wid,) = queue.enqueue(1, [Window(w.obs, w.actions, w.next_obs, w.mask)], [0.0])

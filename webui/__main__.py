@@ -115,11 +115,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m webui") -> int:
         host=settings.host, port=settings.port, log_level=log_level, access_log=access_log
     )
     if settings.workers == 1:
+        warm(app)
         settle()
         uvicorn.run(app, **run)
         return 0
-    app.state.queue.engine.dispose()  # each worker opens its own connections
-    app.state.queue.fast_engine.dispose()
+    app.state.queue.dispose()  # each worker opens its own connections
     os.environ[WORKER_SETTINGS] = worker_settings(settings)  # the token stays out of ps
     from webui import workers
 
@@ -158,8 +158,40 @@ def worker_app() -> Any:
         )
     given = json.loads(raw)
     app = create_app(Settings(**given["settings"]))
+    warm(app)
     settle()
     return app
+
+
+def warm(app: Any) -> None:
+    """Does before the first labeller what a process's first requests would do once: the queue's pooled
+    connections opened, its ORM mappers configured, its reads compiled, each live run's introduction read.
+
+    Cold, a worker's first lease took 70-100 ms (in a trace of 16 labellers asking at once), and every
+    labeller that worker held waited behind it. Read-only: nothing in the queue changes.
+    """
+    import contextlib
+
+    from webui.deps import QUEUE_THREADS
+
+    served = app.state.served
+    queue = served.queue
+    try:
+        for engine in (queue.engine, queue.fast_engine, queue.single_engine):
+            with contextlib.ExitStack() as held:  # opened together, so each thread finds one in the pool
+                for _ in range(QUEUE_THREADS):
+                    held.enter_context(engine.connect())
+        for run in queue.runs():
+            if run.finished_at is None and run.id is not None:
+                served.intros.run(run.id)
+        queue.window_meta(0, with_gif=True)
+        queue.window_meta(0)
+    except Exception as e:  # the first requests do it instead, as they always did
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "warming the queue's connections failed (the first requests will be slower): %s", e
+        )
 
 
 def settle() -> None:

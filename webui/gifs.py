@@ -150,12 +150,12 @@ class GifStore:
         )
 
     def _get(self, window_id: int) -> tuple[WindowMeta, _Built]:
-        meta = self._meta(window_id)
+        with self._lock:
+            built = self._memory.get(window_id)
+        meta = self._meta(window_id, with_gif=built is None)  # a GIF not in memory is read with its window
         failed = self.failed.get(window_id)
         if failed is not None:
             raise NoRendererError(failed)
-        with self._lock:
-            built = self._memory.get(window_id)
         if built is None:
             try:
                 built = self._cached_or_built(window_id, meta)
@@ -173,8 +173,8 @@ class GifStore:
                 while len(self._memory) > self.memory_items:
                     self._memory.popitem(last=False)
 
-    def _meta(self, window_id: int) -> WindowMeta:
-        meta = self.queue.window_meta(window_id)
+    def _meta(self, window_id: int, with_gif: bool = False) -> WindowMeta:
+        meta = self.queue.window_meta(window_id, with_gif=with_gif)
         if meta is None:
             raise UnknownWindowError(f"no window with id {window_id}")
         return meta
@@ -192,8 +192,8 @@ class GifStore:
         key = self.key(renderer)
         with self._lock:
             self._keys.add(key)
-        if meta.gif_key == key:
-            cached = self.queue.cached_gif(window_id, key)  # built by this worker or another
+        if meta.gif_key == key:  # built by this worker or another
+            cached = meta.gif if meta.gif is not None else self.queue.cached_gif(window_id, key)
             if cached is not None:
                 return _Built(cached, meta.gif_legend, meta.gif_context_frames)
         request = self._request(window_id, meta)

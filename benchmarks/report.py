@@ -797,21 +797,26 @@ def web_matrix_table(m: dict[str, Any]) -> str:
         "paced": f"lockstep ({think:g} s)",
         "paced_jittered": f"jittered ({think / 2:g}-{1.5 * think:g} s)",
     }
+
+    def rounds(c: dict[str, Any]) -> str:  # files from before the benchmark kept rounds apart have none
+        r = c.get("next_by_round")
+        return f"{r['first_round_p99']:.0f} / {r['later_rounds_p99']:.0f} ms" if r else "-"
+
     rows = [
         f"| {c['database']} | {c['setting']} | {runs[c['run']]} | {c['next']['median']:.0f} / {c['next']['p99']:.0f} ms | "
-        f"{c['gif']['p99']:.0f} ms | {c['label']['p99']:.0f} ms | {c['gifs_ready_when_leased']:.2f} | "
+        f"{rounds(c)} | {c['gif']['p99']:.0f} ms | {c['label']['p99']:.0f} ms | {c['gifs_ready_when_leased']:.2f} | "
         f"{c['server_cpu_ms_per_request']:.1f} ms | {c['client_cpu_ms_per_request']:.1f} ms |"
         for c in m["cells"]
     ]
     head = (
-        "| database | server | labellers pause | next window p50 / p99 | GIF p99 | label p99 | GIF ready at lease "
-        "| server CPU a request | load generator CPU a request |"
+        "| database | server | labellers pause | next window p50 / p99 | next window p99, first round / later "
+        "| GIF p99 | label p99 | GIF ready at lease | server CPU a request | load generator CPU a request |"
     )
     note = (
         f"{m['cells'][0]['clients']} labellers, {m['machine']['cpus']} cores shared with the load generator, "
         f"{m['when'][:10]}; goal p99 {m['goals_ms']['next_p99']:.0f} ms."
     )
-    return "\n".join([head, "|---|---|---|---|---|---|---|---|---|", *rows, "", note])
+    return "\n".join([head, "|---|---|---|---|---|---|---|---|---|---|", *rows, "", note])
 
 
 def render_postgres(text: str) -> str:

@@ -82,6 +82,21 @@ def summary(ms: list[float]) -> dict[str, float]:
     }
 
 
+def by_round(ms: list[float], rounds: list[int]) -> dict[str, Any]:
+    """The next window's latency round by round (each labeller's n-th request is in round n): the slowest of
+    each round, and the p99 of the first round and of the rest apart (in lockstep, every labeller's first
+    request arrives at once, at a server that has served none)."""
+    a, r = np.asarray(ms), np.asarray(rounds)
+    if not len(a):
+        return {}
+    later = a[r > 0]
+    return {
+        "max_ms": [round(float(a[r == k].max()), 1) for k in range(int(r.max()) + 1) if (r == k).any()],
+        "first_round_p99": round(float(np.percentile(a[r == 0], 99)), 3),
+        "later_rounds_p99": round(float(np.percentile(later, 99)), 3) if len(later) else None,
+    }
+
+
 def bench_gif_build(windows: list[Window], db: Path) -> dict[str, Any]:
     """Render + encode per window (warm), and a first request through the GIF store (with the database)."""
     registry = RendererRegistry()
@@ -226,6 +241,7 @@ async def _labeller(
         t0 = time.perf_counter()
         status, _, body = await client.request("POST", "/api/next", {"labeller": name})
         lat["next"].append(1000 * (time.perf_counter() - t0))
+        lat["next_round"].append(r)
         assert status == 200, body
         window = json.loads(body)["window"]
         if window is None:
@@ -247,7 +263,7 @@ async def _labeller(
 async def _load(
     url: str, clients: int, rounds: int, max_seconds: float, think_s: float, jitter: bool = False
 ) -> dict[str, list[float]]:
-    lat: dict[str, list[float]] = {"next": [], "gif": [], "label": []}
+    lat: dict[str, list[float]] = {"next": [], "gif": [], "label": [], "next_round": []}
     connections = [Connection(url) for _ in range(clients)]  # one each, as each person has a browser
     try:
         stop_at = time.monotonic() + max_seconds
@@ -329,7 +345,9 @@ def bench_latency(
     finally:
         server.terminate()
         server.wait(15)
+    rounds = lat.pop("next_round")
     out: dict[str, Any] = {k: summary(v) for k, v in lat.items() if v}
+    out["next_by_round"] = by_round(lat["next"], rounds)
     out["gifs_ready_when_leased"] = ready_when_leased(queue)
     requests = sum(len(v) for v in lat.values())
     out.update(
@@ -454,7 +472,12 @@ def matrix(a: argparse.Namespace) -> dict[str, Any]:
                         cold=cold,
                     )
                     cells.append({"database": database, "setting": name, "run": kind, **r})
-                    print(f"{database} {name} {kind}: next p99 {r['next']['p99']:.0f} ms", flush=True)
+                    rounds = r["next_by_round"]
+                    print(
+                        f"{database} {name} {kind}: next p99 {r['next']['p99']:.0f} ms (first round "
+                        f"{rounds['first_round_p99']:.0f}, later {rounds['later_rounds_p99']:.0f})",
+                        flush=True,
+                    )
     result = {
         "think_ms": a.think_ms,
         "cells": cells,

@@ -229,6 +229,15 @@ def test_the_latency_benchmarks_client_speaks_to_the_real_server(tmp_path):
     assert [(r.score, r.labeller) for r, _ in q.labelled(q.runs()[0].id)] == [(7.0, "ada")]
 
 
+def test_the_latency_benchmark_reports_the_first_round_apart():
+    from benchmarks.web_bench import by_round
+
+    ms = [90.0, 80.0, 10.0, 12.0, 11.0, 9.0]  # two labellers, three rounds each
+    got = by_round(ms, [0, 0, 1, 1, 2, 2])
+    assert got["max_ms"] == [90.0, 12.0, 11.0]
+    assert 89 < got["first_round_p99"] <= 90 and 11.9 < got["later_rounds_p99"] <= 12
+
+
 def test_a_workers_socket_shares_its_address_and_sends_without_delay():
     """Each worker's socket joins the others on one address (``SO_REUSEPORT``) and is a TCP socket by name,
     so that asyncio turns Nagle's algorithm off on its connections (a two-write response otherwise waited

@@ -255,6 +255,22 @@ def test_a_workers_socket_shares_its_address_and_sends_without_delay():
         first.close()
 
 
+def test_a_second_workers_server_on_a_port_already_served_stops_at_once(tmp_path, capsys):
+    """``SO_REUSEPORT`` would let a second ``--workers`` server of the same user join the first one's port,
+    and the two would split its labellers between two queues; the port's lock refuses it."""
+    from webui import workers
+    from webui.__main__ import main
+
+    held = workers.claim(port := _free_port())  # as a running server's parent holds it
+    try:
+        db = str(tmp_path / "q.sqlite")
+        assert main(["--db", db, "--port", str(port), "--workers", "2"]) == 2
+        assert "another `python -m webui --workers` already serves port" in capsys.readouterr().err
+    finally:
+        os.close(held)
+    os.close(workers.claim(port))  # free again once the first one lets go
+
+
 @pytest.mark.slow
 def test_a_worker_that_dies_is_replaced_and_the_page_keeps_serving(tmp_path):
     db = tmp_path / "q.sqlite"

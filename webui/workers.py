@@ -8,20 +8,30 @@ the kernel spreads new connections over the workers by a hash of each connection
 the option is missing, uvicorn's shared socket is used as before).
 
 The parent keeps the address bound (not listening, so it is never handed a connection) for as long as it
-runs, so a second server on the same port fails at once; it starts the workers, starts a worker again if one
-dies (stopping everything if one cannot start at all), and stops them on SIGINT or SIGTERM.
+runs, so a program that did not set ``SO_REUSEPORT`` cannot take the port; a second ``--workers`` server of
+the same user could (the option lets it join), so the parent also holds a lock file named by the port
+(``claim``) and a second one fails at once. It starts the workers, starts a worker again if one dies
+(stopping everything if one cannot start at all), and stops them on SIGINT or SIGTERM.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import multiprocessing
+import os
 import signal
 import socket
 import sys
+import tempfile
 import time
 from multiprocessing.process import BaseProcess
 from typing import Any
+
+try:
+    import fcntl
+except ImportError:  # not on Windows, where ``supported`` is False and uvicorn's workers run instead
+    fcntl = None  # type: ignore[assignment]
 
 log = logging.getLogger("webui")
 APP = "webui.__main__:worker_app"
@@ -53,6 +63,26 @@ def bind(host: str, port: int) -> socket.socket:
         sock.close()
         raise
     return sock
+
+
+def claim(port: int) -> int:
+    """Takes the lock that says this user's ``--workers`` server serves ``port`` (any address); returns its
+    file descriptor, held until closed or the process ends.
+
+    Raises:
+        OSError: (``EADDRINUSE``) another ``python -m webui --workers`` of this user serves the port.
+    """
+    path = os.path.join(tempfile.gettempdir(), f"trajectory-feedback-webui-{os.getuid()}-{port}.lock")
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise OSError(
+            errno.EADDRINUSE,
+            f"another `python -m webui --workers` already serves port {port}; stop it or pass another --port",
+        ) from None
+    return fd
 
 
 def _worker(host: str, port: int, options: dict[str, Any]) -> None:
@@ -93,6 +123,11 @@ class Workers:
         """Serves until stopped; 0, or 1 when a worker could not start (its error is in the log)."""
         reserved = bind(self.host, self.port)  # fails here, once, when the port is taken
         self.port = int(reserved.getsockname()[1])  # port 0: the one the system chose, for every worker
+        try:
+            claimed = claim(self.port)
+        except OSError:
+            reserved.close()
+            raise
         previous = {s: signal.signal(s, self._stop) for s in (signal.SIGINT, signal.SIGTERM)}
         status = 0
         try:
@@ -122,4 +157,5 @@ class Workers:
             for s, handler in previous.items():
                 signal.signal(s, handler)
             reserved.close()
+            os.close(claimed)
         return status

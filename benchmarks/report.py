@@ -819,10 +819,27 @@ def web_matrix_table(m: dict[str, Any]) -> str:
     return "\n".join([head, "|---|---|---|---|---|---|---|---|---|---|", *rows, "", note])
 
 
+def queue_scale_table(runs: list[dict[str, Any]]) -> str:
+    """Enqueue rate, lease latency and size per window with many windows stored, one row per database
+    (``queue_scale_*.json``, ``python -m benchmarks.queue_scale``)."""
+    names = {"sqlite": "SQLite file", "postgresql": "PostgreSQL, same machine (fsync on)"}
+    rows = [
+        f"| {names.get(r['database'], r['database'])} | {r['enqueue']['windows']:,} | "
+        f"{r['enqueue']['per_s']:,.0f} windows/s | {r['next_ms']['median']:.1f} / {r['next_ms']['p99']:.1f} ms | "
+        f"{r['bytes_per_window'] / 1000:.1f} KB | {r['when'][:10]} |"
+        for r in runs
+    ]
+    head = "| database | windows stored | enqueue | `next_window` p50 / p99 | on disk per window | measured |"
+    return "\n".join([head, "| --- | --- | --- | --- | --- | --- |", *rows])
+
+
 def render_postgres(text: str) -> str:
-    """``docs/postgres.md``'s text with its latency table filled from ``web_matrix.json``."""
+    """``docs/postgres.md``'s text with its latency table filled from ``web_matrix.json`` and its scale table
+    from ``queue_scale_*.json``."""
     table = web_matrix_table(json.loads((RESULTS / "web_matrix.json").read_text()))
-    return fill_section(text, "web-matrix", table, "`python -m benchmarks.report --write`")
+    text = fill_section(text, "web-matrix", table, "`python -m benchmarks.report --write`")
+    runs = [json.loads((RESULTS / f"queue_scale_{db}.json").read_text()) for db in ("sqlite", "postgresql")]
+    return fill_section(text, "queue-scale", queue_scale_table(runs), "`python -m benchmarks.report --write`")
 
 
 def render_operations(text: str) -> str:

@@ -798,9 +798,11 @@ def web_matrix_table(m: dict[str, Any]) -> str:
         "paced_jittered": f"jittered ({think / 2:g}-{1.5 * think:g} s)",
     }
 
-    def rounds(c: dict[str, Any]) -> str:  # files from before the benchmark kept rounds apart have none
-        r = c.get("next_by_round")
-        return f"{r['first_round_p99']:.0f} / {r['later_rounds_p99']:.0f} ms" if r else "-"
+    def rounds(c: dict[str, Any]) -> str:
+        r = c["next_by_round"]
+        p99 = r["later_rounds_p99"]  # None with one round a labeller
+        later = "-" if p99 is None else f"{p99:.0f}"
+        return f"{r['first_round_p99']:.0f} / {later} ms"
 
     rows = [
         f"| {c['database']} | {c['setting']} | {runs[c['run']]} | {c['next']['median']:.0f} / {c['next']['p99']:.0f} ms | "

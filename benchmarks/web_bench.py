@@ -473,9 +473,10 @@ def matrix(a: argparse.Namespace) -> dict[str, Any]:
                     )
                     cells.append({"database": database, "setting": name, "run": kind, **r})
                     rounds = r["next_by_round"]
+                    later = rounds["later_rounds_p99"]  # None with one round a labeller
                     print(
                         f"{database} {name} {kind}: next p99 {r['next']['p99']:.0f} ms (first round "
-                        f"{rounds['first_round_p99']:.0f}, later {rounds['later_rounds_p99']:.0f})",
+                        f"{rounds['first_round_p99']:.0f}, later {'-' if later is None else f'{later:.0f}'})",
                         flush=True,
                     )
     result = {

@@ -235,10 +235,15 @@ class FeedbackQueue:
     def __repr__(self) -> str:
         return f"FeedbackQueue({self.where!r})"
 
+    @property
+    def engines(self) -> list[Engine]:
+        """The queue's engines, each once (on SQLite ``single_engine`` is ``fast_engine``)."""
+        return list({id(e): e for e in (self.engine, self.fast_engine, self.single_engine)}.values())
+
     def dispose(self) -> None:
         """Closes the pooled connections of every engine (a SQLite file's WAL is checkpointed as the last one
         closes); the queue opens new ones if used again."""
-        for engine in {id(e): e for e in (self.engine, self.fast_engine, self.single_engine)}.values():
+        for engine in self.engines:
             engine.dispose()
 
     def _retrying(self, attempt: Callable[[int], T]) -> T:

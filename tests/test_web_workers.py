@@ -236,6 +236,7 @@ def test_the_latency_benchmark_reports_the_first_round_apart():
     got = by_round(ms, [0, 0, 1, 1, 2, 2])
     assert got["max_ms"] == [90.0, 12.0, 11.0]
     assert 89 < got["first_round_p99"] <= 90 and 11.9 < got["later_rounds_p99"] <= 12
+    assert by_round([30.0, 40.0], [0, 0])["later_rounds_p99"] is None  # one round a labeller: no later ones
 
 
 def test_a_workers_socket_shares_its_address_and_sends_without_delay():

@@ -177,7 +177,7 @@ def warm(app: Any) -> None:
     served = app.state.served
     queue = served.queue
     try:
-        for engine in (queue.engine, queue.fast_engine, queue.single_engine):
+        for engine in queue.engines:
             with contextlib.ExitStack() as held:  # opened together, so each thread finds one in the pool
                 for _ in range(QUEUE_THREADS):
                     held.enter_context(engine.connect())

@@ -192,10 +192,8 @@ class GifStore:
         key = self.key(renderer)
         with self._lock:
             self._keys.add(key)
-        if meta.gif_key == key:  # built by this worker or another
-            cached = meta.gif if meta.gif is not None else self.queue.cached_gif(window_id, key)
-            if cached is not None:
-                return _Built(cached, meta.gif_legend, meta.gif_context_frames)
+        if meta.gif_key == key and meta.gif is not None:  # built by this worker or another (``_get`` read it)
+            return _Built(meta.gif, meta.gif_legend, meta.gif_context_frames)
         request = self._request(window_id, meta)
         after = "; the window stays in the queue"
         data, rendered = draw_gif(renderer, request, self.frame_ms, self.last_frame_ms, after)

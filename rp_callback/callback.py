@@ -57,8 +57,9 @@ TerminalNext = dict[int, tuple[np.ndarray, np.ndarray]]  # replay slot -> (dones
 
 
 class RolloutRecord:
-    """The (obs, action, next_obs, terminated) of each step of an on-policy rollout, indexed like SB3's
-    rollout buffer (terminated: the step ended its episode, a time limit's truncation not counted)."""
+    """The (obs, action, next_obs, ended) of each step of an on-policy rollout, indexed like SB3's rollout
+    buffer (ended, int8: 0 the episode goes on or was truncated by a time limit, 1 it terminated, 2 it
+    terminated in success, ``info["is_success"]``, recorded with ``success_top`` only)."""
 
     def __init__(self, size: int) -> None:
         self.size = size
@@ -306,6 +307,16 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 f"(here: {type(self.model).__name__}, form={self.reward_model.config.form!r}, "
                 f"train_reward_model={self.train_reward_model})"
             )
+        if self.config.success_top and (
+            self.off_policy or not self.train_reward_model or self.reward_model.config.form != "potential"
+        ):
+            raise ValueError(
+                "success_top pays a step that ends its episode in success (info['is_success']) up to the highest "
+                "Phi on the labels this run fits, over an on-policy rollout: it needs a potential-form model "
+                "(form='potential'), an on-policy agent (PPO, A2C) and a reward model being trained; set "
+                f"success_top=False (here: {type(self.model).__name__}, form={self.reward_model.config.form!r}, "
+                f"train_reward_model={self.train_reward_model})"
+            )
         if self.config.reward_fade and self.off_policy:
             raise ValueError(
                 "reward_fade lowers the learned reward of each new on-policy rollout (PPO, A2C); an off-policy "
@@ -513,7 +524,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
             # Kept until rollout end, where the whole rollout is shaped in one batch (see _shape_rollout).
             assert next_obs is not None
             ended = terminated_flags(dones, infos)
-            self._rollout.record(self.model.rollout_buffer.pos, obs, actions, next_obs, ended)  # type: ignore[attr-defined]
+            code = ended.astype(np.int8)  # 1: terminated, 2: terminated in success (success_top)
+            if self.config.success_top:
+                for i in ended.nonzero()[0].tolist():
+                    if infos[i].get("is_success"):
+                        code[i] = 2
+            self._rollout.record(self.model.rollout_buffer.pos, obs, actions, next_obs, code)  # type: ignore[attr-defined]
         if self.train_reward_model:
             assert next_obs is not None
             self._collect(obs, actions, next_obs, dones, infos, ended)
@@ -591,15 +607,23 @@ class TrajectoryFeedbackCallback(BaseCallback):
 
     # --- shaping the learner's reward ----------------------------------------------------------------------
     def _shaped(
-        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, terminated: np.ndarray | None = None
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray | None = None,
+        succeeded: np.ndarray | None = None,
     ) -> np.ndarray:
         """``reward_scale * r_hat`` for a batch of transitions, non-finite values zeroed (and counted);
-        ``terminated`` (N bool) is used by ``potential_discount`` only."""
+        ``terminated`` (N bool) is used by ``potential_discount`` only, ``succeeded`` (N bool) by
+        ``success_top`` only."""
         assert self.reward_model is not None
         discounted: dict[str, Any] = {}
         if self.config.potential_discount:
             gamma = float(self.model.gamma)  # type: ignore[attr-defined]  # on-policy: checked at the start
             discounted = {"discount": gamma, "terminated": terminated, "top": self._phi_top}
+        if self.config.success_top and succeeded is not None and succeeded.any():
+            discounted.update(succeeded=succeeded, success_phi=self._phi_top)
         scale = self.config.reward_scale * self.fade()
         r_hat = scale * self.reward_model.agent_reward(
             obs,
@@ -642,9 +666,9 @@ class TrajectoryFeedbackCallback(BaseCallback):
             return
         rb = self.model.rollout_buffer  # type: ignore[attr-defined]
         n = rb.buffer_size if rb.full else rb.pos
-        obs, actions, next_obs, terminated = self._rollout.get(n)
+        obs, actions, next_obs, code = self._rollout.get(n)
         r_hat = (  # env-major, see RolloutRecord.get
-            self._shaped(obs, actions, next_obs, terminated)
+            self._shaped(obs, actions, next_obs, code > 0, code == 2)
             if self.reward_model.trained
             else np.zeros(len(obs), dtype=np.float32)
         )
@@ -1053,7 +1077,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             if pred.std() > 0 and truth.std() > 0:
                 out["rp_truth_corr_all"] = float(np.corrcoef(pred, truth)[0, 1])
         out["reward_sigma"] = float(self.reward_model.r_std)
-        if self.config.potential_discount:  # Phi is measured from its top on the labelled states
+        if self.config.potential_discount or self.config.success_top:  # Phi's top on the labelled states
             mask = batch["mask"].astype(bool)
             states = np.concatenate([batch["obs"][mask], batch["next_obs"][mask]])
             self._phi_top = float(self.reward_model.potential(states, self.config.optimism).max())

@@ -169,6 +169,9 @@ class FeedbackConfig:
     reward_scale: float = 0.1  # the agent sees r_env + reward_scale * r_hat / sigma(r_hat)
     normalize_reward: bool = True  # divide r_hat by its per-step std on labelled data (sigma above)
     optimism: float = 0.5  # potential form: Phi + optimism * ensemble std(Phi), a pull toward unknown states
+    success_top: bool = False  # on-policy, potential form: a step that ends its episode in success
+    # (info["is_success"] at termination, SB3's convention) is paid as if its next state's Phi were the highest
+    # on the labelled states, so no ridge of a learned potential is worth more than finishing the task
     potential_discount: bool = False  # potential form, on-policy: pay gamma * Phi(s') - Phi(s) with the
     # agent's gamma, Phi measured from its highest value on labelled states and 0 after a step that ends the
     # episode (Ng et al. 1999), so a potential that peaks short of the goal cannot hold the agent there: the

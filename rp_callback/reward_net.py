@@ -843,6 +843,8 @@ class RewardModel(nn.Module):
         discount: float = 1.0,
         terminated: np.ndarray | None = None,
         top: float = 0.0,
+        succeeded: np.ndarray | None = None,
+        success_phi: float = 0.0,
     ) -> np.ndarray:
         """The per-step reward the agent is paid (before ``reward_scale``), (N,) float32.
 
@@ -850,7 +852,9 @@ class RewardModel(nn.Module):
         shift would pay the agent for every step it stays out of the goal). With ``discount`` < 1 (the agent's
         gamma, ``FeedbackConfig.potential_discount``) it is ``gamma * Phi(s') - Phi(s)`` with Phi measured
         from ``top`` and zero after a step that ``terminated`` the episode (N bool): Ng et al.'s (1999) form,
-        under which no learned potential changes which policy is best for the env's own reward. Free forms:
+        under which no learned potential changes which policy is best for the env's own reward. A step that
+        ``succeeded`` (N bool, ``FeedbackConfig.success_top``) is paid as if its next state's Phi were at least
+        ``success_phi`` (the highest on the labelled states). Free forms:
         centred and divided by the std. Zero until the model has seen a label.
         """
         if not self.trained:
@@ -868,6 +872,11 @@ class RewardModel(nn.Module):
             if (~chained).any():
                 phi_n[~chained] = self._phi(self.feat.obs(n[~chained]), optimism)
             scale = self.r_std if normalize else torch.ones(())
+            if (
+                succeeded is not None
+            ):  # a step that finished the task: paid up to the highest Phi (success_top)
+                won = torch.as_tensor(np.asarray(succeeded, dtype=bool))
+                phi_n = torch.where(won, phi_n.clamp(min=success_phi), phi_n)
             if discount != 1.0 or terminated is not None:
                 phi_o, phi_n = phi_o - top, phi_n - top
                 if terminated is not None:

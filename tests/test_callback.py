@@ -171,6 +171,73 @@ def test_potential_discount_pays_gamma_phi_next_minus_phi_from_the_top_and_zero_
     assert ends > 0 and truncations > 0
 
 
+class SucceedsPastHalf(EndsPastHalf):
+    """EndsPastHalf whose even episodes end in success (``info["is_success"]``) and odd ones in failure."""
+
+    def reset(self, *, seed=None, options=None):
+        self._episodes = getattr(self, "_episodes", -1) + 1
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, r, ended, trunc, info = super().step(action)
+        if ended:
+            info = {**info, "is_success": self._episodes % 2 == 0}
+        return obs, r, ended, trunc, info
+
+
+def test_success_top_pays_a_successful_end_up_to_the_top_phi_and_nothing_else_changes(tmp_path):
+    env = make_vec_env(lambda: SucceedsPastHalf(horizon=12), n_envs=2, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, gamma=0.9, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("discrete", -5, 0),
+        window_len=5,
+        label_budget=40,
+        retrain_every=5,
+        reward_scale=0.5,
+        success_top=True,
+        background_fit=False,
+    )
+    rec = LastRollout(fb)
+    model.learn(64 * 2 * 4, callback=CallbackList([rec, fb]))
+    rm, top = rec.shaped_by
+    assert rm.trained and fb.figures["potential_top"] == fb._phi_top
+    wins = losses = 0
+    for t, step in enumerate(rec.steps):
+        nxt, won = step["new_obs"].copy(), np.zeros(2, dtype=bool)
+        for i, d in enumerate(step["dones"]):
+            if d:
+                nxt[i] = step["infos"][i]["terminal_observation"]
+                won[i] = bool(step["infos"][i].get("is_success")) and not step["infos"][i].get(
+                    "TimeLimit.truncated", False
+                )
+                losses += int(not won[i] and "is_success" in step["infos"][i])
+        phi_n = rm.potential(nxt, 0.5)
+        phi_n = np.where(won, np.maximum(phi_n, top), phi_n)
+        expected = step["rewards"] + 0.5 * (phi_n - rm.potential(step["obs"], 0.5)) / float(rm.r_std)
+        for i in step["terminal_values"]:
+            if step["infos"][i].get("TimeLimit.truncated"):
+                expected[i] += 0.9 * step["terminal_values"][i]  # SB3's time-out bootstrap, kept
+        np.testing.assert_allclose(rec.buffer_rewards[t], expected, rtol=1e-4, atol=1e-5, err_msg=f"step {t}")
+        wins += int(won.sum())
+    assert wins > 0 and losses > 0  # a failed end is paid its own Phi, as without the option
+
+
+def test_success_top_is_refused_where_it_does_not_apply(tmp_path):
+    sac = SAC("MlpPolicy", make_vec_env(PointEnv, n_envs=1, seed=0), learning_starts=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -5, 0), success_top=True
+    )
+    with pytest.raises(ValueError, match="on-policy agent"):
+        sac.learn(10, callback=fb)
+    ppo = PPO("MlpPolicy", make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_steps=64, batch_size=64)
+    frozen = TrajectoryFeedbackCallback(
+        reward_model=RewardModel(ppo.observation_space, ppo.action_space), success_top=True
+    )
+    with pytest.raises(ValueError, match="success_top=False"):
+        ppo.learn(64, callback=frozen)
+
+
 class EveryRollout(Recorder):
     """Each rollout's steps, as the env returned them, and its rewards once the feedback callback shaped them."""
 

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from experiments.cli import parse_args
+from experiments.envs import ObsKind
 from experiments.four_rooms import Args, main
 from experiments.outputs import machine, nanmean, per_condition, plot_curves, write_csv, write_json
 from rp_callback.db import describe, is_url
@@ -75,6 +76,13 @@ CONDITIONS: dict[str, dict[str, Any]] = {
     # the first three windows that reach the goal asked whatever their variance (terminal_first)
     "feedback-potential-b200-opt05-first3": {**FEEDBACK, "budget": 200, "optimism": 0.5, "terminal_first": 3},
     "feedback-potential-b100-opt05-first3": {**FEEDBACK, "optimism": 0.5, "terminal_first": 3},
+    # the reward model reads the map's graph-Laplacian eigenvectors beside the position (obs="graph"; the agent
+    # reads the position only): an oracle of a representation in which a wall separates the cells beside it
+    "feedback-potential-b200-opt05-graph": {**FEEDBACK, "budget": 200, "optimism": 0.5, "obs": "graph"},
+    "feedback-potential-b100-opt05-graph": {**FEEDBACK, "optimism": 0.5, "obs": "graph"},
+    # reaching the goal paid as if the goal's Phi were the highest on the labelled states (success_top)
+    "feedback-potential-b200-opt05-top": {**FEEDBACK, "budget": 200, "optimism": 0.5, "success_top": True},
+    "feedback-potential-b100-opt05-top": {**FEEDBACK, "optimism": 0.5, "success_top": True},
     "feedback-potential-b100-opt1": {**FEEDBACK, "optimism": 1.0},
     "feedback-potential-b100-opt3": {**FEEDBACK, "optimism": 3.0},
     "feedback-potential-b100-noprior": {**FEEDBACK, "prior_scale": 0.0},
@@ -180,7 +188,7 @@ def _one(job: Job) -> dict[str, Any]:
     summary = earlier if earlier is not None else main(args)
     rp = Path(args.runs) / args.name / "rp.pt"
     if "rp_peak_distance" not in summary and args.form == "potential" and rp.is_file():
-        summary = {**summary, **_map_figures(rp, args.layout)}
+        summary = {**summary, **_map_figures(rp, args.layout, args.obs)}
     if args.reward == "feedback" and "goal_labels" not in summary:
         summary = {**summary, "goal_labels": goal_labels(args)}
     return {
@@ -191,14 +199,14 @@ def _one(job: Job) -> dict[str, Any]:
     }
 
 
-def _map_figures(rp: Path, layout: int) -> dict[str, float]:
+def _map_figures(rp: Path, layout: int, obs: ObsKind = "vector") -> dict[str, float]:
     """The final potential over the whole map: its correlation with the true one (``reward_maps.map_corr``)
     and how far from the goal it peaks (``reward_maps.peak_distance``)."""
     from experiments.envs import FourRoomsEnv
     from experiments.reward_maps import map_corr, peak_distance
     from rp_callback import RewardModel
 
-    model, env = RewardModel.load(rp), FourRoomsEnv(layout=layout)
+    model, env = RewardModel.load(rp), FourRoomsEnv(layout=layout, obs=obs)
     return {"rp_map_corr": map_corr(model, env), "rp_peak_distance": float(peak_distance(model, env))}
 
 
@@ -208,7 +216,7 @@ def goal_labels(args: Args) -> float:
     from rp_callback.queue import FeedbackQueue
 
     db = args.db or str(Path(args.runs) / args.name / "feedback.sqlite")
-    if args.obs != "vector" or (not is_url(db) and not Path(db).is_file()):
+    if args.obs == "pixels" or (not is_url(db) and not Path(db).is_file()):
         return float("nan")
     queue = FeedbackQueue(db, create=False)
     run = queue.run(args.name)

@@ -21,7 +21,7 @@ import numpy as np
 from gymnasium import spaces
 
 Truth = Literal["progress", "dijkstra"]
-ObsKind = Literal["vector", "pixels"]
+ObsKind = Literal["vector", "pixels", "graph"]
 Cell = tuple[int, int]
 
 SIZE = 30
@@ -187,6 +187,38 @@ def bfs_distances(walls: np.ndarray, goal: tuple[int, int]) -> np.ndarray:
     return dist
 
 
+GRAPH_FEATURES = 8  # obs="graph": eigenvectors of the map's graph Laplacian beside the vector observation
+
+
+@functools.lru_cache(maxsize=16)
+def _laplacian_features(walls_bytes: bytes, shape: tuple[int, int], k: int) -> np.ndarray:
+    walls = np.frombuffer(walls_bytes, dtype=bool).reshape(shape)
+    cells = np.argwhere(~walls)
+    index = -np.ones(shape, dtype=np.int64)
+    index[cells[:, 0], cells[:, 1]] = np.arange(len(cells))
+    adj = np.zeros((len(cells), len(cells)))
+    for dr, dc in ((1, 0), (0, 1)):
+        a = index[: shape[0] - dr, : shape[1] - dc]
+        b = index[dr:, dc:]
+        both = (a >= 0) & (b >= 0)
+        adj[a[both], b[both]] = adj[b[both], a[both]] = 1.0
+    lap = np.diag(adj.sum(1)) - adj
+    _, vecs = np.linalg.eigh(lap)
+    vecs = vecs[:, 1 : k + 1]  # the smoothest non-constant ones
+    vecs = vecs / np.abs(vecs).max(axis=0)
+    out = np.zeros((*shape, k), dtype=np.float32)
+    out[cells[:, 0], cells[:, 1]] = vecs
+    return out
+
+
+def laplacian_features(walls: np.ndarray, k: int = GRAPH_FEATURES) -> np.ndarray:
+    """(rows, cols, k) float32 in [-1, 1]: each free cell's entries of the k smoothest non-constant
+    eigenvectors of the 4-connected free cells' graph Laplacian (0 on walls). Two cells on either side of a
+    wall are far apart in them, as they are by the path between them: an oracle of what a representation
+    learned from the agent's own transitions could give (Wu et al. 2019), for studies."""
+    return _laplacian_features(np.ascontiguousarray(walls, dtype=bool).tobytes(), walls.shape, k)
+
+
 class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
     """A 30x30 four-rooms map with a sparse reward: the report's (``layout=0``) or a generated one.
 
@@ -234,8 +266,8 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
     ) -> None:
         if truth not in ("progress", "dijkstra"):
             raise ValueError(f"truth must be 'progress' or 'dijkstra', got {truth!r}")
-        if obs not in ("vector", "pixels"):
-            raise ValueError(f"obs must be 'vector' or 'pixels', got {obs!r}")
+        if obs not in ("vector", "pixels", "graph"):
+            raise ValueError(f"obs must be 'vector', 'pixels' or 'graph', got {obs!r}")
         if isinstance(pixel_scale, bool) or not isinstance(pixel_scale, int | np.integer) or pixel_scale < 1:
             raise ValueError(f"pixel_scale must be an int >= 1 (pixels a cell), got {pixel_scale!r}")
         self.truth = truth
@@ -256,6 +288,9 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
             self.observation_space = spaces.Box(0, 255, shape=(side, side, 3), dtype=np.uint8)
             # The map without the agent, drawn once: a step's picture is a copy with the agent's cell painted.
             self._background = draw_four_rooms(self.walls, self.goal, None, self.pixel_scale)
+        elif obs == "graph":
+            self._graph = laplacian_features(self.walls)
+            self.observation_space = spaces.Box(-1.0, 1.0, shape=(4 + GRAPH_FEATURES,), dtype=np.float32)
         else:
             self.observation_space = spaces.Box(0.0, 1.0, shape=(4,), dtype=np.float32)
         self.action_space = spaces.Discrete(4)
@@ -269,12 +304,17 @@ class FourRoomsEnv(gym.Env[np.ndarray, np.int64]):
         if self.obs_kind == "pixels":
             return cells, np.stack([self._pixels((int(r), int(c))) for r, c in cells])
         obs = np.concatenate([cells, np.tile(self.goal, (len(cells), 1))], axis=1).astype(np.float32) / SIZE
+        if self.obs_kind == "graph":
+            obs = np.concatenate([obs, self._graph[cells[:, 0], cells[:, 1]]], axis=1)
         return cells, obs
 
     def _obs(self) -> np.ndarray:
         if self.obs_kind == "pixels":
             return self._pixels(self._pos)
-        return np.array([*self._pos, *self.goal], dtype=np.float32) / SIZE
+        vec = np.array([*self._pos, *self.goal], dtype=np.float32) / SIZE
+        if self.obs_kind == "graph":
+            return np.concatenate([vec, self._graph[self._pos]])
+        return vec
 
     def _pixels(self, cell: Cell) -> np.ndarray:
         """The pixel observation of the agent at ``cell``: the map's picture with that cell painted."""

@@ -25,10 +25,12 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from experiments import four_rooms_rubric as rubric
 from experiments.callbacks import PeriodicEval, make_feedback
@@ -77,6 +79,7 @@ class Args:
     score_range: float = 0.0  # the window return mapped onto 1 and 10 is -R..R (progress); 0: the whole -W..W
     reward_scale: float = 0.1  # feedback: r_env + reward_scale * r_hat / sigma
     optimism: float = 0.5  # potential form: pay for moving toward states the ensemble disagrees on
+    success_top: bool = False  # a step that reaches the goal is paid as if the goal's Phi were the highest
     prior_scale: float = -1.0  # std of the ensemble's random prior per member; < 0: the library's default
     prior_gain: float = 5.0  # the prior's length scale is ~1/gain in scaled observation units
     calibration: Literal["none", "affine"] = "none"  # per-labeller calibration of the reward-model fit
@@ -146,6 +149,17 @@ class ReportMeanScorer(SimulatedScorer):
 FIT_FIGURES = ("rp_val_loss", "rp_train_loss", "rp_truth_corr", "candidate_var_mean")
 
 
+class VectorPart(BaseFeaturesExtractor):
+    """The first four entries of an observation, (row, col, goal row, goal col) / size: what a vector agent
+    sees, so that an agent on ``obs="graph"`` is the vector agent and only its reward model reads more."""
+
+    def __init__(self, observation_space: spaces.Box) -> None:
+        super().__init__(observation_space, features_dim=4)
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return observations[:, :4]
+
+
 def evaluate(
     model: Any,
     truth: Truth,
@@ -198,7 +212,7 @@ FEEDBACK_FIELDS = (
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
     "calibration", "loss", "rank_weight", "still_cost", "optimism_floor",
     "weigh_labellers", "reset_agent", "explore", "explore_horizon", "return_fraction", "fit_overlap",
-    "potential_discount", "terminal_fraction", "reward_fade", "terminal_first",
+    "potential_discount", "terminal_fraction", "reward_fade", "terminal_first", "success_top",
 )  # fmt: skip
 
 
@@ -271,6 +285,8 @@ def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any
         gamma=a.gamma,
         seed=a.seed,
         verbose=0,
+        # obs="graph": the agent reads the vector observation only; the graph features are for the reward model
+        policy_kwargs={"features_extractor_class": VectorPart} if a.obs == "graph" else None,
     )
     resumed = False
     if a.resume:

@@ -91,6 +91,20 @@ CONDITIONS.update(
         "discrete-early-terminal": {**EARLY, "terminal_fraction": 0.25},
         "noisy-1-early-terminal": {**EARLY, **LABELLERS["noisy-1"], "terminal_fraction": 0.25},
         "panel-early-terminal": {**EARLY, **LABELLERS["panel"], "terminal_fraction": 0.25},
+        # the reward model reads the map's graph-Laplacian eigenvectors beside the position (an oracle of a
+        # representation learned from transitions: a wall separates cells in it); the agent reads the position
+        "discrete-early-graph": {**EARLY, "obs": "graph"},
+        "noisy-1-early-graph": {**EARLY, **LABELLERS["noisy-1"], "obs": "graph"},
+        # reaching the goal paid as if the goal's Phi were the highest on the labelled states (success_top):
+        # no ridge short of the goal can be worth more than finishing
+        "discrete-early-top": {**EARLY, "success_top": True},
+        "noisy-1-early-top": {**EARLY, **LABELLERS["noisy-1"], "success_top": True},
+        "panel-early-top": {**EARLY, **LABELLERS["panel"], "success_top": True},
+        "stuck-is-bad-early-top": {**EARLY, **LABELLERS["stuck-is-bad"], "success_top": True},
+        # ... with the state-novelty bonus over the first half (study 10's explore=1.0): a run that never meets
+        # the goal cannot be helped by what reaching it pays
+        "discrete-early-top-explore": {**EARLY, "success_top": True, "explore": 1.0},
+        "noisy-1-early-top-explore": {**EARLY, **LABELLERS["noisy-1"], "success_top": True, "explore": 1.0},
         "noisy-1-early-terminal-floor": {
             **EARLY,
             **LABELLERS["noisy-1"],

@@ -157,3 +157,38 @@ def test_random_walk_windows_come_from_the_layout_asked_for():
         assert (cells[:, 2:] == env.goal).all() and not env.walls[cells[:, 0], cells[:, 1]].any()
         gained = env.dist[cells[:, 0], cells[:, 1]] - env.dist[after[:, 0], after[:, 1]]
         np.testing.assert_allclose(w.truth[w.mask], gained)  # the progress truth of layout 101's distances
+
+
+def test_the_graph_observation_keeps_the_vector_one_and_separates_cells_a_wall_divides():
+    """obs="graph": the vector observation, then the map's graph-Laplacian features, in which two cells on
+    either side of a wall are farther apart than two cells the same distance apart in one room."""
+    import torch
+
+    from experiments.envs import GRAPH_FEATURES, laplacian_features
+    from experiments.four_rooms import VectorPart
+
+    vec, graph = FourRoomsEnv(), FourRoomsEnv(obs="graph")
+    assert graph.observation_space.shape == (4 + GRAPH_FEATURES,)
+    o_vec, _ = vec.reset(seed=3)
+    o_graph, _ = graph.reset(seed=3)
+    np.testing.assert_array_equal(o_graph[:4], o_vec)
+    assert graph.observation_space.contains(o_graph)
+    cells, obs = graph.free_cells()
+    np.testing.assert_array_equal(obs[:, :4], vec.free_cells()[1])
+    feats = laplacian_features(graph.walls)
+    assert feats.shape == (*graph.walls.shape, GRAPH_FEATURES) and not feats[graph.walls].any()
+    assert np.abs(feats).max() == 1.0
+    # a wall cell with free cells left and right of it, and a free run of three cells in one room
+    r, c = next(
+        (int(r), int(c))
+        for r, c in np.argwhere(graph.walls)
+        if 0 < c < 29 and not graph.walls[r, c - 1] and not graph.walls[r, c + 1]
+    )
+    across = np.linalg.norm(feats[r, c - 1] - feats[r, c + 1])
+    r2, c2 = next(
+        (int(r), int(c)) for r, c in cells if not graph.walls[r, c - 1 : c + 2].any() and c + 1 < 30
+    )
+    within = np.linalg.norm(feats[r2, c2 - 1] - feats[r2, c2 + 1])
+    assert across > 3 * within
+    agent_sees = VectorPart(graph.observation_space)(torch.as_tensor(obs[:5]))
+    np.testing.assert_array_equal(agent_sees.numpy(), obs[:5, :4])

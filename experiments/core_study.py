@@ -112,7 +112,7 @@ DEFAULT = [
 CSV_COLUMNS = (
     "condition", "layout", "seed", "success", "deterministic_success", "labels_used", "windows_queued",
     "final_distance", "transitions", "seconds", "rp_val_loss", "rp_truth_corr", "rp_map_corr",
-    "rp_peak_distance", "goal_labels",
+    "rp_peak_distance", "rp_local_maxima", "goal_labels",
 )  # fmt: skip
 
 
@@ -203,11 +203,15 @@ def _map_figures(rp: Path, layout: int, obs: ObsKind = "vector") -> dict[str, fl
     """The final potential over the whole map: its correlation with the true one (``reward_maps.map_corr``)
     and how far from the goal it peaks (``reward_maps.peak_distance``)."""
     from experiments.envs import FourRoomsEnv
-    from experiments.reward_maps import map_corr, peak_distance
+    from experiments.reward_maps import local_maxima, map_corr, peak_distance
     from rp_callback import RewardModel
 
     model, env = RewardModel.load(rp), FourRoomsEnv(layout=layout, obs=obs)
-    return {"rp_map_corr": map_corr(model, env), "rp_peak_distance": float(peak_distance(model, env))}
+    return {
+        "rp_map_corr": map_corr(model, env),
+        "rp_peak_distance": float(peak_distance(model, env)),
+        "rp_local_maxima": float(len(local_maxima(model, env))),
+    }
 
 
 def goal_labels(args: Args) -> float:
@@ -342,6 +346,7 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
             "rp_truth_corr_mean": nanmean([r.get("rp_truth_corr", np.nan) for r in rs]),
             "rp_map_corr_mean": nanmean([r.get("rp_map_corr", np.nan) for r in rs]),
             "rp_peak_distance_mean": nanmean([r.get("rp_peak_distance", np.nan) for r in rs]),
+            "rp_local_maxima_mean": nanmean([r.get("rp_local_maxima", np.nan) for r in rs]),
             "goal_labels_mean": nanmean([r.get("goal_labels", np.nan) for r in rs]),
         }
 
@@ -350,15 +355,21 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 
 def format_table(agg: dict[str, dict[str, float]]) -> str:
     """A markdown table of the aggregate; the whole-map columns where a potential-form run measured them (the
-    correlation with the true potential, and how far from the goal Phi peaks)."""
+    correlation with the true potential, how far from the goal Phi peaks, and at how many cells other than
+    the goal it is a local maximum, ``reward_maps.local_maxima``: the true potential has none)."""
     mapped = any(np.isfinite(g.get("rp_map_corr_mean", np.nan)) for g in agg.values())
     goal = any(np.isfinite(g.get("goal_labels_mean", np.nan)) for g in agg.values())
+    maxima = any(np.isfinite(g.get("rp_local_maxima_mean", np.nan)) for g in agg.values())
     lines = [
         "| condition | seeds | success mean (min-max) | solved seeds | labels | final distance | RP val loss "
         "| RP-truth corr |"
         + (" RP-map corr | Phi peak's distance |" if mapped else "")
+        + (" Phi's local maxima |" if maxima else "")
         + (" labels at the goal |" if goal else ""),
-        "|---|---|---|---|---|---|---|---|" + ("---|---|" if mapped else "") + ("---|" if goal else ""),
+        "|---|---|---|---|---|---|---|---|"
+        + ("---|---|" if mapped else "")
+        + ("---|" if maxima else "")
+        + ("---|" if goal else ""),
     ]
     for name, g in agg.items():
         lines.append(
@@ -370,6 +381,7 @@ def format_table(agg: dict[str, dict[str, float]]) -> str:
                 if mapped
                 else ""
             )
+            + (f" {_fmt(g.get('rp_local_maxima_mean'), '.1f')} |" if maxima else "")
             + (f" {_fmt(g.get('goal_labels_mean'), '.1f')} |" if goal else "")
         )
     return "\n".join(lines)

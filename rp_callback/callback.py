@@ -297,26 +297,22 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 "for image observations"
             )
         self._novelty = NoveltyBonus(self.config.explore, self.config.explore_horizon, self.config.explore_k)
-        if self.config.potential_discount and (
-            self.off_policy or not self.train_reward_model or self.reward_model.config.form != "potential"
-        ):
-            raise ValueError(
-                "potential_discount pays gamma * Phi(s') - Phi(s) over an on-policy rollout, with Phi measured from "
-                "its top on the labels this run fits: it needs a potential-form model (form='potential'), an "
-                "on-policy agent (PPO, A2C) and a reward model being trained; set potential_discount=False "
-                f"(here: {type(self.model).__name__}, form={self.reward_model.config.form!r}, "
-                f"train_reward_model={self.train_reward_model})"
-            )
-        if self.config.success_top and (
-            self.off_policy or not self.train_reward_model or self.reward_model.config.form != "potential"
-        ):
-            raise ValueError(
-                "success_top pays a step that ends its episode in success (info['is_success']) up to the highest "
-                "Phi on the labels this run fits, over an on-policy rollout: it needs a potential-form model "
-                "(form='potential'), an on-policy agent (PPO, A2C) and a reward model being trained; set "
-                f"success_top=False (here: {type(self.model).__name__}, form={self.reward_model.config.form!r}, "
-                f"train_reward_model={self.train_reward_model})"
-            )
+        needs_top = {  # options that measure Phi from its top on this run's labels, over an on-policy rollout
+            "potential_discount": "pays gamma * Phi(s') - Phi(s) over an on-policy rollout, with Phi measured "
+            "from its top on the labels this run fits",
+            "success_top": "pays a step that ends its episode in success (info['is_success']) up to the highest "
+            "Phi on the labels this run fits, over an on-policy rollout",
+        }
+        for option, what in needs_top.items():
+            if getattr(self.config, option) and (
+                self.off_policy or not self.train_reward_model or self.reward_model.config.form != "potential"
+            ):
+                raise ValueError(
+                    f"{option} {what}: it needs a potential-form model (form='potential'), an on-policy agent "
+                    f"(PPO, A2C) and a reward model being trained; set {option}=False "
+                    f"(here: {type(self.model).__name__}, form={self.reward_model.config.form!r}, "
+                    f"train_reward_model={self.train_reward_model})"
+                )
         if self.config.reward_fade and self.off_policy:
             raise ValueError(
                 "reward_fade lowers the learned reward of each new on-policy rollout (PPO, A2C); an off-policy "

@@ -136,8 +136,10 @@ class LastRollout(Recorder):
         self._terminal_values()
 
 
-def test_potential_discount_pays_gamma_phi_next_minus_phi_from_the_top_and_zero_after_the_end(tmp_path):
-    env = make_vec_env(lambda: EndsPastHalf(horizon=12), n_envs=2, seed=0)
+def _last_rollout_of(tmp_path, env_class, **options):
+    """Four PPO rollouts (gamma 0.9) of two ``env_class`` envs with the feedback callback fitting inline under
+    ``options``; returns the callback and the last rollout's recording."""
+    env = make_vec_env(lambda: env_class(horizon=12), n_envs=2, seed=0)
     model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, gamma=0.9, seed=0)
     fb = TrajectoryFeedbackCallback(
         db=tmp_path / "q.sqlite",
@@ -146,11 +148,16 @@ def test_potential_discount_pays_gamma_phi_next_minus_phi_from_the_top_and_zero_
         label_budget=40,
         retrain_every=5,
         reward_scale=0.5,
-        potential_discount=True,
         background_fit=False,
+        **options,
     )
     rec = LastRollout(fb)
     model.learn(64 * 2 * 4, callback=CallbackList([rec, fb]))
+    return fb, rec
+
+
+def test_potential_discount_pays_gamma_phi_next_minus_phi_from_the_top_and_zero_after_the_end(tmp_path):
+    fb, rec = _last_rollout_of(tmp_path, EndsPastHalf, potential_discount=True)
     rm, top = rec.shaped_by
     assert rm.trained and top != 0.0 and fb.figures["potential_top"] == fb._phi_top
     ends = truncations = 0
@@ -186,20 +193,7 @@ class SucceedsPastHalf(EndsPastHalf):
 
 
 def test_success_top_pays_a_successful_end_up_to_the_top_phi_and_nothing_else_changes(tmp_path):
-    env = make_vec_env(lambda: SucceedsPastHalf(horizon=12), n_envs=2, seed=0)
-    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, gamma=0.9, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite",
-        scorer=SimulatedScorer("discrete", -5, 0),
-        window_len=5,
-        label_budget=40,
-        retrain_every=5,
-        reward_scale=0.5,
-        success_top=True,
-        background_fit=False,
-    )
-    rec = LastRollout(fb)
-    model.learn(64 * 2 * 4, callback=CallbackList([rec, fb]))
+    fb, rec = _last_rollout_of(tmp_path, SucceedsPastHalf, success_top=True)
     rm, top = rec.shaped_by
     assert rm.trained and fb.figures["potential_top"] == fb._phi_top
     wins = losses = 0
@@ -221,21 +215,6 @@ def test_success_top_pays_a_successful_end_up_to_the_top_phi_and_nothing_else_ch
         np.testing.assert_allclose(rec.buffer_rewards[t], expected, rtol=1e-4, atol=1e-5, err_msg=f"step {t}")
         wins += int(won.sum())
     assert wins > 0 and losses > 0  # a failed end is paid its own Phi, as without the option
-
-
-def test_success_top_is_refused_where_it_does_not_apply(tmp_path):
-    sac = SAC("MlpPolicy", make_vec_env(PointEnv, n_envs=1, seed=0), learning_starts=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -5, 0), success_top=True
-    )
-    with pytest.raises(ValueError, match="on-policy agent"):
-        sac.learn(10, callback=fb)
-    ppo = PPO("MlpPolicy", make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_steps=64, batch_size=64)
-    frozen = TrajectoryFeedbackCallback(
-        reward_model=RewardModel(ppo.observation_space, ppo.action_space), success_top=True
-    )
-    with pytest.raises(ValueError, match="success_top=False"):
-        ppo.learn(64, callback=frozen)
 
 
 class EveryRollout(Recorder):
@@ -350,18 +329,19 @@ def test_terminal_first_queues_the_first_windows_whose_episode_terminated(tmp_pa
     assert all(d in queued for d, _ in forced) and all(top for _, top in forced)
 
 
-def test_potential_discount_is_refused_where_it_does_not_apply(tmp_path):
+@pytest.mark.parametrize("option", ["potential_discount", "success_top"])
+def test_options_that_measure_phi_from_its_top_are_refused_where_they_do_not_apply(tmp_path, option):
     sac = SAC("MlpPolicy", make_vec_env(PointEnv, n_envs=1, seed=0), learning_starts=0)
     fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -5, 0), potential_discount=True
+        db=tmp_path / "q.sqlite", scorer=SimulatedScorer("discrete", -5, 0), **{option: True}
     )
     with pytest.raises(ValueError, match="on-policy agent"):
         sac.learn(10, callback=fb)
     ppo = PPO("MlpPolicy", make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_steps=64, batch_size=64)
     frozen = TrajectoryFeedbackCallback(
-        reward_model=RewardModel(ppo.observation_space, ppo.action_space), potential_discount=True
+        reward_model=RewardModel(ppo.observation_space, ppo.action_space), **{option: True}
     )
-    with pytest.raises(ValueError, match="potential_discount=False"):
+    with pytest.raises(ValueError, match=f"{option}=False"):
         ppo.learn(64, callback=frozen)
 
 

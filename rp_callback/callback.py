@@ -614,12 +614,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
         ``terminated`` (N bool) is used by ``potential_discount`` only, ``succeeded`` (N bool) by
         ``success_top`` only."""
         assert self.reward_model is not None
-        discounted: dict[str, Any] = {}
+        options: dict[str, Any] = {}  # agent_reward's, for the options that measure Phi from its top
         if self.config.potential_discount:
             gamma = float(self.model.gamma)  # type: ignore[attr-defined]  # on-policy: checked at the start
-            discounted = {"discount": gamma, "terminated": terminated, "top": self._phi_top}
+            options.update(discount=gamma, terminated=terminated, top=self._phi_top)
         if self.config.success_top and succeeded is not None and succeeded.any():
-            discounted.update(succeeded=succeeded, success_phi=self._phi_top)
+            options.update(succeeded=succeeded, success_phi=self._phi_top)
         scale = self.config.reward_scale * self.fade()
         r_hat = scale * self.reward_model.agent_reward(
             obs,
@@ -627,7 +627,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
             next_obs,
             normalize=self.config.normalize_reward,
             optimism=self.config.optimism,
-            **discounted,
+            **options,
         )
         bad = ~np.isfinite(r_hat)
         if bad.any():

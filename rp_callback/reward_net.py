@@ -872,9 +872,8 @@ class RewardModel(nn.Module):
             if (~chained).any():
                 phi_n[~chained] = self._phi(self.feat.obs(n[~chained]), optimism)
             scale = self.r_std if normalize else torch.ones(())
-            if (
-                succeeded is not None
-            ):  # a step that finished the task: paid up to the highest Phi (success_top)
+            # a step that finished the task: paid up to the highest Phi (success_top)
+            if succeeded is not None:
                 won = torch.as_tensor(np.asarray(succeeded, dtype=bool))
                 phi_n = torch.where(won, phi_n.clamp(min=success_phi), phi_n)
             if discount != 1.0 or terminated is not None:

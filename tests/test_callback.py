@@ -156,17 +156,24 @@ def _last_rollout_of(tmp_path, env_class, **options):
     return fb, rec
 
 
+def _real_next_and_terminated(step):
+    """A recorded step's real next observations (the terminal one where an episode ended) and which envs'
+    episodes ended by termination, a time limit's truncation not counted."""
+    nxt, ended = step["new_obs"].copy(), np.zeros(len(step["dones"]), dtype=bool)
+    for i, d in enumerate(step["dones"]):
+        if d:
+            nxt[i] = step["infos"][i]["terminal_observation"]
+            ended[i] = not step["infos"][i].get("TimeLimit.truncated", False)
+    return nxt, ended
+
+
 def test_potential_discount_pays_gamma_phi_next_minus_phi_from_the_top_and_zero_after_the_end(tmp_path):
     fb, rec = _last_rollout_of(tmp_path, EndsPastHalf, potential_discount=True)
     rm, top = rec.shaped_by
     assert rm.trained and top != 0.0 and fb.figures["potential_top"] == fb._phi_top
     ends = truncations = 0
     for t, step in enumerate(rec.steps):
-        nxt, ended = step["new_obs"].copy(), np.zeros(2, dtype=bool)
-        for i, d in enumerate(step["dones"]):
-            if d:
-                nxt[i] = step["infos"][i]["terminal_observation"]
-                ended[i] = not step["infos"][i].get("TimeLimit.truncated", False)
+        nxt, ended = _real_next_and_terminated(step)
         phi_s = rm.potential(step["obs"], 0.5) - top
         phi_n = np.where(ended, 0.0, rm.potential(nxt, 0.5) - top)
         expected = step["rewards"] + 0.5 * (0.9 * phi_n - phi_s) / float(rm.r_std)
@@ -198,14 +205,10 @@ def test_success_top_pays_a_successful_end_up_to_the_top_phi_and_nothing_else_ch
     assert rm.trained and fb.figures["potential_top"] == fb._phi_top
     wins = losses = 0
     for t, step in enumerate(rec.steps):
-        nxt, won = step["new_obs"].copy(), np.zeros(2, dtype=bool)
-        for i, d in enumerate(step["dones"]):
-            if d:
-                nxt[i] = step["infos"][i]["terminal_observation"]
-                won[i] = bool(step["infos"][i].get("is_success")) and not step["infos"][i].get(
-                    "TimeLimit.truncated", False
-                )
-                losses += int(not won[i] and "is_success" in step["infos"][i])
+        nxt, ended = _real_next_and_terminated(step)
+        success = np.array([bool(info.get("is_success")) for info in step["infos"]])
+        won = ended & success
+        losses += int((ended & ~success).sum())
         phi_n = rm.potential(nxt, 0.5)
         phi_n = np.where(won, np.maximum(phi_n, top), phi_n)
         expected = step["rewards"] + 0.5 * (phi_n - rm.potential(step["obs"], 0.5)) / float(rm.r_std)

@@ -159,7 +159,10 @@ def _finished(args: Args) -> dict[str, Any] | None:
     # is what older runs did): a run from before layouts existed was on layout 0.
     defaults = {f.name: f.default for f in dataclasses.fields(Args) if f.default is not dataclasses.MISSING}
     mine = {**dataclasses.asdict(args), "db": describe(args.db)}  # as four_rooms writes it
-    same = json.loads(json.dumps({**defaults, **summary["args"]})) == json.loads(json.dumps(mine))
+    # A setting taken out since is ignored where the run had it off (what the code does now without it); a run
+    # made with it on did something the code no longer does, and is made again.
+    recorded = {k: v for k, v in summary["args"].items() if k in mine or v not in (None, False, 0, 0.0, "")}
+    same = json.loads(json.dumps({**defaults, **recorded})) == json.loads(json.dumps(mine))
     return summary if same else None
 
 

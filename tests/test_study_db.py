@@ -105,3 +105,16 @@ def test_reuse_takes_a_run_from_before_a_setting_existed_and_not_one_with_anothe
     other = {**older, "return_fraction": 0.25}
     (run / "summary.json").write_text(json.dumps({"args": other, "success": 1.0}))
     assert core_study._finished(args) is None  # made with another value: run again
+
+
+def test_reuse_ignores_a_setting_taken_out_since_where_the_run_had_it_off(tmp_path):
+    import json
+
+    args = core_study._job_args(("c", 0, {"steps": 2048, "runs": str(tmp_path)}, True))
+    run = tmp_path / args.name
+    run.mkdir()
+    mine = dataclasses.asdict(args)
+    (run / "summary.json").write_text(json.dumps({"args": {**mine, "gone": False}, "success": 1.0}))
+    assert core_study._finished(args) is not None  # off: what the code does without it
+    (run / "summary.json").write_text(json.dumps({"args": {**mine, "gone": 0.5}, "success": 1.0}))
+    assert core_study._finished(args) is None  # on: the run did something the code no longer does

@@ -857,12 +857,16 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 print(f"feedback: {e}; another labeller scored it first")
 
     def _refit_due(self) -> bool:
-        """Whether enough labels arrived since the last fit (fits cost more as the label set grows)."""
+        """Whether enough labels arrived since the last fit (fits cost more as the label set grows), or the
+        budget's last labels did: once every asked window is answered no more will come, and labels short of
+        ``retrain_every`` would otherwise reach only the model saved at the run's end, never the agent."""
         assert self.reward_model is not None
         new = len(self.labels) - self._labels_at_fit
         if len(self.labels) and not self.reward_model.trained:
             return True
-        return new >= max(self.config.retrain_every, self.config.retrain_growth * self._labels_at_fit)
+        if new >= max(self.config.retrain_every, self.config.retrain_growth * self._labels_at_fit):
+            return True
+        return new > 0 and self.config.label_budget is not None and self._labels_complete()
 
     def _labels_complete(self) -> bool:
         """Whether the whole label budget was asked and every asked window is labelled (or set aside)."""

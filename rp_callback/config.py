@@ -141,9 +141,8 @@ class FeedbackConfig:
     repeat_min_delay: int = 20  # labels the run must be given after a window's latest label before it is
     # shown again (by anyone; 0: no wait), so a labeller does not score a window they still remember
     retrain_every: int = 10  # retrain the reward model once this many new labels have arrived ...
-    retrain_growth: float = (
-        0.0  # ... and the label set has grown by this share since the last fit (0.2: fewer fits)
-    )
+    retrain_growth: float = 0.0  # ... and the label set has grown by this share since the last fit (0.2:
+    # fewer fits); once the whole label_budget is answered, its last labels are fitted at once, however few
     background_fit: bool | None = None  # fit in a child process while the agent trains, joined before the
     # next rollout is shaped: the inline run bit for bit. None: on for on-policy agents (PPO, A2C) with 2+
     # CPU cores; off-policy agents would join at their next step, so it cannot pay there

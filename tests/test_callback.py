@@ -710,6 +710,40 @@ def test_budget_is_never_exceeded_and_figures_are_logged(tmp_path):
     assert fb.queue.runs()[0].env_id == "FourRooms-v0"  # the page picks its renderer by it
 
 
+class _FitSpy(BaseCallback):
+    """The labels the feedback callback's model was fit on at each rollout's end, while training goes on."""
+
+    def __init__(self, fb):
+        super().__init__()
+        self.fb, self.fitted_on = fb, []
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.fitted_on.append(self.fb._labels_at_fit)
+
+
+def test_the_budgets_last_labels_are_fit_as_soon_as_they_are_in_not_at_the_end(tmp_path):
+    # retrain_every=15 of a 40-label budget: after the fits at 15 and 30, 10 labels would wait for the run's end
+    env = make_vec_env("FourRooms-v0", n_envs=4, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("discrete", -10, 10),
+        label_budget=40,
+        retrain_every=15,
+        budget_horizon=0.3,
+        max_epochs=5,
+        background_fit=False,
+    )
+    spy = _FitSpy(fb)
+    model.learn(8192, callback=CallbackList([fb, spy]))  # the callback syncs first, as a user lists it
+    assert len(fb.labels) == 40
+    first = spy.fitted_on.index(40)  # the rollout at which the agent's reward first came from every label
+    assert first < len(spy.fitted_on) - 4 and fb.figures["fits"] == len(set(spy.fitted_on) - {0})
+
+
 def test_human_mode_trains_on_env_reward_until_labels_arrive(tmp_path):
     env = make_vec_env("FourRooms-v0", n_envs=2, seed=0)
     model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)

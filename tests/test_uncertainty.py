@@ -152,6 +152,7 @@ def test_refits_can_thin_out_as_the_label_set_grows(tmp_path):
 
     cb = TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", retrain_every=10, retrain_growth=0.2)
     cb.reward_model = type("M", (), {"trained": True})()
+    cb.gate = type("G", (), {"asked": 120})()  # the budget (200) not yet asked: no last labels to fit
     cb.labels.windows = [None] * 115  # type: ignore[list-item]
     cb._labels_at_fit = 100
     assert not cb._refit_due()  # 15 new labels, but 20% of 100 is 20

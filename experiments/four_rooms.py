@@ -80,6 +80,7 @@ class Args:
     reward_scale: float = 0.1  # feedback: r_env + reward_scale * r_hat / sigma
     optimism: float = 0.5  # potential form: pay for moving toward states the ensemble disagrees on
     success_top: bool = False  # a step that reaches the goal is paid as if the goal's Phi were the highest
+    fit_examples: bool = False  # the page's examples, and one that walks into the goal, are labels too
     prior_scale: float = -1.0  # std of the ensemble's random prior per member; < 0: the library's default
     prior_gain: float = 5.0  # the prior's length scale is ~1/gain in scaled observation units
     calibration: Literal["none", "affine"] = "none"  # per-labeller calibration of the reward-model fit
@@ -212,7 +213,7 @@ FEEDBACK_FIELDS = (
     "prior_gain", "patience", "min_rel_improvement", "reward_scale", "optimism", "seed",
     "calibration", "loss", "rank_weight", "still_cost", "optimism_floor",
     "weigh_labellers", "reset_agent", "explore", "explore_horizon", "return_fraction", "fit_overlap",
-    "potential_discount", "terminal_fraction", "reward_fade", "terminal_first", "success_top",
+    "potential_discount", "terminal_fraction", "reward_fade", "terminal_first", "success_top", "fit_examples",
 )  # fmt: skip
 
 
@@ -252,7 +253,10 @@ def feedback_callback(a: Args, out: Path) -> TrajectoryFeedbackCallback | None:
         prior_scale=None if a.prior_scale < 0 else a.prior_scale,
         task=rubric.task(a.layout),  # what the page tells the people scoring, with three examples
         rubric=rubric.RUBRIC,
-        examples=rubric.examples(a.window_len, a.layout),
+        # fit_examples: the examples are labels as well, and the budget's first ones; the last steps into the
+        # goal show the model what the best window is before any agent of the run has found the goal
+        examples=rubric.examples(a.window_len, a.layout)
+        + ([rubric.goal_example(a.window_len, a.layout)] if a.fit_examples else []),
     )
 
 

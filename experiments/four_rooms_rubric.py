@@ -109,6 +109,18 @@ def examples(window_len: int = 10, layout: int = 0) -> list[LabelExample]:
     return out
 
 
+def goal_example(window_len: int = 10, layout: int = 0) -> LabelExample:
+    """The last ``window_len`` steps of the shortest way, into the goal: every step closer, so a 10."""
+    env = FourRoomsEnv(layout=layout)
+    way = _shortest_way(env)
+    w = scripted_window(way[max(0, len(way) - 1 - window_len)], _greedy(-1), window_len, layout)
+    score = SimulatedScorer("discrete", -window_len, window_len).score(w)
+    assert score is not None
+    return LabelExample(
+        w, score, "It walks the last steps into the goal, every one closer: the best a window can be."
+    )
+
+
 def _shortest_way(env: FourRoomsEnv) -> list[tuple[int, int]]:
     """The cells from the start to the goal, each step the first move in ``MOVES`` order that gets closer."""
     way = [env.start]

@@ -105,6 +105,14 @@ CONDITIONS.update(
         # the goal cannot be helped by what reaching it pays
         "discrete-early-top-explore": {**EARLY, "success_top": True, "explore": 1.0},
         "noisy-1-early-top-explore": {**EARLY, **LABELLERS["noisy-1"], "success_top": True, "explore": 1.0},
+        # the page's examples and one that walks into the goal fit as labels, the budget's first four
+        # (FeedbackConfig.fit_examples): the goal's Phi is known before any agent of the run finds the goal
+        "discrete-early-examples": {**EARLY, "fit_examples": True},
+        "noisy-1-early-examples": {**EARLY, **LABELLERS["noisy-1"], "fit_examples": True},
+        "panel-early-examples": {**EARLY, **LABELLERS["panel"], "fit_examples": True},
+        "stuck-is-bad-early-examples": {**EARLY, **LABELLERS["stuck-is-bad"], "fit_examples": True},
+        # the library's defaults at smaller budgets: success against labels (the fewer-labels issue's curve)
+        **{f"discrete-early-b{b}": {**EARLY, "budget": b} for b in (25, 50, 100)},
         "noisy-1-early-terminal-floor": {
             **EARLY,
             **LABELLERS["noisy-1"],

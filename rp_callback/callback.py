@@ -19,7 +19,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from rp_callback.capture import CaptureMode, RenderCapture, env_spec
 from rp_callback.checkpoint import load_env_rewards, load_terminal_next
 from rp_callback.config import FeedbackConfig
-from rp_callback.examples import LabelExample
+from rp_callback.examples import EXAMPLES_LABELLER, LabelExample
 from rp_callback.explore import NoveltyBonus
 from rp_callback.fit_worker import FitWorker, Result, fit_job
 from rp_callback.labellers import fit_figures, logger_figures, record_fit_figures
@@ -164,6 +164,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
             raise ValueError(
                 "a simulated scorer needs truth_key: the info key where the env puts its per-step truth"
             )
+        if self.config.fit_examples:
+            self._check_fit_examples()
         self.scorer = scorer
         self.run_name = run_name
         self.queue = self._open_queue(db)
@@ -339,7 +341,15 @@ class TrajectoryFeedbackCallback(BaseCallback):
             context=self.context_steps,
         )
         self.capture = RenderCapture(self.training_env, self.capture_mode)
-        self.gate = UncertaintyGate(self.config, self.rng)
+        asked = self.asked_budget
+        self.gate = UncertaintyGate(
+            self.config
+            if asked == self.config.label_budget
+            else self.config.with_overrides(label_budget=asked),
+            self.rng,
+        )
+        if self.config.fit_examples:
+            self._fit_examples_as_labels()
         self.background_fit = (
             self.config.background_fit
             if self.config.background_fit is not None
@@ -407,6 +417,48 @@ class TrajectoryFeedbackCallback(BaseCallback):
             terminal_next=self._terminal_next,
         )
 
+    @property
+    def asked_budget(self) -> int | None:
+        """The windows the run asks its labellers to score: ``label_budget``, less the examples it fits as
+        labels (``fit_examples``). None: no budget."""
+        budget = self.config.label_budget
+        return budget if budget is None or not self.config.fit_examples else budget - len(self.examples)
+
+    def _check_fit_examples(self) -> None:
+        """``fit_examples`` needs examples to fit, a model being trained, and room in the budget after them."""
+        budget, n = self.config.label_budget, len(self.examples)
+        if not n:
+            raise ValueError(
+                "fit_examples fits the run's example windows as labels, but it was given none: pass "
+                "examples=[LabelExample(window, score, why), ...] or drop fit_examples=True"
+            )
+        if not self.train_reward_model:
+            raise ValueError(
+                "fit_examples adds labels to a reward model being trained; this one is frozen: drop "
+                "fit_examples=True, or fit the examples into the model before you load it"
+            )
+        if budget is not None and n >= budget:
+            raise ValueError(
+                f"fit_examples counts the {n} examples against label_budget={budget}, which leaves no window "
+                f"to ask: raise label_budget above {n}"
+            )
+
+    def _fit_examples_as_labels(self) -> None:
+        """``fit_examples``: each example window joins the label set, on its training side, as labeller
+        ``EXAMPLES_LABELLER``. Refuses one whose steps do not fit the agent's spaces or window length."""
+        shape, n_steps = self.model.observation_space.shape, self.config.window_len
+        for i, example in enumerate(self.examples):
+            w = example.window
+            if w.obs.shape[0] != n_steps or w.obs.shape[1:] != shape:
+                raise ValueError(
+                    f"example {i} has {w.obs.shape[0]} steps of observations shaped {w.obs.shape[1:]}, but the "
+                    f"run's windows have {n_steps} steps (window_len) of {shape}: build the examples with the "
+                    "run's env and window_len"
+                )
+            if not self.labels.add(w, example.score, EXAMPLES_LABELLER, train=True):
+                raise ValueError(f"example {i} holds NaN or inf: it cannot be a label")
+            self._label_window_ids.append(-1)  # no window of the queue
+
     def _open_run(self) -> int:
         """The run's id in the queue: created, or for ``resume`` found and checked against this callback."""
         assert self.queue is not None
@@ -428,7 +480,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 return self.queue.create_run(
                     self.run_name,
                     env_id=self.env_id,
-                    label_budget=self.config.label_budget,
+                    label_budget=self.asked_budget,
                     config={**config, **shown},
                 )
             except RunExistsError:
@@ -438,7 +490,7 @@ class TrajectoryFeedbackCallback(BaseCallback):
                 assert row is not None
         stored = {"env_id": row.env_id, "label_budget": row.label_budget, **json.loads(row.config_json)}
         names = {"observation_space": "observation space", "action_space": "action space"}
-        for key, mine in {**config, "env_id": self.env_id, "label_budget": self.config.label_budget}.items():
+        for key, mine in {**config, "env_id": self.env_id, "label_budget": self.asked_budget}.items():
             if key in stored and stored[key] != mine and not (key == "env_id" and not (mine and stored[key])):
                 raise ValueError(
                     f"run {self.run_name!r} in {self.queue.where} was recorded with {names.get(key, key)} "
@@ -821,6 +873,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
         figures.update(self._time_left())
         figures["labels_used"] = float(len(self.labels))
         figures["labels_dropped"] = float(self.labels.dropped)
+        if self.config.fit_examples:
+            figures["example_labels"] = float(len(self.examples))  # of labels_used
         if self.config.repeat_fraction:
             figures["repeats_queued"] = float(self.figures.get("repeats_queued", 0.0))
         figures.update(self._agreement)
@@ -866,12 +920,12 @@ class TrajectoryFeedbackCallback(BaseCallback):
             return True
         if new >= max(self.config.retrain_every, self.config.retrain_growth * self._labels_at_fit):
             return True
-        return new > 0 and self.config.label_budget is not None and self._labels_complete()
+        return new > 0 and self.asked_budget is not None and self._labels_complete()
 
     def _labels_complete(self) -> bool:
         """Whether the whole label budget was asked and every asked window is labelled (or set aside)."""
-        assert self.queue is not None and self.config.label_budget is not None
-        if self.gate.asked < self.config.label_budget:
+        assert self.queue is not None and self.asked_budget is not None
+        if self.gate.asked < self.asked_budget:
             return False
         counts = self.queue.counts(self.run_id)
         return counts.get("pending", 0) + counts.get("leased", 0) == 0

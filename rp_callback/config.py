@@ -168,6 +168,11 @@ class FeedbackConfig:
     reward_scale: float = 0.1  # the agent sees r_env + reward_scale * r_hat / sigma(r_hat)
     normalize_reward: bool = True  # divide r_hat by its per-step std on labelled data (sigma above)
     optimism: float = 0.5  # potential form: Phi + optimism * ensemble std(Phi), a pull toward unknown states
+    fit_examples: bool = False  # the run's example windows (the callback's examples=, each with the score it
+    # deserves) are also labels the reward model is fit on, from labeller "examples", always on the training
+    # side; they count against label_budget (the gate asks len(examples) fewer windows). An example of what
+    # the best window looks like (one that reaches the goal) tells the model what no window of an agent
+    # that has not yet found the goal can
     success_top: bool = False  # on-policy, potential form: a step that ends its episode in success
     # (info["is_success"] at termination, SB3's convention) is paid as if its next state's Phi were the highest
     # on the labelled states, so no ridge of a learned potential is worth more than finishing the task

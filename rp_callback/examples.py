@@ -14,6 +14,8 @@ import numpy as np
 from rp_callback.config import SCORE_HIGH, SCORE_LOW
 from rp_callback.window import Window
 
+EXAMPLES_LABELLER = "examples"  # who the examples' labels are from, where a run fits them (fit_examples)
+
 
 @dataclass(frozen=True)
 class LabelExample:

@@ -425,15 +425,19 @@ class LabelSet:
     def __len__(self) -> int:
         return len(self.windows)
 
-    def add(self, window: Window, score: float, labeller: str = "") -> bool:
-        """Adds a scored window; refuses (and counts) one holding NaN/inf. Returns whether it was added."""
+    def add(self, window: Window, score: float, labeller: str = "", train: bool = False) -> bool:
+        """Adds a scored window; refuses (and counts) one holding NaN/inf. Returns whether it was added.
+        ``train``: on the training side whatever the draw (an example the run was given, not a sample of
+        what the agent does), without drawing, so the other windows' sides are what they would be without it."""
         if not window.is_finite() or not np.isfinite(score):
             self.dropped += 1
             return False
         self.windows.append(window)
         self.targets.append(score_to_target(score))
         digest = window.digest()
-        if digest not in self._side_of:
+        if train:
+            self._side_of.setdefault(digest, False)
+        elif digest not in self._side_of:
             self._side_of[digest] = bool(self._side.random() < self.val_fraction)
         self._held_out.append(self._side_of[digest])
         self._labellers.append(labeller)

@@ -19,7 +19,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from experiments.envs import FourRoomsEnv
 from labeller.scorer import SimulatedScorer
 from rp_callback import RewardModel, RewardNetConfig, TrajectoryFeedbackCallback
-from rp_callback.config import FeedbackConfig
+from rp_callback.config import FeedbackConfig, score_to_target
 from rp_callback.queue import FeedbackQueue
 from rp_callback.replay import shape_replay_buffer
 from rp_callback.trainer import LabelSet, fit_reward_model
@@ -758,6 +758,53 @@ def test_human_mode_trains_on_env_reward_until_labels_arrive(tmp_path):
         fb.queue.label(wid, 6, "alice")
     model.learn(128, callback=fb, reset_num_timesteps=False)
     assert fb.reward_model.trained and len(fb.labels) == 12
+
+
+def test_fit_examples_are_labels_on_the_training_side_and_count_against_the_budget(tmp_path):
+    from experiments import four_rooms_rubric as rubric
+
+    examples = [*rubric.examples(10), rubric.goal_example(10)]
+    env = make_vec_env("FourRooms-v0", n_envs=4, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("discrete", -10, 10),
+        label_budget=30,
+        budget_horizon=0.3,
+        max_epochs=5,
+        background_fit=False,
+        examples=examples,
+        fit_examples=True,
+    )
+    assert fb.asked_budget == 26
+    model.learn(4096, callback=fb)
+    counts = fb.queue.counts(fb.run_id)
+    assert counts["labels"] == 26 and fb.queue.runs()[0].label_budget == 26  # the page asks 26 windows
+    assert len(fb.labels) == 30 == fb._labels_at_fit  # and the model was fit on 30 labels
+    assert fb.labels.labellers()[:4] == ["examples"] * 4 and not fb.labels.held_out()[:4].any()
+    assert [score_to_target(e.score) for e in examples] == fb.labels.targets[:4]
+    assert fb.queue.latest_figures(fb.run_id)["example_labels"] == 4
+
+
+def test_fit_examples_refuses_what_it_cannot_fit(tmp_path):
+    from experiments import four_rooms_rubric as rubric
+
+    examples = rubric.examples(10)
+    with pytest.raises(ValueError, match="given none"):
+        TrajectoryFeedbackCallback(db=tmp_path / "q.sqlite", fit_examples=True)
+    with pytest.raises(ValueError, match="raise label_budget above 3"):
+        TrajectoryFeedbackCallback(
+            db=tmp_path / "q.sqlite", examples=examples, label_budget=3, fit_examples=True
+        )
+    rm = RewardModel(FourRoomsEnv().observation_space, FourRoomsEnv().action_space)
+    with pytest.raises(ValueError, match="frozen"):
+        TrajectoryFeedbackCallback(reward_model=rm, examples=examples, fit_examples=True)
+    model = PPO("MlpPolicy", make_vec_env("FourRooms-v0", n_envs=2, seed=0), n_steps=64, batch_size=64)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "w.sqlite", examples=examples, window_len=5, fit_examples=True
+    )
+    with pytest.raises(ValueError, match="window_len"):
+        model.learn(64, callback=fb)
 
 
 def test_label_set_refuses_nan_windows():

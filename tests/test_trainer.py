@@ -263,3 +263,18 @@ def test_a_window_scored_again_stays_on_its_first_side_of_the_split():
     np.testing.assert_array_equal(sides[:60], once.held_out())
     np.testing.assert_array_equal(sides[60:], sides[:30])
     assert 0 < sides[:60].sum() < 60
+
+
+def test_a_window_added_for_training_is_never_held_out_and_draws_no_side():
+    """An example fit as a label (``fit_examples``) trains every fit, and the run's own windows get the sides
+    they would have got without it."""
+    windows = random_four_rooms_windows(40, seed=3)
+    plain, with_examples = LabelSet(seed=4), LabelSet(seed=4)
+    for w in windows[:5]:
+        with_examples.add(w, 10.0, "examples", train=True)
+    for w in windows[5:]:
+        plain.add(w, 5.0)
+        with_examples.add(w, 5.0)
+    sides = with_examples.held_out()
+    assert not sides[:5].any() and 0 < sides[5:].sum() < 35
+    np.testing.assert_array_equal(sides[5:], plain.held_out())

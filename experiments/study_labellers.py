@@ -113,6 +113,11 @@ CONDITIONS.update(
         "stuck-is-bad-early-examples": {**EARLY, **LABELLERS["stuck-is-bad"], "fit_examples": True},
         # the library's defaults at smaller budgets: success against labels (the fewer-labels issue's curve)
         **{f"discrete-early-b{b}": {**EARLY, "budget": b} for b in (25, 50, 100)},
+        **{
+            f"discrete-early-b{b}-examples": {**EARLY, "budget": b, "fit_examples": True}
+            for b in (25, 50, 100)
+        },
+        "noisy-1-early-b100-examples": {**EARLY, **LABELLERS["noisy-1"], "budget": 100, "fit_examples": True},
         "noisy-1-early-terminal-floor": {
             **EARLY,
             **LABELLERS["noisy-1"],

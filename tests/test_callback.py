@@ -710,6 +710,22 @@ def test_budget_is_never_exceeded_and_figures_are_logged(tmp_path):
     assert fb.queue.runs()[0].env_id == "FourRooms-v0"  # the page picks its renderer by it
 
 
+def _four_rooms_feedback(tmp_path, **options):
+    """PPO on four four-rooms envs and a feedback callback fitting inline, with the discrete scorer, its budget
+    spent over the first 30% of the run; ``options`` for the callback."""
+    env = make_vec_env("FourRooms-v0", n_envs=4, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0)
+    fb = TrajectoryFeedbackCallback(
+        db=tmp_path / "q.sqlite",
+        scorer=SimulatedScorer("discrete", -10, 10),
+        budget_horizon=0.3,
+        max_epochs=5,
+        background_fit=False,
+        **options,
+    )
+    return model, fb
+
+
 class _FitSpy(BaseCallback):
     """The labels the feedback callback's model was fit on at each rollout's end, while training goes on."""
 
@@ -726,17 +742,7 @@ class _FitSpy(BaseCallback):
 
 def test_the_budgets_last_labels_are_fit_as_soon_as_they_are_in_not_at_the_end(tmp_path):
     # retrain_every=15 of a 40-label budget: after the fits at 15 and 30, 10 labels would wait for the run's end
-    env = make_vec_env("FourRooms-v0", n_envs=4, seed=0)
-    model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite",
-        scorer=SimulatedScorer("discrete", -10, 10),
-        label_budget=40,
-        retrain_every=15,
-        budget_horizon=0.3,
-        max_epochs=5,
-        background_fit=False,
-    )
+    model, fb = _four_rooms_feedback(tmp_path, label_budget=40, retrain_every=15)
     spy = _FitSpy(fb)
     model.learn(8192, callback=CallbackList([fb, spy]))  # the callback syncs first, as a user lists it
     assert len(fb.labels) == 40
@@ -764,18 +770,7 @@ def test_fit_examples_are_labels_on_the_training_side_and_count_against_the_budg
     from experiments import four_rooms_rubric as rubric
 
     examples = [*rubric.examples(10), rubric.goal_example(10)]
-    env = make_vec_env("FourRooms-v0", n_envs=4, seed=0)
-    model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, seed=0)
-    fb = TrajectoryFeedbackCallback(
-        db=tmp_path / "q.sqlite",
-        scorer=SimulatedScorer("discrete", -10, 10),
-        label_budget=30,
-        budget_horizon=0.3,
-        max_epochs=5,
-        background_fit=False,
-        examples=examples,
-        fit_examples=True,
-    )
+    model, fb = _four_rooms_feedback(tmp_path, label_budget=30, examples=examples, fit_examples=True)
     assert fb.asked_budget == 26
     model.learn(4096, callback=fb)
     counts = fb.queue.counts(fb.run_id)

@@ -109,6 +109,9 @@ CONDITIONS.update(
         # (FeedbackConfig.fit_examples): the goal's Phi is known before any agent of the run finds the goal
         "discrete-early-examples": {**EARLY, "fit_examples": True},
         "noisy-1-early-examples": {**EARLY, **LABELLERS["noisy-1"], "fit_examples": True},
+        # ... and finishing paid as the top wherever the agent finishes (success_top), for a potential the
+        # examples carry on past a goal inside its room
+        "discrete-early-examples-top": {**EARLY, "fit_examples": True, "success_top": True},
         "panel-early-examples": {**EARLY, **LABELLERS["panel"], "fit_examples": True},
         "stuck-is-bad-early-examples": {**EARLY, **LABELLERS["stuck-is-bad"], "fit_examples": True},
         # the library's defaults at smaller budgets: success against labels (the fewer-labels issue's curve)

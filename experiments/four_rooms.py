@@ -251,7 +251,7 @@ def feedback_callback(a: Args, out: Path) -> TrajectoryFeedbackCallback | None:
         run_name=out.name,
         db=a.db or None,
         prior_scale=None if a.prior_scale < 0 else a.prior_scale,
-        task=rubric.task(a.layout),  # what the page tells the people scoring, with three examples
+        task=rubric.task(a.layout),  # what the page tells the people scoring, with its examples
         rubric=rubric.RUBRIC,
         # fit_examples: the examples are labels as well, and the budget's first ones; the last steps into the
         # goal show the model what the best window is before any agent of the run has found the goal

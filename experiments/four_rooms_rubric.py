@@ -100,13 +100,14 @@ def examples(window_len: int = 10, layout: int = 0) -> list[LabelExample]:
         (away or scripted_window(way[-3], _greedy(+1), window_len, layout),
          "Every step takes it farther from the goal."),
     ]  # fmt: skip
-    scorer = SimulatedScorer("discrete", -window_len, window_len)
-    out = []
-    for w, why in cases:
-        score = scorer.score(w)
-        assert score is not None
-        out.append(LabelExample(w, score, why))
-    return out
+    return [_scored(w, why, window_len) for w, why in cases]
+
+
+def _scored(window: Window, why: str, window_len: int) -> LabelExample:
+    """``window`` with the score the discrete scorer (what the rubric says) gives it, and ``why``."""
+    score = SimulatedScorer("discrete", -window_len, window_len).score(window)
+    assert score is not None
+    return LabelExample(window, score, why)
 
 
 def goal_example(window_len: int = 10, layout: int = 0) -> LabelExample:
@@ -114,10 +115,8 @@ def goal_example(window_len: int = 10, layout: int = 0) -> LabelExample:
     env = FourRoomsEnv(layout=layout)
     way = _shortest_way(env)
     w = scripted_window(way[max(0, len(way) - 1 - window_len)], _greedy(-1), window_len, layout)
-    score = SimulatedScorer("discrete", -window_len, window_len).score(w)
-    assert score is not None
-    return LabelExample(
-        w, score, "It walks the last steps into the goal, every one closer: the best a window can be."
+    return _scored(
+        w, "It walks the last steps into the goal, every one closer: the best a window can be.", window_len
     )
 
 

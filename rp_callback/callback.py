@@ -341,13 +341,8 @@ class TrajectoryFeedbackCallback(BaseCallback):
             context=self.context_steps,
         )
         self.capture = RenderCapture(self.training_env, self.capture_mode)
-        asked = self.asked_budget
-        self.gate = UncertaintyGate(
-            self.config
-            if asked == self.config.label_budget
-            else self.config.with_overrides(label_budget=asked),
-            self.rng,
-        )
+        # the gate spends what the run asks its labellers (less the examples fit as labels, fit_examples)
+        self.gate = UncertaintyGate(self.config.with_overrides(label_budget=self.asked_budget), self.rng)
         if self.config.fit_examples:
             self._fit_examples_as_labels()
         self.background_fit = (

@@ -427,8 +427,9 @@ class LabelSet:
 
     def add(self, window: Window, score: float, labeller: str = "", train: bool = False) -> bool:
         """Adds a scored window; refuses (and counts) one holding NaN/inf. Returns whether it was added.
-        ``train``: on the training side whatever the draw (an example the run was given, not a sample of
-        what the agent does), without drawing, so the other windows' sides are what they would be without it."""
+        ``train``: a window not added before goes on the training side without a draw (an example the run
+        was given, not a sample of what the agent does), so the other windows' sides are what they would be
+        without it; one added before keeps its side, as a repeat does."""
         if not window.is_finite() or not np.isfinite(score):
             self.dropped += 1
             return False

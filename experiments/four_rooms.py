@@ -42,6 +42,7 @@ from labeller.scorer import SimulatedScorer
 from rp_callback import TrajectoryFeedbackCallback, Window
 from rp_callback.checkpoint import AgentCheckpoint, load_agent
 from rp_callback.db import describe
+from rp_callback.examples import LabelExample
 from rp_callback.scoring import Scorer
 
 
@@ -81,6 +82,7 @@ class Args:
     optimism: float = 0.5  # potential form: pay for moving toward states the ensemble disagrees on
     success_top: bool = False  # a step that reaches the goal is paid as if the goal's Phi were the highest
     fit_examples: bool = False  # the page's examples, and one that walks into the goal, are labels too
+    goal_sides: bool = False  # with fit_examples: one walk into the goal from each open side, not only one
     prior_scale: float = -1.0  # std of the ensemble's random prior per member; < 0: the library's default
     prior_gain: float = 5.0  # the prior's length scale is ~1/gain in scaled observation units
     calibration: Literal["none", "affine"] = "none"  # per-labeller calibration of the reward-model fit
@@ -255,9 +257,20 @@ def feedback_callback(a: Args, out: Path) -> TrajectoryFeedbackCallback | None:
         rubric=rubric.RUBRIC,
         # fit_examples: the examples are labels as well, and the budget's first ones; the last steps into the
         # goal show the model what the best window is before any agent of the run has found the goal
-        examples=rubric.examples(a.window_len, a.layout)
-        + ([rubric.goal_example(a.window_len, a.layout)] if a.fit_examples else []),
+        examples=rubric.examples(a.window_len, a.layout) + goal_examples(a),
     )
+
+
+def goal_examples(a: Args) -> list[LabelExample]:
+    """The examples that walk into the goal, for ``fit_examples``: from each open side with ``goal_sides``, else
+    the last steps of the shortest way."""
+    if a.goal_sides and not a.fit_examples:
+        raise ValueError("goal_sides chooses the goal examples fit_examples fits: set fit_examples as well")
+    if not a.fit_examples:
+        return []
+    if a.goal_sides:
+        return rubric.goal_examples(a.window_len, a.layout)
+    return [rubric.goal_example(a.window_len, a.layout)]
 
 
 def main(a: Args, extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any]:

@@ -12,6 +12,7 @@ is also what the learned potential gives a window that changes nothing: exactly 
 from __future__ import annotations
 
 from collections.abc import Callable
+from itertools import pairwise
 
 import numpy as np
 
@@ -30,6 +31,7 @@ Policy = Callable[[FourRoomsEnv], int]  # the env (its agent cell) -> the action
 # The first example starts this many cells straight back from a door into the goal's room (each room is deeper).
 STEPS_BEFORE_DOOR = 7
 DIRECTIONS = ("up", "down", "left", "right")  # MOVES in words
+SIDES = ("above", "below", "the left", "the right")  # where the cell a move from the goal leads to lies
 
 
 def task(layout: int = 0) -> str:
@@ -118,6 +120,55 @@ def goal_example(window_len: int = 10, layout: int = 0) -> LabelExample:
     return _scored(
         w, "It walks the last steps into the goal, every one closer: the best a window can be.", window_len
     )
+
+
+def goal_examples(window_len: int = 10, layout: int = 0) -> list[LabelExample]:
+    """A window into the goal from each of its open sides, every step closer.
+
+    Each is the longest such way, up to ``window_len`` steps, that enters the goal from its side (straight where
+    the walls let it); a side from which none is half a window long is left out. A way shorter than the window
+    ends the episode early, as the run's windows into the goal do, and scores what the scorer gives its
+    progress (8 for 6 steps of 10). Between them they say the goal is the top from every side, so the model
+    does not carry one approach's rise on past the goal.
+    """
+    env = FourRoomsEnv(layout=layout)
+    found = []
+    for side in range(len(MOVES)):
+        way = _way_in(env, side, window_len)
+        if len(way) - 1 >= window_len // 2:
+            w = scripted_window(way[0], _following(way), window_len, layout)
+            found.append(
+                _scored(w, f"It walks into the goal from {SIDES[side]}, every step closer.", window_len)
+            )
+    return found
+
+
+def _following(way: list[tuple[int, int]]) -> Policy:
+    """The policy that walks ``way``, one cell a step, from its first cell."""
+    moves = iter([int(np.flatnonzero((np.subtract(b, a) == MOVES).all(1))[0]) for a, b in pairwise(way)])
+    return lambda env: next(moves)
+
+
+def _way_in(env: FourRoomsEnv, side: int, steps: int) -> list[tuple[int, int]]:
+    """The longest way of up to ``steps`` steps, each a cell closer, that enters the goal from ``side``: its
+    cells, the goal last (only the goal where that side is a wall). Goes straight where it can."""
+    best: list[tuple[int, int]] = [env.goal]
+
+    def extend(way: list[tuple[int, int]], move: int) -> bool:  # True once a way of ``steps`` steps is found
+        nonlocal best
+        if len(way) > len(best):
+            best = list(way)
+        if len(way) > steps:
+            return True
+        cell = way[-1]
+        for a in [move, *(a for a in range(len(MOVES)) if a != move)] if len(way) > 1 else [side]:
+            nxt = _cell_along(cell, a, 1)
+            if not env.walls[nxt] and env.dist[nxt] == env.dist[cell] + 1 and extend([*way, nxt], a):
+                return True
+        return False
+
+    extend(best, side)
+    return best[::-1]
 
 
 def _shortest_way(env: FourRoomsEnv) -> list[tuple[int, int]]:

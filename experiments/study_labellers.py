@@ -120,6 +120,15 @@ CONDITIONS.update(
             f"discrete-early-b{b}-examples": {**EARLY, "budget": b, "fit_examples": True}
             for b in (25, 50, 100)
         },
+        # ... with a walk into the goal from each open side (goal_sides), so no approach's rise is carried on
+        # past the goal
+        "discrete-early-examples-sides": {**EARLY, "fit_examples": True, "goal_sides": True},
+        "noisy-1-early-examples-sides": {
+            **EARLY,
+            **LABELLERS["noisy-1"],
+            "fit_examples": True,
+            "goal_sides": True,
+        },
         "noisy-1-early-b100-examples": {**EARLY, **LABELLERS["noisy-1"], "budget": 100, "fit_examples": True},
         "noisy-1-early-terminal-floor": {
             **EARLY,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from experiments import four_rooms_rubric as rubric
-from experiments.envs import ROOM_NAMES, FourRoomsEnv, four_rooms_layout
+from experiments.envs import MOVES, ROOM_NAMES, FourRoomsEnv, four_rooms_layout
 from experiments.renderers import GOAL_CELL, WALL, FourRooms
 from labeller.render import RenderRequest, real_states
 
@@ -41,3 +41,36 @@ def test_the_examples_draw_on_their_layouts_map():
         np.array_equal(cells == WALL, four_rooms_layout(102).walls())
         and cells[four_rooms_layout(102).goal] == GOAL_CELL
     )
+
+
+@pytest.mark.parametrize("layout", [0, *range(100, 105)])
+def test_the_goal_examples_walk_into_the_goal_from_each_open_side(layout):
+    env = FourRoomsEnv(layout=layout)
+    found = rubric.goal_examples(10, layout)
+    sides = []
+    for e in found:
+        w, n = e.window, e.window.length
+        assert (w.truth[w.mask] == 1).all() and e.score == 10 and n >= 5  # every step closer, at least half
+        assert w.terminated  # the last step reaches the goal
+        last = tuple(np.rint(w.obs[n - 1, :2] * 30).astype(int))
+        assert tuple(np.rint(w.next_obs[n - 1, :2] * 30).astype(int)) == env.goal
+        sides.append(tuple(np.subtract(last, env.goal)))
+    open_sides = [tuple(m) for m in MOVES if not env.walls[env.goal[0] + m[0], env.goal[1] + m[1]]]
+    assert sorted(sides) == sorted(open_sides)  # one from each side the goal can be entered from
+    assert rubric.goal_example(10, layout).window.length == 10
+
+
+def test_a_side_without_a_whole_windows_way_gets_a_shorter_walk():
+    # layout 101's goal room is 11 rows by 7 columns: from above, the longest way in, each step closer, is 9
+    above = rubric.goal_examples(10, 101)[0]
+    assert above.window.length == 9 and above.score == 10 and "above" in above.why
+
+
+def test_goal_sides_chooses_the_goal_examples_fit_examples_fits():
+    from experiments.four_rooms import Args, goal_examples
+
+    assert goal_examples(Args()) == []
+    assert len(goal_examples(Args(fit_examples=True))) == 1
+    assert len(goal_examples(Args(fit_examples=True, goal_sides=True))) == 4  # the report's goal is open on 4
+    with pytest.raises(ValueError, match="set fit_examples as well"):
+        goal_examples(Args(goal_sides=True))

@@ -129,6 +129,24 @@ CONDITIONS.update(
             "fit_examples": True,
             "goal_sides": True,
         },
+        **{
+            f"{who}-early-examples-sides": {
+                **EARLY,
+                **LABELLERS[who],
+                "fit_examples": True,
+                "goal_sides": True,
+            }
+            for who in ("panel", "stuck-is-bad")
+        },
+        **{
+            f"discrete-early-b{b}-examples-sides": {
+                **EARLY,
+                "budget": b,
+                "fit_examples": True,
+                "goal_sides": True,
+            }
+            for b in (25, 50, 100)
+        },
         "noisy-1-early-b100-examples": {**EARLY, **LABELLERS["noisy-1"], "budget": 100, "fit_examples": True},
         "noisy-1-early-terminal-floor": {
             **EARLY,

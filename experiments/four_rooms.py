@@ -83,6 +83,7 @@ class Args:
     success_top: bool = False  # a step that reaches the goal is paid as if the goal's Phi were the highest
     fit_examples: bool = False  # the page's examples, and one that walks into the goal, are labels too
     goal_sides: bool = False  # with fit_examples: one walk into the goal from each open side, not only one
+    goal_last: int = 0  # with goal_sides: also the last this-many steps into the goal from each side
     prior_scale: float = -1.0  # std of the ensemble's random prior per member; < 0: the library's default
     prior_gain: float = 5.0  # the prior's length scale is ~1/gain in scaled observation units
     calibration: Literal["none", "affine"] = "none"  # per-labeller calibration of the reward-model fit
@@ -268,8 +269,11 @@ def goal_examples(a: Args) -> list[LabelExample]:
         raise ValueError("goal_sides chooses the goal examples fit_examples fits: set fit_examples as well")
     if not a.fit_examples:
         return []
+    if a.goal_last and not a.goal_sides:
+        raise ValueError("goal_last adds to the examples goal_sides gives: set goal_sides as well")
     if a.goal_sides:
-        return rubric.goal_examples(a.window_len, a.layout)
+        last = rubric.goal_examples(a.window_len, a.layout, a.goal_last) if a.goal_last else []
+        return rubric.goal_examples(a.window_len, a.layout) + last
     return [rubric.goal_example(a.window_len, a.layout)]
 
 

@@ -122,23 +122,27 @@ def goal_example(window_len: int = 10, layout: int = 0) -> LabelExample:
     )
 
 
-def goal_examples(window_len: int = 10, layout: int = 0) -> list[LabelExample]:
+def goal_examples(window_len: int = 10, layout: int = 0, steps: int | None = None) -> list[LabelExample]:
     """A window into the goal from each of its open sides, every step closer.
 
     Each is the longest such way, up to ``window_len`` steps, that enters the goal from its side (straight where
     the walls let it); a side from which none is half a window long is left out. A way shorter than the window
     ends the episode early, as the run's windows into the goal do, and scores what the scorer gives its
     progress (8 for 6 steps of 10). Between them they say the goal is the top from every side, so the model
-    does not carry one approach's rise on past the goal.
+    does not carry one approach's rise on past the goal. With ``steps`` (fewer than ``window_len``), each
+    is the last ``steps`` steps into the goal instead (a side without such a way is left out): they say how
+    much the last steps alone are worth.
     """
     env = FourRoomsEnv(layout=layout)
+    longest = window_len if steps is None else steps
     found = []
     for side in range(len(MOVES)):
-        way = _way_in(env, side, window_len)
-        if len(way) - 1 >= window_len // 2:
+        way = _way_in(env, side, longest)
+        if len(way) - 1 >= (window_len // 2 if steps is None else steps):
             w = scripted_window(way[0], _following(way), window_len, layout)
+            what = "walks" if steps is None else f"takes the last {steps} steps"
             found.append(
-                _scored(w, f"It walks into the goal from {SIDES[side]}, every step closer.", window_len)
+                _scored(w, f"It {what} into the goal from {SIDES[side]}, every step closer.", window_len)
             )
     return found
 

@@ -129,6 +129,14 @@ CONDITIONS.update(
             "fit_examples": True,
             "goal_sides": True,
         },
+        # ... and the last 3 steps into the goal from each side, for a potential flat on top (study 16)
+        "discrete-early-b100-examples-sides-last3": {
+            **EARLY,
+            "budget": 100,
+            "fit_examples": True,
+            "goal_sides": True,
+            "goal_last": 3,
+        },
         **{
             f"{who}-early-examples-sides": {
                 **EARLY,

@@ -271,6 +271,10 @@ def goal_examples(a: Args) -> list[LabelExample]:
         return []
     if a.goal_last and not a.goal_sides:
         raise ValueError("goal_last adds to the examples goal_sides gives: set goal_sides as well")
+    if not 0 <= a.goal_last < a.window_len:
+        raise ValueError(
+            f"goal_last must be 0 (none) or fewer steps than a window ({a.window_len}), got {a.goal_last}"
+        )
     if a.goal_sides:
         last = rubric.goal_examples(a.window_len, a.layout, a.goal_last) if a.goal_last else []
         return rubric.goal_examples(a.window_len, a.layout) + last

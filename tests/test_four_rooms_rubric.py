@@ -78,3 +78,5 @@ def test_goal_sides_chooses_the_goal_examples_fit_examples_fits():
     assert [(e.window.length, e.score) for e in last] == [(3, 7)] * 4  # 3 steps of 10 closer: the scorer's 7
     with pytest.raises(ValueError, match="set goal_sides as well"):
         goal_examples(Args(fit_examples=True, goal_last=3))
+    with pytest.raises(ValueError, match="fewer steps than a window"):
+        goal_examples(Args(fit_examples=True, goal_sides=True, goal_last=10))

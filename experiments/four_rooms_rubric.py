@@ -90,7 +90,7 @@ def examples(window_len: int = 10, layout: int = 0) -> list[LabelExample]:
     env = FourRoomsEnv(layout=layout)
     way = _shortest_way(env)
     door = max(i for i, cell in enumerate(way) if cell in env.rooms.doors)
-    move = int(np.flatnonzero((np.subtract(way[door], way[door - 1]) == MOVES).all(1))[0])
+    move = _move(way[door - 1], way[door])
     closer = _cell_along(way[door], move, -STEPS_BEFORE_DOOR)
     walks = (scripted_window(cell, _greedy(+1), window_len, layout) for cell in way[-3::-1])
     away = next((w for w in walks if w.truth is not None and (w.truth[w.mask] == -1).all()), None)
@@ -147,9 +147,14 @@ def goal_examples(window_len: int = 10, layout: int = 0, steps: int | None = Non
     return found
 
 
+def _move(a: tuple[int, int], b: tuple[int, int]) -> int:
+    """The move (index into ``MOVES``) that takes cell ``a`` to its neighbour ``b``."""
+    return int(np.flatnonzero((np.subtract(b, a) == MOVES).all(1))[0])
+
+
 def _following(way: list[tuple[int, int]]) -> Policy:
     """The policy that walks ``way``, one cell a step, from its first cell."""
-    moves = iter([int(np.flatnonzero((np.subtract(b, a) == MOVES).all(1))[0]) for a, b in pairwise(way)])
+    moves = iter([_move(a, b) for a, b in pairwise(way)])
     return lambda env: next(moves)
 
 

@@ -112,9 +112,10 @@ def main(a: CurveArgs) -> list[dict[str, Any]]:
     out = Path(a.out)
     write_json(out / "curve.json", {"series": list(a.series), "points": rows})
     write_csv(out / "curve.csv", rows)
-    (out / "table.md").write_text(table(rows))
+    text = table(rows)
+    (out / "table.md").write_text(text)
     plot(rows, out / "curve.png")
-    print(table(rows))
+    print(text)
     return rows
 
 

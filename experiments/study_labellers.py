@@ -40,6 +40,8 @@ CONDITIONS = {
 # The budget spent over the first half of the run (the library's default budget_horizon, where the studies
 # above spend it over 0.8): the agent then trains on a reward that no longer moves for half the run.
 EARLY = {**FEEDBACK_NOW, "budget_horizon": 0.5}
+# The page's examples as labels, with a walk into the goal from each of its open sides (study 16).
+SIDES = {"fit_examples": True, "goal_sides": True}
 CONDITIONS.update(
     {
         "discrete-early": EARLY,
@@ -122,39 +124,13 @@ CONDITIONS.update(
         },
         # ... with a walk into the goal from each open side (goal_sides), so no approach's rise is carried on
         # past the goal
-        "discrete-early-examples-sides": {**EARLY, "fit_examples": True, "goal_sides": True},
-        "noisy-1-early-examples-sides": {
-            **EARLY,
-            **LABELLERS["noisy-1"],
-            "fit_examples": True,
-            "goal_sides": True,
+        **{
+            f"{who}-early-examples-sides": {**EARLY, **labeller, **SIDES}
+            for who, labeller in LABELLERS.items()
         },
+        **{f"discrete-early-b{b}-examples-sides": {**EARLY, "budget": b, **SIDES} for b in (25, 50, 100)},
         # ... and the last 3 steps into the goal from each side, for a potential flat on top (study 16)
-        "discrete-early-b100-examples-sides-last3": {
-            **EARLY,
-            "budget": 100,
-            "fit_examples": True,
-            "goal_sides": True,
-            "goal_last": 3,
-        },
-        **{
-            f"{who}-early-examples-sides": {
-                **EARLY,
-                **LABELLERS[who],
-                "fit_examples": True,
-                "goal_sides": True,
-            }
-            for who in ("panel", "stuck-is-bad")
-        },
-        **{
-            f"discrete-early-b{b}-examples-sides": {
-                **EARLY,
-                "budget": b,
-                "fit_examples": True,
-                "goal_sides": True,
-            }
-            for b in (25, 50, 100)
-        },
+        "discrete-early-b100-examples-sides-last3": {**EARLY, "budget": 100, **SIDES, "goal_last": 3},
         "noisy-1-early-b100-examples": {**EARLY, **LABELLERS["noisy-1"], "budget": 100, "fit_examples": True},
         "noisy-1-early-terminal-floor": {
             **EARLY,
